@@ -1,0 +1,143 @@
+//! Benchmarks and self-checks run from the command line.
+
+use anyhow::{ensure, Result};
+use clap::Args;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+use vpdd_config::{Config, Vocab};
+use vpdd_diffusion::{Diffusion, SeqLayout, TimestepSampler};
+
+#[derive(Args, Debug)]
+pub struct DiffusionBench {
+    /// Sequences per batch.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Video tokens per sequence (paper: 1×24×24).
+    #[arg(long, default_value_t = 576)]
+    video_tokens: usize,
+    /// Action tokens per sequence (paper: H=4 steps × 4 dims).
+    #[arg(long, default_value_t = 16)]
+    action_tokens: usize,
+    /// J, the video codebook size.
+    #[arg(long, default_value_t = 2048)]
+    codes: usize,
+    /// J*, the action bins.
+    #[arg(long, default_value_t = 48)]
+    bins: usize,
+    /// K.
+    #[arg(long, default_value_t = 100)]
+    timesteps: usize,
+    #[arg(long, default_value_t = 10)]
+    repeats: usize,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    json: Option<std::path::PathBuf>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn time_ms(f: impl FnOnce()) -> f64 {
+    let t = Instant::now();
+    f();
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+impl DiffusionBench {
+    pub fn run(&self, threads: usize) -> Result<()> {
+        ensure!(self.repeats >= 1, "--repeats must be at least 1");
+        let config = Config::preset("paper")?;
+        let mut dcfg = config.diffusion.clone();
+        dcfg.timesteps = self.timesteps as u32;
+        let d = Diffusion::from_config(Vocab::new(self.codes, self.bins), &dcfg);
+        let layout = SeqLayout::new(self.video_tokens, self.action_tokens);
+        let b = self.batch as i64;
+        let x0 = Tensor::cat(
+            &[
+                Tensor::randint(self.codes as i64, [b, self.video_tokens as i64], (Kind::Int64, Device::Cpu)),
+                Tensor::randint(self.bins as i64, [b, self.action_tokens as i64], (Kind::Int64, Device::Cpu)) + self.codes as i64,
+            ],
+            1,
+        );
+        let video_logits = Tensor::randn([b, self.video_tokens as i64, self.codes as i64], (Kind::Float, Device::Cpu));
+        let action_logits = Tensor::randn([b, self.action_tokens as i64, self.bins as i64], (Kind::Float, Device::Cpu));
+        let mask = layout.positions(true, true, Device::Cpu);
+        let sampler = TimestepSampler::new(self.timesteps, 10);
+        let _no_grad = tch::no_grad_guard();
+
+        let (mut q_sample, mut loss, mut posterior, mut total) = (vec![], vec![], vec![], vec![]);
+        for rep in 0..=self.repeats {
+            let (k, _) = sampler.sample(self.batch);
+            let s: Vec<usize> = k.iter().map(|k| k - 1).collect();
+            let mut x_k = Tensor::new();
+            let t_q = time_ms(|| x_k = d.q_sample(&x0, &k));
+            let model = d.log_x0_from_logits(&layout, Some(&video_logits), Some(&action_logits));
+            let t_l = time_ms(|| {
+                let _ = d.vlb_loss(&model, &x0, &x_k, &k, &mask).sum(Kind::Float).double_value(&[]);
+            });
+            let t_p = time_ms(|| {
+                let _ = d.q_posterior(&model, &x_k, &k, &s).sum(Kind::Float).double_value(&[]);
+            });
+            if rep > 0 {
+                // the first repeat warms the allocator and is dropped
+                q_sample.push(t_q);
+                loss.push(t_l);
+                posterior.push(t_p);
+                total.push(t_q + t_l + t_p);
+            }
+        }
+        let rows = [("q_sample", median(q_sample)), ("vlb_loss", median(loss)), ("q_posterior", median(posterior)), ("total", median(total))];
+        println!(
+            "diffusion core: batch {} × ({} video + {} action) tokens, J={}, J*={}, K={}, {} threads, median of {}",
+            self.batch, self.video_tokens, self.action_tokens, self.codes, self.bins, self.timesteps, threads, self.repeats
+        );
+        println!("| part        | ms      |");
+        println!("|-------------|---------|");
+        for (name, ms) in rows {
+            println!("| {name:<11} | {ms:>7.1} |");
+        }
+        if let Some(path) = &self.json {
+            let json = serde_json::json!({
+                "bench": "diffusion", "batch": self.batch, "video_tokens": self.video_tokens,
+                "action_tokens": self.action_tokens, "codes": self.codes, "bins": self.bins,
+                "timesteps": self.timesteps, "threads": threads, "repeats": self.repeats,
+                "median_ms": rows.iter().map(|(n, v)| (n.to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>(),
+            });
+            vpdd_data::atomic::write(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+        }
+        Ok(())
+    }
+}
+
+/// The diffusion core at the config's real sizes: a sampler driven by an
+/// oracle must give back the data exactly, and the VLB of the oracle is 0.
+pub fn diffusion_self_check(config: &Config) -> Result<()> {
+    let vocab = config.vocab();
+    let d = Diffusion::from_config(vocab, &config.diffusion);
+    let layout = SeqLayout::new(config.tokens_per_clip() as usize, config.action_tokens() as usize);
+    tch::manual_seed(config.seed as i64);
+    let x0 = Tensor::cat(
+        &[
+            Tensor::randint(vocab.video as i64, [2, layout.video as i64], (Kind::Int64, Device::Cpu)),
+            Tensor::randint(vocab.action as i64, [2, layout.action as i64], (Kind::Int64, Device::Cpu)) + vocab.video as i64,
+        ],
+        1,
+    );
+    let start = Instant::now();
+    let steps = config.diffusion.sample_steps as usize;
+    let got = d.sample(&layout, 2, steps, config.diffusion.truncation, Device::Cpu, |_, _| d.log_onehot(&x0, Kind::Float));
+    ensure!(got.equal(&x0), "diffusion self-check failed: the oracle sampler did not reproduce its data");
+    let k: Vec<usize> = vec![1, d.timesteps()];
+    let x_k = d.q_sample(&x0, &k);
+    let vlb = d.vlb_loss(&d.log_onehot(&x0, Kind::Float), &x0, &x_k, &k, &layout.positions(true, true, Device::Cpu));
+    ensure!(vlb.abs().max().double_value(&[]) < 1e-4, "diffusion self-check failed: VLB of the true x0 is not 0");
+    eprintln!(
+        "  stage diffusion core         ok: {} positions × {} classes, oracle sampling in {steps} steps reproduced the data ({:.2} s)",
+        layout.len(),
+        vocab.size(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}

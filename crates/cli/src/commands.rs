@@ -1,0 +1,113 @@
+//! The subcommands. Each parses its arguments and calls one part of the pipeline.
+
+use anyhow::{bail, Result};
+use clap::{Args, Parser, Subcommand};
+use vpdd_config::{Config, DEFAULT_PRESET};
+
+#[derive(Parser, Debug)]
+#[command(name = "vpdd", version, about = "Video-pretrained discrete diffusion policies (VPDD) for robot manipulation")]
+pub struct Cli {
+    /// Threads for tensor work (default: all cores).
+    #[arg(long, global = true)]
+    pub threads: Option<usize>,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// What a command that is not built yet accepts: everything, so its `--help`
+/// still works and any call says plainly that it does not exist yet.
+#[derive(Args, Debug)]
+pub struct Pending {
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    args: Vec<String>,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// The whole pipeline from one config: collect → ingest → VQ-VAE → encode → pretrain → finetune → eval.
+    Run {
+        /// A config file, or a preset name (tiny, paper, micro).
+        #[arg(long, default_value = DEFAULT_PRESET)]
+        config: String,
+    },
+    /// Check a config and print it with every default filled in.
+    Config {
+        /// A config file, or a preset name.
+        #[arg(default_value = DEFAULT_PRESET)]
+        config: String,
+    },
+    /// Benchmarks (median of repeats).
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+    /// [not built yet] Collect scripted-expert demos from the simulator (`collect metaworld`).
+    Collect(Pending),
+    /// [not built yet] Inspect a dataset (`dataset info|show`).
+    Dataset(Pending),
+    /// [not built yet] Cut actionless videos into clips (`ingest videos DIR`).
+    Ingest(Pending),
+    /// [not built yet] Train the video VQ-VAE, encode clips to tokens, decode tokens to video (`vqvae train|encode|decode`).
+    Vqvae(Pending),
+    /// [not built yet] Pre-train the video denoiser p_θ1 on robot and actionless clip tokens.
+    Pretrain(Pending),
+    /// [not built yet] Fine-tune the action denoiser p_θ2 on robot demos, p_θ1 frozen.
+    Finetune(Pending),
+    /// [not built yet] Closed-loop evaluation in the simulator (`eval metaworld`).
+    Eval(Pending),
+    /// [not built yet] Predict the future clip from a history clip and an instruction, as a GIF.
+    Predict(Pending),
+    /// [not built yet] Embed instructions with the language encoder.
+    Embed(Pending),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// q-sample + VLB loss + posterior of the diffusion core.
+    Diffusion(crate::bench::DiffusionBench),
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    let threads = cli.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    tch::set_num_threads(threads as i32);
+    match cli.command {
+        Command::Run { config } => run_pipeline(&Config::load(&config)?),
+        Command::Config { config } => {
+            let c = Config::load(&config)?;
+            print!("{}", c.to_toml());
+            eprintln!(
+                "config `{}` is valid: {} tokens per clip, vocabulary {} video + {} action + [MASK], hash {}",
+                c.name,
+                c.tokens_per_clip(),
+                c.vocab().video,
+                c.vocab().action,
+                Config::hash_of(&c)
+            );
+            Ok(())
+        }
+        Command::Bench { what: BenchCommand::Diffusion(b) } => b.run(threads),
+        Command::Collect(_) => pending("collect", 3),
+        Command::Dataset(_) => pending("dataset", 3),
+        Command::Ingest(_) => pending("ingest", 5),
+        Command::Vqvae(_) => pending("vqvae", 4),
+        Command::Pretrain(_) => pending("pretrain", 6),
+        Command::Finetune(_) => pending("finetune", 6),
+        Command::Eval(_) => pending("eval", 6),
+        Command::Predict(_) => pending("predict", 6),
+        Command::Embed(_) => pending("embed", 5),
+    }
+}
+
+fn pending(name: &str, issue: u32) -> Result<()> {
+    bail!("`vpdd {name}` is not built yet (issue #{issue})")
+}
+
+/// Runs the stages that exist and names the ones that do not yet.
+fn run_pipeline(config: &Config) -> Result<()> {
+    eprintln!("vpdd run: config `{}` (hash {})", config.name, Config::hash_of(config));
+    crate::bench::diffusion_self_check(config)?;
+    for (stage, issue) in [("collect", 3), ("ingest", 5), ("vqvae train/encode", 4), ("pretrain", 6), ("finetune", 6), ("eval", 6)] {
+        eprintln!("  stage {stage:<20} not built yet (issue #{issue}): skipped");
+    }
+    Ok(())
+}

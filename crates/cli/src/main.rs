@@ -1,0 +1,31 @@
+//! `vpdd`: the command line. It parses, then calls the pipeline's crates.
+
+mod bench;
+mod commands;
+
+use clap::Parser;
+
+fn main() {
+    tune_allocator();
+    let cli = commands::Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("VPDD_LOG").unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+    if let Err(e) = commands::run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+/// Page faults are very expensive on small VMs: with glibc's default
+/// thresholds every large tensor is a fresh mmap, and one training step ran
+/// 13× slower (DESIGN.md). Keep freed memory in the heap instead.
+fn tune_allocator() {
+    // SAFETY: mallopt only adjusts allocator parameters; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}

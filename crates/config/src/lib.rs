@@ -1,0 +1,277 @@
+//! The configuration of a vpdd run: one TOML file with a section per stage.
+//!
+//! Presets ship in `configs/` and are embedded in the binary. Loading refuses
+//! unknown keys, out-of-range values and sizes that do not fit together, each
+//! with a single line naming the offending key.
+
+mod error;
+mod validate;
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::Path;
+
+pub use error::ConfigError;
+
+/// The presets embedded in the binary, by name.
+pub const PRESETS: &[(&str, &str)] = &[
+    ("tiny", include_str!("../../../configs/tiny.toml")),
+    ("paper", include_str!("../../../configs/paper.toml")),
+    ("micro", include_str!("../../../configs/micro.toml")),
+];
+
+/// The preset that `vpdd run` uses when no config is given.
+pub const DEFAULT_PRESET: &str = "tiny";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub name: String,
+    pub seed: u64,
+    pub device: Device,
+    pub data: DataConfig,
+    pub actions: ActionConfig,
+    pub vqvae: VqVaeConfig,
+    pub diffusion: DiffusionConfig,
+    pub video_model: VideoModelConfig,
+    pub action_model: ActionModelConfig,
+    pub pretrain: TrainConfig,
+    pub finetune: TrainConfig,
+    pub eval: EvalConfig,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Device {
+    Auto,
+    Cpu,
+    Cuda,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Meta-World task names, or the suites `mt10` / `mt50`.
+    pub tasks: Vec<String>,
+    pub demos_per_task: u32,
+    /// Frames are square, `frame_size` × `frame_size` RGB.
+    pub frame_size: u32,
+    /// Frames per clip (the paper's I).
+    pub clip_frames: u32,
+    pub camera: String,
+    /// Std of the Gaussian noise added to expert actions while collecting.
+    pub action_noise: f64,
+    pub max_episode_steps: u32,
+    /// The paper's h: the target clip starts this many steps after the history clip.
+    pub future_gap: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionLayout {
+    /// `dims` continuous dimensions, `bins` bins each (Meta-World).
+    Bins,
+    /// 3 position dims of 360 bins, 3 Euler angles in 1° bins, a binary gripper.
+    Rlbench,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Binning {
+    /// Equal-mass bins fitted on the demos (the official code).
+    Quantile,
+    /// Equal-width bins over the demos' range (the paper's text).
+    Uniform,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActionConfig {
+    pub layout: ActionLayout,
+    pub dims: u32,
+    pub bins: u32,
+    pub binning: Binning,
+    /// The paper's H: actions predicted per step.
+    pub horizon: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VqVaeConfig {
+    /// J, the number of video codes.
+    pub codebook_size: u32,
+    pub code_dim: u32,
+    pub hidden: u32,
+    pub res_blocks: u32,
+    /// Downsampling factors over (t, h, w).
+    pub downsample: [u32; 3],
+    pub ema_decay: f64,
+    pub commitment: f64,
+    pub batch_size: u32,
+    pub lr: f64,
+    pub steps: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiffusionConfig {
+    /// K, the number of diffusion steps.
+    pub timesteps: u32,
+    /// Cumulative ᾱ at k = 1 and k = K, linear in between.
+    pub alpha_bar: [f64; 2],
+    /// Cumulative γ̄ (mass on [MASK]) at k = 1 and k = K, linear in between.
+    pub gamma_bar: [f64; 2],
+    /// r: sampling keeps the top-r mass of x̃0.
+    pub truncation: f64,
+    /// Every k is sampled uniformly until it has been seen this many times.
+    pub importance_warmup: u32,
+    /// Default number of reverse steps when sampling (≤ timesteps).
+    pub sample_steps: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VideoModelConfig {
+    pub latents: u32,
+    pub width: u32,
+    pub blocks: u32,
+    pub heads: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActionModelConfig {
+    pub layers: u32,
+    pub width: u32,
+    pub heads: u32,
+    pub inner: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub batch_size: u32,
+    pub lr: f64,
+    pub steps: u64,
+    pub ema: f64,
+    pub grad_clip: f64,
+    pub checkpoint_every: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    pub episodes_per_task: u32,
+    pub max_steps: u32,
+    pub processes: u32,
+    pub sample_steps: u32,
+}
+
+/// The unified token vocabulary: ids `0..J` are video codes, `J..J+J*` action
+/// bins, `J+J*` is [MASK].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Vocab {
+    pub video: usize,
+    pub action: usize,
+}
+
+impl Vocab {
+    pub fn new(video: usize, action: usize) -> Self {
+        Self { video, action }
+    }
+    pub fn mask(&self) -> usize {
+        self.video + self.action
+    }
+    /// J + J* + 1.
+    pub fn size(&self) -> usize {
+        self.video + self.action + 1
+    }
+    pub fn action_id(&self, bin: usize) -> usize {
+        self.video + bin
+    }
+}
+
+impl Config {
+    /// One of the embedded presets, by name.
+    pub fn preset(name: &str) -> Result<Self, ConfigError> {
+        let (_, text) = PRESETS.iter().find(|(n, _)| *n == name).ok_or_else(|| {
+            let names: Vec<&str> = PRESETS.iter().map(|(n, _)| *n).collect();
+            ConfigError::UnknownPreset { name: name.to_string(), known: names.join(", ") }
+        })?;
+        Self::from_toml_str(text, &format!("preset {name}"))
+    }
+
+    /// A config file, or a preset name when no such file exists.
+    pub fn load(path_or_preset: &str) -> Result<Self, ConfigError> {
+        let path = Path::new(path_or_preset);
+        if path.exists() {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| ConfigError::Io { origin: path_or_preset.to_string(), reason: e.to_string() })?;
+            Self::from_toml_str(&text, path_or_preset)
+        } else if PRESETS.iter().any(|(n, _)| *n == path_or_preset) {
+            Self::preset(path_or_preset)
+        } else {
+            Err(ConfigError::Io { origin: path_or_preset.to_string(), reason: "no such file (and not a preset name: tiny, paper, micro)".into() })
+        }
+    }
+
+    /// Parses and validates `text`; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let de = toml::Deserializer::parse(text).map_err(|e| ConfigError::from_toml(origin, text, &e, None))?;
+        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            ConfigError::from_toml(origin, text, e.inner(), Some(path))
+        })?;
+        config.validate().map_err(|(key, reason)| ConfigError::Invalid { origin: origin.to_string(), key, reason })?;
+        Ok(config)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a config always serialises")
+    }
+
+    pub fn vocab(&self) -> Vocab {
+        Vocab::new(self.vqvae.codebook_size as usize, self.action_bins() as usize)
+    }
+
+    /// J*, the number of action tokens (shared by all action dimensions).
+    pub fn action_bins(&self) -> u32 {
+        match self.actions.layout {
+            ActionLayout::Bins => self.actions.bins,
+            ActionLayout::Rlbench => 360,
+        }
+    }
+
+    pub fn action_dims(&self) -> u32 {
+        match self.actions.layout {
+            ActionLayout::Bins => self.actions.dims,
+            ActionLayout::Rlbench => 7,
+        }
+    }
+
+    /// (t, h, w) of the token grid of one clip.
+    pub fn token_grid(&self) -> [u32; 3] {
+        let [dt, dh, dw] = self.vqvae.downsample;
+        [self.data.clip_frames / dt, self.data.frame_size / dh, self.data.frame_size / dw]
+    }
+
+    pub fn tokens_per_clip(&self) -> u32 {
+        self.token_grid().iter().product()
+    }
+
+    /// H × D: the action tokens of one sequence.
+    pub fn action_tokens(&self) -> u32 {
+        self.actions.horizon * self.action_dims()
+    }
+
+    /// A short stable hash of any serialisable part of a config, used to tell
+    /// whether a stage's output was made from the same inputs.
+    pub fn hash_of<T: Serialize>(part: &T) -> String {
+        let json = serde_json::to_vec(part).expect("config parts serialise");
+        let digest = Sha256::digest(&json);
+        digest.iter().take(8).map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests;

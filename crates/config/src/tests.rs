@@ -1,0 +1,87 @@
+use super::*;
+
+fn tiny_text() -> &'static str {
+    PRESETS.iter().find(|(n, _)| *n == "tiny").unwrap().1
+}
+
+fn err_of(text: &str) -> String {
+    let e = Config::from_toml_str(text, "test.toml").unwrap_err().to_string();
+    assert_eq!(e.lines().count(), 1, "error must be one line: {e:?}");
+    e
+}
+
+#[test]
+fn presets_load_and_have_the_reference_sizes() {
+    let paper = Config::preset("paper").unwrap();
+    assert_eq!(paper.tokens_per_clip(), 576);
+    assert_eq!(paper.vocab(), Vocab::new(2048, 48));
+    assert_eq!(paper.vocab().mask(), 2096);
+    assert_eq!(paper.action_tokens(), 16);
+    let tiny = Config::preset("tiny").unwrap();
+    assert_eq!(tiny.tokens_per_clip(), 256);
+    assert!(Config::preset("micro").is_ok());
+}
+
+#[test]
+fn round_trips_through_toml() {
+    let tiny = Config::preset("tiny").unwrap();
+    let back = Config::from_toml_str(&tiny.to_toml(), "x").unwrap();
+    assert_eq!(tiny, back);
+    assert_eq!(Config::hash_of(&tiny), Config::hash_of(&back));
+    let mut other = tiny.clone();
+    other.seed = 1;
+    assert_ne!(Config::hash_of(&tiny), Config::hash_of(&other));
+}
+
+#[test]
+fn unknown_key_is_named() {
+    let text = tiny_text().replace("code_dim = 64", "code_dim = 64\ncodebok = 3");
+    let e = err_of(&text);
+    assert!(e.contains("codebok"), "{e}");
+    assert!(e.contains("vqvae"), "{e}");
+    assert!(e.contains("unknown field"), "{e}");
+}
+
+#[test]
+fn negative_size_is_named() {
+    let text = tiny_text().replace("hidden = 128", "hidden = -3");
+    let e = err_of(&text);
+    assert!(e.contains("vqvae.hidden"), "{e}");
+    assert!(e.contains("-3"), "{e}");
+}
+
+#[test]
+fn vocabulary_that_overflows_token_ids_is_refused() {
+    let text = tiny_text().replace("codebook_size = 512", "codebook_size = 65500");
+    let e = err_of(&text);
+    assert!(e.contains("vqvae.codebook_size"), "{e}");
+    assert!(e.contains("65549"), "{e}");
+}
+
+#[test]
+fn inconsistent_sizes_are_refused() {
+    let e = err_of(&tiny_text().replace("frame_size = 64", "frame_size = 66"));
+    assert!(e.contains("data.frame_size") && e.contains("vqvae.downsample"), "{e}");
+    let e = err_of(&tiny_text().replace("heads = 4", "heads = 3"));
+    assert!(e.contains("video_model.width"), "{e}");
+    let e = err_of(&tiny_text().replace("sample_steps = 10\n\n[video_model]", "sample_steps = 101\n\n[video_model]"));
+    assert!(e.contains("diffusion.sample_steps"), "{e}");
+    let e = err_of(&tiny_text().replace("truncation = 0.88", "truncation = 1.5"));
+    assert!(e.contains("diffusion.truncation"), "{e}");
+}
+
+#[test]
+fn missing_key_and_bad_syntax_are_one_line() {
+    let e = err_of(&tiny_text().replace("commitment = 0.25\n", ""));
+    assert!(e.contains("commitment"), "{e}");
+    let e = err_of(&tiny_text().replace("seed = 0", "seed = = 0"));
+    assert!(e.contains("line 3"), "{e}");
+}
+
+#[test]
+fn unknown_preset_and_missing_file() {
+    let e = Config::load("no/such/file.toml").unwrap_err().to_string();
+    assert!(e.contains("no/such/file.toml"), "{e}");
+    let e = Config::preset("huge").unwrap_err().to_string();
+    assert!(e.contains("tiny"), "{e}");
+}

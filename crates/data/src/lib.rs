@@ -1,0 +1,11 @@
+//! Data on disk and the discretisation of actions.
+//!
+//! - [`atomic`]: files are written to a temporary name and renamed, so an
+//!   interrupted writer never leaves a file that looks complete;
+//! - [`actions`]: the per-dimension action tokenizer (quantile or uniform
+//!   bins, or the RLBench layout).
+
+pub mod actions;
+pub mod atomic;
+
+pub use actions::{ActionError, ActionTokenizer, DimBins, EpisodeActions};

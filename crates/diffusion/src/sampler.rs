@@ -1,0 +1,58 @@
+//! The reverse process: from all-[MASK] to tokens.
+
+use crate::process::sample_categorical;
+use crate::{Diffusion, SeqLayout, LOG_ZERO};
+use tch::{Device, Kind, Tensor};
+
+/// The steps visited when sampling with `steps` denoiser calls: K = k_0 >
+/// k_1 > … > k_steps = 0, evenly spaced, each call jumping Δk at once.
+pub fn step_schedule(timesteps: usize, steps: usize) -> Vec<usize> {
+    assert!((1..=timesteps).contains(&steps), "steps must be in 1..={timesteps}, got {steps}");
+    let mut ks: Vec<usize> = (0..=steps).map(|i| ((timesteps * (steps - i)) as f64 / steps as f64).round() as usize).collect();
+    ks.dedup();
+    ks
+}
+
+/// Keeps, per position, the most probable classes up to cumulative mass `r`
+/// (at least one), renormalised; the rest get LOG_ZERO.
+pub fn truncate_top_r(log_p: &Tensor, r: f64) -> Tensor {
+    if r >= 1.0 {
+        return log_p.shallow_clone();
+    }
+    let (sorted, order) = log_p.sort(-1, true);
+    let p = sorted.exp();
+    let before = p.cumsum(-1, p.kind()) - &p;
+    let keep_sorted = before.lt(r);
+    let keep = keep_sorted.zeros_like().scatter(-1, &order, &keep_sorted);
+    let kept = log_p.where_self(&keep, &log_p.full_like(LOG_ZERO));
+    &kept - kept.logsumexp([-1], true)
+}
+
+impl Diffusion {
+    /// Samples `batch` sequences of `layout` from all-[MASK], calling
+    /// `denoise(x_k, k)` → log x̃0 `[B, L, N]` once per visited step (see
+    /// [`step_schedule`]). x̃0 is truncated to its top-`truncation` mass, and
+    /// every draw is restricted to the position's own modality and [MASK].
+    /// The last step lands on k = 0, where the posterior holds no [MASK].
+    pub fn sample(
+        &self,
+        layout: &SeqLayout,
+        batch: usize,
+        steps: usize,
+        truncation: f64,
+        device: Device,
+        mut denoise: impl FnMut(&Tensor, &[usize]) -> Tensor,
+    ) -> Tensor {
+        let _no_grad = tch::no_grad_guard();
+        let ks = step_schedule(self.timesteps(), steps);
+        let allowed = self.allowed_classes(layout, Kind::Float, device);
+        let mut x = Tensor::full([batch as i64, layout.len() as i64], self.vocab.mask() as i64, (Kind::Int64, device));
+        for pair in ks.windows(2) {
+            let (k, s) = (vec![pair[0]; batch], vec![pair[1]; batch]);
+            let log_x0 = truncate_top_r(&denoise(&x, &k), truncation);
+            let post = self.q_posterior(&log_x0, &x, &k, &s);
+            x = sample_categorical(&(post + allowed.to_kind(log_x0.kind())));
+        }
+        x
+    }
+}

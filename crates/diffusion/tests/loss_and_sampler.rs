@@ -1,0 +1,156 @@
+//! The VLB terms, importance sampling of k and the reverse sampler.
+
+use tch::{Device, Kind, Tensor};
+use vpdd_diffusion::{step_schedule, Diffusion, Schedule, SeqLayout, TimestepSampler, Vocab};
+
+fn diffusion(j: usize, ja: usize, k: usize) -> Diffusion {
+    Diffusion::new(Vocab::new(j, ja), Schedule::linear(k, [0.99999, 0.000009], [0.000009, 0.99999]))
+}
+
+/// Random tokens, video positions from the codebook, action positions from the bins.
+fn random_x0(d: &Diffusion, layout: &SeqLayout, batch: i64) -> Tensor {
+    let v = Tensor::randint(d.vocab.video as i64, [batch, layout.video as i64], (Kind::Int64, Device::Cpu));
+    let a = Tensor::randint(d.vocab.action as i64, [batch, layout.action as i64], (Kind::Int64, Device::Cpu)) + d.vocab.video as i64;
+    Tensor::cat(&[v, a], 1)
+}
+
+fn random_logits(d: &Diffusion, layout: &SeqLayout, batch: i64) -> (Tensor, Tensor) {
+    (
+        Tensor::randn([batch, layout.video as i64, d.vocab.video as i64], (Kind::Double, Device::Cpu)),
+        Tensor::randn([batch, layout.action as i64, d.vocab.action as i64], (Kind::Double, Device::Cpu)),
+    )
+}
+
+#[test]
+fn kl_terms_are_non_negative_and_vanish_for_the_true_x0() {
+    tch::manual_seed(0);
+    let d = diffusion(7, 4, 20);
+    let layout = SeqLayout::new(6, 4);
+    let b = 8;
+    let x0 = random_x0(&d, &layout, b);
+    let mask = layout.positions(true, true, Device::Cpu);
+    for k in 1..=20 {
+        let ks = vec![k; b as usize];
+        let x_k = d.q_sample(&x0, &ks);
+        let (v, a) = random_logits(&d, &layout, b);
+        let model = d.log_x0_from_logits(&layout, Some(&v), Some(&a));
+        let loss = d.vlb_loss(&model, &x0, &x_k, &ks, &mask);
+        let min = loss.min().double_value(&[]);
+        assert!(min >= -1e-9, "k={k}: negative VLB term {min}");
+        let truth = d.log_onehot(&x0, Kind::Double);
+        let zero = d.vlb_loss(&truth, &x0, &x_k, &ks, &mask).abs().max().double_value(&[]);
+        assert!(zero < 1e-8, "k={k}: term for the true x0 is {zero}");
+    }
+}
+
+#[test]
+fn masked_positions_do_not_count_and_gradients_stay_finite() {
+    tch::manual_seed(1);
+    let d = diffusion(9, 5, 10);
+    let layout = SeqLayout::new(5, 3);
+    let b = 4;
+    // Pre-training: actions absent, i.e. [MASK] at every step.
+    let x0 = random_x0(&d, &layout, b);
+    let x0 = x0.narrow(1, 0, 5);
+    let absent = Tensor::full([b, 3], d.vocab.mask() as i64, (Kind::Int64, Device::Cpu));
+    let x0 = Tensor::cat(&[x0, absent], 1);
+    let mask = layout.positions(true, false, Device::Cpu);
+    let ks = vec![1, 2, 5, 10];
+    let x_k = d.q_sample(&x0, &ks);
+    let v = Tensor::randn([b, 5, 9], (Kind::Double, Device::Cpu)).set_requires_grad(true);
+    let model = d.log_x0_from_logits(&layout, Some(&v), None);
+    let loss = d.vlb_loss(&model, &x0, &x_k, &ks, &mask);
+    assert!(bool::try_from(loss.isfinite().all()).unwrap());
+    loss.sum(Kind::Double).backward();
+    let g = v.grad();
+    assert!(bool::try_from(g.isfinite().all()).unwrap(), "non-finite gradient");
+    assert!(g.abs().sum(Kind::Double).double_value(&[]) > 0.0, "no gradient reached the logits");
+
+    // Changing the model only on a position outside the mask changes nothing.
+    let video_only = SeqLayout::new(5, 3);
+    let a1 = Tensor::randn([b, 3, 5], (Kind::Double, Device::Cpu));
+    let a2 = Tensor::randn([b, 3, 5], (Kind::Double, Device::Cpu));
+    let v = v.detach();
+    let l1 = d.vlb_loss(&d.log_x0_from_logits(&video_only, Some(&v), Some(&a1)), &x0, &x_k, &ks, &mask);
+    let l2 = d.vlb_loss(&d.log_x0_from_logits(&video_only, Some(&v), Some(&a2)), &x0, &x_k, &ks, &mask);
+    assert!(l1.allclose(&l2, 0.0, 0.0, false));
+}
+
+#[test]
+fn sampler_with_an_oracle_reproduces_x0_at_any_number_of_steps() {
+    let d = diffusion(11, 6, 100);
+    let layout = SeqLayout::new(12, 8);
+    for (seed, steps) in [(0, 1), (1, 2), (2, 3), (3, 7), (4, 10), (5, 33), (6, 100)] {
+        tch::manual_seed(seed);
+        let x0 = random_x0(&d, &layout, 3);
+        let oracle = |x_k: &Tensor, _k: &[usize]| {
+            assert_eq!(x_k.size(), x0.size());
+            d.log_onehot(&x0, Kind::Float)
+        };
+        let got = d.sample(&layout, 3, steps, 0.88, Device::Cpu, oracle);
+        assert!(got.equal(&x0), "steps={steps}: sampler did not reproduce x0");
+    }
+}
+
+#[test]
+fn sampled_tokens_stay_in_their_modality() {
+    tch::manual_seed(3);
+    let d = diffusion(13, 5, 50);
+    let layout = SeqLayout::new(10, 6);
+    let (v, a) = random_logits(&d, &layout, 4);
+    let model = |_: &Tensor, _: &[usize]| d.log_x0_from_logits(&layout, Some(&v), Some(&a)).to_kind(Kind::Float);
+    let x = d.sample(&layout, 4, 10, 0.88, Device::Cpu, model);
+    let video = x.narrow(1, 0, 10);
+    let action = x.narrow(1, 10, 6);
+    assert!(bool::try_from(video.lt(13).all()).unwrap());
+    assert!(bool::try_from(action.ge(13).logical_and(&action.lt(18)).all()).unwrap());
+}
+
+#[test]
+fn step_schedules_start_at_k_and_end_at_zero() {
+    assert_eq!(step_schedule(100, 100), (0..=100).rev().collect::<Vec<_>>());
+    assert_eq!(step_schedule(100, 1), vec![100, 0]);
+    assert_eq!(step_schedule(100, 4), vec![100, 75, 50, 25, 0]);
+    let s = step_schedule(100, 7);
+    assert_eq!(s.len(), 8);
+    assert!(s.windows(2).all(|w| w[0] > w[1]));
+}
+
+#[test]
+fn truncation_keeps_the_top_r_mass() {
+    let p = Tensor::from_slice(&[0.5f64, 0.3, 0.15, 0.05]).log().view([1, 1, 4]);
+    let t = vpdd_diffusion::truncate_top_r(&p, 0.88).exp();
+    let t: Vec<f64> = t.view([-1]).try_into().unwrap();
+    // 0.5 + 0.3 < 0.88, so the third class is needed; the fourth is not.
+    let z = 0.95;
+    assert!((t[0] - 0.5 / z).abs() < 1e-12 && (t[1] - 0.3 / z).abs() < 1e-12 && (t[2] - 0.15 / z).abs() < 1e-12);
+    assert_eq!(t[3], 0.0);
+}
+
+#[test]
+fn importance_sampling_is_uniform_until_warm_then_follows_sqrt_mean_square() {
+    tch::manual_seed(0);
+    let mut s = TimestepSampler::new(4, 10);
+    assert_eq!(s.probabilities(), vec![0.25; 4]);
+    for _ in 0..9 {
+        s.update(&[1, 2, 3, 4], &[1.0, 2.0, 4.0, 8.0]);
+    }
+    assert!(!s.is_warm());
+    assert_eq!(s.probabilities(), vec![0.25; 4]);
+    s.update(&[1, 2, 3, 4], &[1.0, 2.0, 4.0, 8.0]);
+    assert!(s.is_warm());
+    let p = s.probabilities();
+    // sqrt(E[L²]) = |L| for constant losses; k=1 takes k=2's weight.
+    let w = [2.0 + 1e-4, 2.0 + 1e-4, 4.0 + 1e-4, 8.0 + 1e-4];
+    let z: f64 = w.iter().sum();
+    for i in 0..4 {
+        assert!((p[i] - w[i] / z).abs() < 1e-6, "{p:?}");
+    }
+    let (k, pk) = s.sample(20000);
+    let frac4 = k.iter().filter(|&&k| k == 4).count() as f64 / 20000.0;
+    assert!((frac4 - p[3]).abs() < 0.02, "k=4 drawn {frac4}, expected {}", p[3]);
+    let weights = s.weights(&pk);
+    for (w, p) in weights.iter().zip(&pk) {
+        assert!((w * 4.0 * p - 1.0).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,205 @@
+"""Meta-World behind stdin/stdout, driven by the Rust client (crates/sim).
+
+Protocol (one request at a time):
+  request : one JSON object on one line of stdin, e.g.
+            {"cmd": "make", "task": "reach-v3", "camera": "corner2", "size": 64, "max_steps": 200}
+            {"cmd": "reset", "seed": 3}
+            {"cmd": "step", "action": [0.1, 0.0, -0.2, 1.0]}
+            {"cmd": "step", "expert": true, "noise": 0.2}
+            {"cmd": "tasks"}
+            {"cmd": "close"}
+  reply   : one JSON object on one line of stdout, with "ok": true or
+            "ok": false and "error"; when it has "frame_bytes": N, exactly N raw
+            bytes follow the newline: an RGB frame, size × size × 3, u8,
+            row-major, top row first.
+Everything else the process prints goes to stderr, so stdout carries nothing
+but the protocol.
+"""
+
+import json
+import os
+import sys
+import traceback
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+PROTOCOL_VERSION = 1
+
+
+def _probe_gl():
+    """EGL where it works, OSMesa otherwise (both render on the CPU here)."""
+    import mujoco
+
+    try:
+        ctx = mujoco.GLContext(8, 8)
+        ctx.make_current()
+        ctx.free()
+    except Exception:
+        if os.environ["MUJOCO_GL"] == "egl":
+            os.environ["MUJOCO_GL"] = "osmesa"
+            import importlib
+
+            importlib.reload(mujoco)
+
+
+class Server:
+    def __init__(self, out):
+        self.out = out
+        self.env = None
+        self.policy = None
+        self.renderer = None
+        self.rng = None
+
+    def reply(self, header, frame=None):
+        if frame is not None:
+            header["frame_bytes"] = len(frame)
+        self.out.write(json.dumps(header).encode() + b"\n")
+        if frame is not None:
+            self.out.write(frame)
+        self.out.flush()
+
+    def tasks(self):
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        return list(ALL_V3_ENVIRONMENTS.keys())
+
+    def make(self, req):
+        import mujoco
+        import numpy as np
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+        from metaworld.policies import ENV_POLICY_MAP
+
+        task = req["task"]
+        key = f"{task}-goal-observable"
+        if key not in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE:
+            raise ValueError(f"unknown task `{task}`; valid tasks: {', '.join(self.tasks())}")
+        self.close_env()
+        self.env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[key](seed=int(req.get("seed", 0)))
+        self.env.max_path_length = int(req.get("max_steps", 500))
+        self.policy = ENV_POLICY_MAP[task]()
+        self.size = int(req.get("size", 64))
+        self.camera = req.get("camera", "corner2")
+        model = self.env.model
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera) < 0:
+            names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+            raise ValueError(f"unknown camera `{self.camera}`; valid cameras: {', '.join(names)}")
+        # The settings measured in DESIGN.md: without shadows, reflections and
+        # multisampling a 64×64 frame costs ~6 ms on the CPU instead of ~90 ms.
+        model.vis.quality.offsamples = 0
+        model.vis.quality.shadowsize = 0
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, self.size)
+        self.renderer = mujoco.Renderer(model, self.size, self.size)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self.rotate = self.camera.startswith("corner")
+        self.rng = np.random.default_rng(int(req.get("seed", 0)))
+        self.obs = None
+        return {"ok": True, "task": task, "camera": self.camera, "size": self.size, "max_steps": self.env.max_path_length}
+
+    def frame(self):
+        import numpy as np
+
+        self.renderer.update_scene(self.env.data, camera=self.camera)
+        img = self.renderer.render()
+        if self.rotate:
+            # the corner cameras come out upside down
+            img = img[::-1, ::-1]
+        return np.ascontiguousarray(img, dtype=np.uint8).tobytes()
+
+    def reset(self, req):
+        import numpy as np
+
+        self.need_env()
+        seed = int(req.get("seed", 0))
+        # A fresh random goal per seed, reproducibly (Meta-World draws it from
+        # numpy's global generator when the goal is unfrozen).
+        state = np.random.get_state()
+        np.random.seed(seed)
+        self.env._freeze_rand_vec = False
+        self.obs, _ = self.env.reset()
+        self.env._freeze_rand_vec = True
+        np.random.set_state(state)
+        self.rng = np.random.default_rng(seed)
+        return {"ok": True, "obs": self.obs.tolist()}, self.frame()
+
+    def step(self, req):
+        import numpy as np
+
+        self.need_env()
+        if self.obs is None:
+            raise ValueError("step before reset")
+        if req.get("expert"):
+            action = np.asarray(self.policy.get_action(self.obs), dtype=np.float64)
+            noise = float(req.get("noise", 0.0))
+            if noise > 0:
+                action = action + self.rng.normal(0.0, noise, size=action.shape)
+        else:
+            action = np.asarray(req["action"], dtype=np.float64)
+            if action.shape != (4,) or not np.all(np.isfinite(action)):
+                raise ValueError(f"an action is 4 finite numbers, got {req['action']!r}")
+        action = np.clip(action, -1.0, 1.0)
+        self.obs, reward, _, truncated, info = self.env.step(action)
+        header = {
+            "ok": True,
+            "action": action.tolist(),
+            "reward": float(reward),
+            "success": bool(info.get("success", 0.0) > 0.5),
+            "truncated": bool(truncated),
+            "obs": self.obs.tolist(),
+        }
+        return header, self.frame()
+
+    def need_env(self):
+        if self.env is None:
+            raise ValueError("no environment: send make first")
+
+    def close_env(self):
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+    def serve(self, lines):
+        for line in lines:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                req = json.loads(line)
+                if not isinstance(req, dict) or "cmd" not in req:
+                    raise ValueError("a request is a JSON object with a `cmd`")
+                cmd = req["cmd"]
+                if cmd == "close":
+                    self.close_env()
+                    self.reply({"ok": True})
+                    return
+                if cmd == "make":
+                    self.reply(self.make(req))
+                elif cmd == "reset":
+                    self.reply(*self.reset(req))
+                elif cmd == "step":
+                    self.reply(*self.step(req))
+                elif cmd == "tasks":
+                    self.reply({"ok": True, "tasks": self.tasks()})
+                elif cmd == "hello":
+                    self.reply({"ok": True, "protocol": PROTOCOL_VERSION})
+                else:
+                    raise ValueError(f"unknown cmd `{cmd}`")
+            except Exception as e:  # every failure is a reply, never a dead process
+                traceback.print_exc(file=sys.stderr)
+                self.reply({"ok": False, "error": f"{type(e).__name__}: {e}"})
+
+
+def main():
+    out = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+    # Libraries that print would corrupt the protocol: send their output to stderr.
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
+    _probe_gl()
+    Server(out).serve(sys.stdin)
+
+
+if __name__ == "__main__":
+    main()
