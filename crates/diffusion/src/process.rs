@@ -20,10 +20,6 @@ fn ln(x: f64) -> f64 {
     }
 }
 
-fn is_log_zero(t: &Tensor) -> Tensor {
-    t.le(LOG_ZERO / 2.0)
-}
-
 impl Diffusion {
     fn log_coefficients(&self, ts: &[Transition], like: &Tensor) -> LogCoefficients {
         let column = |f: &dyn Fn(&Transition) -> f64| {
@@ -64,23 +60,6 @@ impl Diffusion {
         Tensor::cat(&[out_v, out_a, out_m], -1).clamp_min(LOG_ZERO)
     }
 
-    /// Q[x, ·] for observed tokens x `[B, L]`: the row view of Q, i.e. the
-    /// likelihood q(x | x' = c) as a function of the earlier token c.
-    ///
-    /// The non-[MASK] block of Q is symmetric, so for an ordinary x its row
-    /// equals its column; a [MASK] x came from any ordinary token with γ and
-    /// from [MASK] with 1.
-    fn log_transition_row(&self, x: &Tensor, ts: &[Transition], kind: Kind) -> Tensor {
-        let n = self.vocab.size() as i64;
-        let block = self.apply_transition(&self.log_onehot(x, kind), ts).narrow(-1, 0, n - 1);
-        let is_mask = x.eq(self.vocab.mask() as i64).unsqueeze(-1);
-        let gamma = self.log_coefficients(ts, &block).gamma;
-        let ordinary = block.where_self(&is_mask.logical_not(), &gamma.expand_as(&block));
-        let zero = Tensor::zeros_like(&is_mask).to_kind(kind);
-        let masked = zero.where_self(&is_mask, &(zero.full_like(LOG_ZERO)));
-        Tensor::cat(&[ordinary, masked], -1)
-    }
-
     /// log q(x_k | x_0) for a distribution over x_0 `[B, L, N]` (one-hot for
     /// data, x̃0 for a model's prediction); `k[b]` is sequence b's step.
     pub fn q_xk_given_x0(&self, log_x0: &Tensor, k: &[usize]) -> Tensor {
@@ -100,26 +79,86 @@ impl Diffusion {
     ///
     /// s = k-1 is the ordinary posterior; s < k-1 skips steps exactly. x0
     /// values that cannot have produced x_k get no weight, and the result is
-    /// normalised over x_s.
+    /// normalised over x_s. x̃0 must give some mass to x_k's modality.
+    ///
+    /// Written out for mask-and-replace matrices, with u(x0) = x̃0(x0) /
+    /// Q̄_k[x_k, x0] and S_m = Σ_{c∈m} u(c), every class c of a modality m gets
+    ///   log post(c) = A_m + log(ᾱ_s x̃0(c) + e^{B_m})
+    /// with per-position scalars A_m, B_m, except two entries fixed afterwards:
+    /// c = x_k (which x_k may simply have kept) and [MASK]. So the whole
+    /// posterior costs a few passes over the tensor instead of matrix products.
     pub fn q_posterior(&self, log_x0: &Tensor, x_k: &Tensor, k: &[usize], s: &[usize]) -> Tensor {
         assert_eq!(k.len(), s.len());
-        let kind = log_x0.kind();
+        let (j, ja) = (self.vocab.video as i64, self.vocab.action as i64);
+        let mask_id = self.vocab.mask() as i64;
         let cum_k: Vec<Transition> = k.iter().map(|&k| self.schedule.cumulative(k)).collect();
         let cum_s: Vec<Transition> = s.iter().map(|&s| self.schedule.cumulative(s)).collect();
         let s_to_k: Vec<Transition> = s.iter().zip(k).map(|(&s, &k)| self.schedule.between(s, k)).collect();
+        let (ck, cs, sk) = (self.log_coefficients(&cum_k, log_x0), self.log_coefficients(&cum_s, log_x0), self.log_coefficients(&s_to_k, log_x0));
 
-        let log_qk = self.log_transition_row(x_k, &cum_k, kind);
-        let w = (log_x0 - &log_qk).where_self(&is_log_zero(&log_qk).logical_not(), &log_qk.full_like(LOG_ZERO));
-        // Normalise the weights before the matrix product so its logaddexps
-        // see values near 0; the scale cancels in the final normalisation.
-        let w = &w - w.logsumexp([-1], true);
-        let log_post = self.log_transition_row(x_k, &s_to_k, kind) + self.apply_transition(&w, &cum_s);
-        (&log_post - log_post.logsumexp([-1], true)).clamp_min(LOG_ZERO)
+        // Per position [B, L, 1]: which case, x̃0 at x_k, and each modality's mass
+        // of x̃0 with and without the entry at x_k (summed without it, so that
+        // X - x̃0(x_k) never cancels catastrophically).
+        let x = x_k.unsqueeze(-1);
+        let is_mask = x.eq(mask_id);
+        let is_video = x.lt(j);
+        let is_action = is_mask.logical_not().logical_and(&is_video.logical_not());
+        let at_xk = log_x0.gather(-1, &x, false);
+        let without_xk = log_x0.scatter_value(-1, &x, LOG_ZERO);
+        let rest_v = without_xk.narrow(-1, 0, j).logsumexp([-1], true);
+        let rest_a = without_xk.narrow(-1, j, ja).logsumexp([-1], true);
+        let log_m = log_x0.narrow(-1, j + ja, 1);
+        let mass_v = rest_v.where_self(&is_video.logical_not(), &rest_v.logaddexp(&at_xk));
+        let mass_a = rest_a.where_self(&is_action.logical_not(), &rest_a.logaddexp(&at_xk));
+
+        let zero = at_xk.full_like(LOG_ZERO);
+        let pick = |cond: &Tensor, a: &Tensor, b: &Tensor| a.where_self(cond, b);
+        let exp_diag_k = |beta: &Tensor| (ck.alpha.exp() + beta.exp()).log();
+        // One modality m whose own tokens x_k may be (m's β at k, s and s→k, its rest mass, its full mass).
+        let block = |is_m: &Tensor, beta_k: &Tensor, beta_s: &Tensor, beta_sk: &Tensor, rest: &Tensor, mass: &Tensor| {
+            // x_k ∈ m: u(c) = x̃0(c)/β̄_k off x_k, x̃0(x_k)/(ᾱ_k+β̄_k) at x_k.
+            let log_s_m = (rest - beta_k).logaddexp(&(&at_xk - exp_diag_k(beta_k)));
+            let a_own = beta_sk - beta_k;
+            let b_own = beta_s + &log_s_m + beta_k;
+            let spike = (sk.alpha.exp() + beta_sk.exp()).log() + (&at_xk + &cs.alpha - exp_diag_k(beta_k)).logaddexp(&(beta_s + &log_s_m));
+            // x_k = [MASK]: u = x̃0/γ̄_k on every ordinary token.
+            let a_mask = &sk.gamma - &ck.gamma;
+            let b_mask = beta_s + mass;
+            let a = pick(is_m, &a_own, &pick(&is_mask, &a_mask, &zero));
+            let b = pick(is_m, &b_own, &pick(&is_mask, &b_mask, &zero));
+            (a, b, spike)
+        };
+        let (a_v, b_v, spike_v) = block(&is_video, &ck.beta_video, &cs.beta_video, &sk.beta_video, &rest_v, &mass_v);
+        let (a_a, b_a, spike_a) = block(&is_action, &ck.beta_action, &cs.beta_action, &sk.beta_action, &rest_a, &mass_a);
+        let out_v = (log_x0.narrow(-1, 0, j) + &cs.alpha).logaddexp(&b_v) + a_v;
+        let out_a = (log_x0.narrow(-1, j, ja) + &cs.alpha).logaddexp(&b_a) + a_a;
+        // [MASK] stays [MASK] (r = 1) and came from x̃0's ordinary mass via γ̄_s/γ̄_k or from x̃0([MASK]).
+        let spike_m = (&cs.gamma + mass_v.logaddexp(&mass_a) - &ck.gamma).logaddexp(&log_m);
+        let spike = pick(&is_video, &spike_v, &pick(&is_action, &spike_a, &spike_m));
+        let out = Tensor::cat(&[out_v, out_a, zero], -1).scatter(-1, &x, &spike);
+        &out - out.logsumexp([-1], true)
     }
 
-    /// Draws x_k ~ q(x_k | x_0) for token ids `x0` `[B, L]`.
+    /// Draws x_k ~ q(x_k | x_0) for token ids `x0` `[B, L]` directly: kept
+    /// with ᾱ_k, [MASK] with γ̄_k, else uniform over the token's modality.
     pub fn q_sample(&self, x0: &Tensor, k: &[usize]) -> Tensor {
-        sample_categorical(&self.q_xk_given_x0(&self.log_onehot(x0, Kind::Float), k))
+        let (j, ja) = (self.vocab.video as i64, self.vocab.action as i64);
+        let device = x0.device();
+        let column = |f: &dyn Fn(Transition) -> f64| {
+            let v: Vec<f64> = k.iter().map(|&k| f(self.schedule.cumulative(k))).collect();
+            Tensor::from_slice(&v).to_device(device).view([-1, 1])
+        };
+        let (alpha, gamma) = (column(&|t| t.alpha), column(&|t| t.gamma));
+        let u = Tensor::rand(x0.size(), (Kind::Double, device));
+        let is_video = x0.lt(j);
+        let is_mask = x0.eq(j + ja);
+        let uniform_v = Tensor::randint(j, x0.size(), (Kind::Int64, device));
+        let uniform_a = Tensor::randint(ja, x0.size(), (Kind::Int64, device)) + j;
+        let replaced = uniform_v.where_self(&is_video, &uniform_a);
+        let masked = x0.full_like(j + ja);
+        let out = x0.where_self(&u.lt_tensor(&alpha), &masked.where_self(&u.lt_tensor(&(&alpha + &gamma)), &replaced));
+        // [MASK] (an absent token) is absorbing.
+        x0.where_self(&is_mask, &out)
     }
 }
 

@@ -154,3 +154,22 @@ fn importance_sampling_is_uniform_until_warm_then_follows_sqrt_mean_square() {
         assert!((w * 4.0 * p - 1.0).abs() < 1e-12);
     }
 }
+
+#[test]
+fn q_sample_follows_the_closed_form_marginals() {
+    tch::manual_seed(5);
+    let d = diffusion(4, 3, 10);
+    let n = 40000;
+    // one video token (1), one action token (J+2), one absent token ([MASK])
+    let x0 = Tensor::from_slice(&[1i64, 6, 7]).view([1, 3]).expand([n, 3], false).contiguous();
+    for k in [1usize, 4, 10] {
+        let ks = vec![k; n as usize];
+        let x_k = d.q_sample(&x0, &ks);
+        let want = d.q_xk_given_x0(&d.log_onehot(&x0.narrow(0, 0, 1), Kind::Double), &[k]).exp().squeeze_dim(0);
+        for pos in 0..3 {
+            let got = x_k.select(1, pos).bincount::<Tensor>(None, 8).to_kind(Kind::Double) / n as f64;
+            let diff = (got - want.get(pos)).abs().max().double_value(&[]);
+            assert!(diff < 0.01, "k={k} position {pos}: empirical frequencies off by {diff}");
+        }
+    }
+}

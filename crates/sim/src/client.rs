@@ -1,0 +1,249 @@
+//! The simulator process and the environment on top of it.
+
+use crate::protocol::{read_reply, Reply, SimError};
+use serde_json::{json, Value};
+use std::collections::VecDeque;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+const STDERR_LINES: usize = 30;
+
+/// A running `metaworld_server.py`.
+pub struct SimProcess {
+    child: Child,
+    stdin: ChildStdin,
+    replies: Receiver<Result<Reply, SimError>>,
+    stderr: Arc<Mutex<VecDeque<String>>>,
+    /// Deadline for each reply.
+    pub timeout: Duration,
+}
+
+/// The Python of the project's virtualenv: `$VPDD_PYTHON`, else `.venv/bin/python`
+/// in the current folder or one above it, or above the executable; else `python3`.
+pub fn find_python() -> PathBuf {
+    if let Some(p) = std::env::var_os("VPDD_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let mut starts: Vec<PathBuf> = std::env::current_dir().into_iter().collect();
+    if let Ok(exe) = std::env::current_exe() {
+        starts.push(exe);
+    }
+    for start in starts {
+        for dir in start.ancestors() {
+            let p = dir.join(".venv/bin/python");
+            if p.exists() {
+                return p;
+            }
+        }
+    }
+    PathBuf::from("python3")
+}
+
+impl SimProcess {
+    pub fn spawn(python: &Path, timeout: Duration) -> Result<Self, SimError> {
+        let mut child = Command::new(python)
+            .arg("-u")
+            .arg("-c")
+            .arg(crate::SERVER_SCRIPT)
+            .env("MUJOCO_GL", std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()))
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| SimError::Spawn { program: python.display().to_string(), reason: e.to_string() })?;
+        let stdin = child.stdin.take().expect("piped stdin");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let stderr_pipe = child.stderr.take().expect("piped stderr");
+        let (tx, replies) = mpsc::channel();
+        std::thread::spawn(move || {
+            let mut r = BufReader::with_capacity(1 << 16, stdout);
+            loop {
+                let reply = read_reply(&mut r);
+                let stop = reply.is_err();
+                if tx.send(reply).is_err() || stop {
+                    break;
+                }
+            }
+        });
+        let stderr = Arc::new(Mutex::new(VecDeque::new()));
+        let tail = stderr.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr_pipe).lines().map_while(Result::ok) {
+                let mut t = tail.lock().unwrap();
+                if t.len() == STDERR_LINES {
+                    t.pop_front();
+                }
+                t.push_back(line);
+            }
+        });
+        Ok(Self { child, stdin, replies, stderr, timeout })
+    }
+
+    pub fn stderr_tail(&self) -> String {
+        self.stderr.lock().unwrap().iter().map(|l| format!("  {l}\n")).collect()
+    }
+
+    pub fn is_alive(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+
+    /// The process's pid (for tests that kill it).
+    pub fn id(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn died(&mut self) -> SimError {
+        // give the stderr reader a moment to drain the traceback
+        std::thread::sleep(Duration::from_millis(200));
+        let status = self.child.try_wait().ok().flatten().map(|s| s.to_string());
+        SimError::Died { status, stderr: self.stderr_tail() }
+    }
+
+    /// Sends one request and waits for its reply; `"ok": false` is
+    /// [`SimError::Refused`].
+    pub fn request(&mut self, req: &Value) -> Result<Reply, SimError> {
+        let cmd = req["cmd"].as_str().unwrap_or("?").to_string();
+        let mut line = serde_json::to_vec(req).expect("requests serialise");
+        line.push(b'\n');
+        if self.stdin.write_all(&line).and_then(|_| self.stdin.flush()).is_err() {
+            return Err(self.died());
+        }
+        let reply = match self.replies.recv_timeout(self.timeout) {
+            Ok(Ok(r)) => r,
+            Ok(Err(SimError::Died { .. })) | Err(RecvTimeoutError::Disconnected) => return Err(self.died()),
+            Ok(Err(e)) => return Err(e.with_stderr(self.stderr_tail())),
+            Err(RecvTimeoutError::Timeout) => {
+                let _ = self.child.kill();
+                return Err(SimError::Timeout { cmd, seconds: self.timeout.as_secs_f64(), stderr: self.stderr_tail() });
+            }
+        };
+        if reply.header["ok"] == false {
+            let error = reply.header["error"].as_str().unwrap_or("no reason given").to_string();
+            return Err(SimError::Refused { cmd, error });
+        }
+        Ok(reply)
+    }
+}
+
+impl Drop for SimProcess {
+    fn drop(&mut self) {
+        let _ = self.stdin.write_all(b"{\"cmd\":\"close\"}\n");
+        let _ = self.stdin.flush();
+        for _ in 0..20 {
+            if !self.is_alive() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(25));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// What to simulate and how to render it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvSpec {
+    pub task: String,
+    pub camera: String,
+    /// Frames are `size` × `size` RGB.
+    pub size: u32,
+    pub max_steps: u32,
+}
+
+/// One observation: after a reset (no action) or after a step.
+#[derive(Debug, Clone)]
+pub struct Step {
+    /// `size × size × 3` u8, row-major, top row first.
+    pub frame: Vec<u8>,
+    /// Meta-World's 39-dim state vector.
+    pub state: Vec<f64>,
+    /// The action the simulator applied (clipped to [-1, 1]); empty after reset.
+    pub action: Vec<f32>,
+    pub reward: f64,
+    pub success: bool,
+    pub truncated: bool,
+}
+
+/// A Meta-World environment. A process that died is restarted at the next
+/// [`MetaWorld::reset`], so a long collection or evaluation survives it.
+pub struct MetaWorld {
+    pub spec: EnvSpec,
+    python: PathBuf,
+    process: Option<SimProcess>,
+    timeout: Duration,
+}
+
+/// Importing MuJoCo and building a model takes seconds, more on a loaded machine.
+const STARTUP_TIMEOUT: Duration = Duration::from_secs(300);
+
+impl MetaWorld {
+    pub fn new(spec: EnvSpec, python: &Path, timeout: Duration) -> Result<Self, SimError> {
+        let mut env = Self { spec, python: python.to_path_buf(), process: None, timeout };
+        env.start()?;
+        Ok(env)
+    }
+
+    fn start(&mut self) -> Result<(), SimError> {
+        self.process = None;
+        let mut p = SimProcess::spawn(&self.python, STARTUP_TIMEOUT)?;
+        p.request(&json!({
+            "cmd": "make", "task": self.spec.task, "camera": self.spec.camera,
+            "size": self.spec.size, "max_steps": self.spec.max_steps,
+        }))?;
+        p.timeout = self.timeout;
+        self.process = Some(p);
+        Ok(())
+    }
+
+    pub fn process(&mut self) -> Option<&mut SimProcess> {
+        self.process.as_mut()
+    }
+
+    fn live(&mut self) -> Result<&mut SimProcess, SimError> {
+        self.process.as_mut().ok_or(SimError::Died { status: None, stderr: String::new() })
+    }
+
+    fn parse(&self, reply: Reply) -> Result<Step, SimError> {
+        let garbage = |reason: String| SimError::Protocol { reason, stderr: String::new() };
+        let h = &reply.header;
+        let frame = reply.frame.ok_or_else(|| garbage("reply without a frame".into()))?;
+        let want = (self.spec.size * self.spec.size * 3) as usize;
+        if frame.len() != want {
+            return Err(garbage(format!("frame of {} bytes, expected {want} ({}×{}×3)", frame.len(), self.spec.size, self.spec.size)));
+        }
+        let floats = |key: &str| -> Vec<f64> { h[key].as_array().map(|a| a.iter().filter_map(Value::as_f64).collect()).unwrap_or_default() };
+        Ok(Step {
+            frame,
+            state: floats("obs"),
+            action: floats("action").into_iter().map(|x| x as f32).collect(),
+            reward: h["reward"].as_f64().unwrap_or(0.0),
+            success: h["success"].as_bool().unwrap_or(false),
+            truncated: h["truncated"].as_bool().unwrap_or(false),
+        })
+    }
+
+    /// Starts an episode whose random goal is drawn from `seed`.
+    pub fn reset(&mut self, seed: u64) -> Result<Step, SimError> {
+        if !self.process.as_mut().is_some_and(SimProcess::is_alive) {
+            self.start()?;
+        }
+        let reply = self.live()?.request(&json!({"cmd": "reset", "seed": seed}))?;
+        self.parse(reply)
+    }
+
+    pub fn step(&mut self, action: &[f32]) -> Result<Step, SimError> {
+        let reply = self.live()?.request(&json!({"cmd": "step", "action": action}))?;
+        self.parse(reply)
+    }
+
+    /// A step of Meta-World's scripted expert, with Gaussian noise of std
+    /// `noise` added to its action (then clipped to [-1, 1]).
+    pub fn step_expert(&mut self, noise: f64) -> Result<Step, SimError> {
+        let reply = self.live()?.request(&json!({"cmd": "step", "expert": true, "noise": noise}))?;
+        self.parse(reply)
+    }
+}

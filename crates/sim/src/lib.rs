@@ -1,0 +1,17 @@
+//! Meta-World in a Python process that this crate starts and drives over
+//! stdin/stdout (the protocol is documented in `python/metaworld_server.py`:
+//! one JSON header line per reply, then the raw RGB bytes of a frame).
+//!
+//! Every reply has a deadline; a process that dies, hangs or speaks garbage
+//! is an error that carries the tail of its stderr, and [`MetaWorld`]
+//! restarts a dead process at the next episode.
+
+mod client;
+mod protocol;
+pub mod tasks;
+
+pub use client::{EnvSpec, MetaWorld, SimProcess, Step};
+pub use protocol::{read_reply, Reply, SimError};
+
+/// The server script, embedded so the binary needs no source tree at run time.
+pub const SERVER_SCRIPT: &str = include_str!("../../../python/metaworld_server.py");
