@@ -49,6 +49,9 @@ class Server:
         self.policy = None
         self.renderer = None
         self.rng = None
+        # Fault injection for tests: die like a crashed simulator after this many steps.
+        self.die_after = int(os.environ.get("VPDD_SIM_DIE_AFTER_STEPS", "0"))
+        self.steps_done = 0
 
     def reply(self, header, frame=None):
         if frame is not None:
@@ -139,6 +142,10 @@ class Server:
             if action.shape != (4,) or not np.all(np.isfinite(action)):
                 raise ValueError(f"an action is 4 finite numbers, got {req['action']!r}")
         action = np.clip(action, -1.0, 1.0)
+        self.steps_done += 1
+        if self.die_after and self.steps_done >= self.die_after:
+            print("fault injection: simulated crash", file=sys.stderr, flush=True)
+            os._exit(3)
         self.obs, reward, _, truncated, info = self.env.step(action)
         header = {
             "ok": True,

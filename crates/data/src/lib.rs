@@ -7,5 +7,7 @@
 
 pub mod actions;
 pub mod atomic;
+pub mod episodes;
 
+pub use episodes::{DatasetError, DatasetSpec, Episode, EpisodeDataset, EpisodeRecord, EpisodeWriter, Meta};
 pub use actions::{ActionError, ActionTokenizer, DimBins, EpisodeActions};

@@ -44,8 +44,11 @@ pub fn find_python() -> PathBuf {
 }
 
 impl SimProcess {
-    pub fn spawn(python: &Path, timeout: Duration) -> Result<Self, SimError> {
+    /// Starts the server with `python`; `env` adds variables to its
+    /// environment (e.g. `MUJOCO_GL=osmesa`).
+    pub fn spawn(python: &Path, timeout: Duration, env: &[(String, String)]) -> Result<Self, SimError> {
         let mut child = Command::new(python)
+            .envs(env.iter().map(|(k, v)| (k, v)))
             .arg("-u")
             .arg("-c")
             .arg(crate::SERVER_SCRIPT)
@@ -172,6 +175,8 @@ pub struct Step {
 /// [`MetaWorld::reset`], so a long collection or evaluation survives it.
 pub struct MetaWorld {
     pub spec: EnvSpec,
+    /// Extra environment of the simulator process.
+    pub env: Vec<(String, String)>,
     python: PathBuf,
     process: Option<SimProcess>,
     timeout: Duration,
@@ -182,21 +187,45 @@ const STARTUP_TIMEOUT: Duration = Duration::from_secs(300);
 
 impl MetaWorld {
     pub fn new(spec: EnvSpec, python: &Path, timeout: Duration) -> Result<Self, SimError> {
-        let mut env = Self { spec, python: python.to_path_buf(), process: None, timeout };
+        Self::with_env(spec, python, timeout, vec![])
+    }
+
+    pub fn with_env(spec: EnvSpec, python: &Path, timeout: Duration, env: Vec<(String, String)>) -> Result<Self, SimError> {
+        let mut env = Self { spec, env, python: python.to_path_buf(), process: None, timeout };
         env.start()?;
         Ok(env)
     }
 
     fn start(&mut self) -> Result<(), SimError> {
         self.process = None;
-        let mut p = SimProcess::spawn(&self.python, STARTUP_TIMEOUT)?;
-        p.request(&json!({
-            "cmd": "make", "task": self.spec.task, "camera": self.spec.camera,
-            "size": self.spec.size, "max_steps": self.spec.max_steps,
-        }))?;
+        let mut p = SimProcess::spawn(&self.python, STARTUP_TIMEOUT, &self.env)?;
+        Self::make(&mut p, &self.spec)?;
         p.timeout = self.timeout;
         self.process = Some(p);
         Ok(())
+    }
+
+    fn make(p: &mut SimProcess, spec: &EnvSpec) -> Result<(), SimError> {
+        let timeout = std::mem::replace(&mut p.timeout, STARTUP_TIMEOUT);
+        let made = p.request(&json!({
+            "cmd": "make", "task": spec.task, "camera": spec.camera,
+            "size": spec.size, "max_steps": spec.max_steps,
+        }));
+        p.timeout = timeout;
+        made.map(|_| ())
+    }
+
+    /// Switches to another task (or camera, size) in the same process.
+    pub fn set_spec(&mut self, spec: EnvSpec) -> Result<(), SimError> {
+        if spec == self.spec && self.process.is_some() {
+            return Ok(());
+        }
+        self.spec = spec;
+        if !self.process.as_mut().is_some_and(SimProcess::is_alive) {
+            return self.start();
+        }
+        let spec = self.spec.clone();
+        Self::make(self.live()?, &spec)
     }
 
     pub fn process(&mut self) -> Option<&mut SimProcess> {

@@ -7,11 +7,13 @@
 //! restarts a dead process at the next episode.
 
 mod client;
+pub mod collect;
 mod protocol;
 pub mod tasks;
 
-pub use client::{EnvSpec, MetaWorld, SimProcess, Step};
+pub use client::{find_python, EnvSpec, MetaWorld, SimProcess, Step};
 pub use protocol::{read_reply, Reply, SimError};
+pub use collect::{collect_demos, CollectOptions, TaskSummary};
 
 /// The server script, embedded so the binary needs no source tree at run time.
 pub const SERVER_SCRIPT: &str = include_str!("../../../python/metaworld_server.py");

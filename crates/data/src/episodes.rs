@@ -1,0 +1,331 @@
+//! Episode datasets: robot demos (frames + actions) on disk.
+//!
+//! A dataset is a folder:
+//! - `meta.json`: schema version, producer, frame size, camera, tasks, action
+//!   dims and bounds, one record per episode (task, instruction, seed,
+//!   success, length, shard, offset), and `complete`;
+//! - `shard-NNNNN.safetensors`: whole episodes back to back, `frames` u8
+//!   `[steps + episodes, size, size, 3]` and `actions` f32 `[steps, dims]`.
+//!
+//! An episode of T actions has T + 1 frames: frame t is what the robot saw
+//! before action t, frame T what it saw at the end. Shards are written
+//! atomically before `meta.json` names them, and `meta.json` says `complete`
+//! only once the writer finished, so an interrupted writer never leaves a
+//! dataset that looks complete, and a new writer can resume it.
+
+use crate::atomic;
+use memmap2::Mmap;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use thiserror::Error;
+
+pub const SCHEMA_VERSION: u32 = 1;
+
+#[derive(Debug, Error)]
+pub enum DatasetError {
+    #[error("dataset {path}: {reason}")]
+    Invalid { path: String, reason: String },
+    #[error("dataset {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+}
+
+fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
+    DatasetError::Invalid { path: path.display().to_string(), reason: reason.into() }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
+    move |source| DatasetError::Io { path: path.display().to_string(), source }
+}
+
+/// What a dataset holds, fixed when it is created.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSpec {
+    /// What made it, e.g. `vpdd collect metaworld`.
+    pub producer: String,
+    pub frame_size: u32,
+    pub camera: String,
+    pub tasks: Vec<String>,
+    pub action_dims: u32,
+    /// Free-form settings of the producer (noise, seed, ...) that a resumed
+    /// writer must match.
+    pub settings: serde_json::Value,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeRecord {
+    pub task: String,
+    pub instruction: String,
+    /// The producer's slot for this episode (e.g. demo index within its task).
+    pub slot: u32,
+    pub seed: u64,
+    pub success: bool,
+    /// Actions (the episode has `length + 1` frames).
+    pub length: u32,
+    pub shard: u32,
+    /// First action row of the episode in its shard (its first frame row is
+    /// `offset + index within shard`).
+    pub offset: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Meta {
+    pub schema: u32,
+    #[serde(flatten)]
+    pub spec: DatasetSpec,
+    /// Per dimension [min, max] over all actions.
+    pub action_bounds: Vec<[f32; 2]>,
+    pub episodes: Vec<EpisodeRecord>,
+    pub shards: u32,
+    pub complete: bool,
+}
+
+/// One episode in memory, as a producer builds it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Episode {
+    pub task: String,
+    pub instruction: String,
+    pub slot: u32,
+    pub seed: u64,
+    pub success: bool,
+    /// `(length + 1) × size × size × 3`.
+    pub frames: Vec<u8>,
+    /// `length × dims`.
+    pub actions: Vec<f32>,
+}
+
+fn meta_path(dir: &Path) -> PathBuf {
+    dir.join("meta.json")
+}
+
+fn shard_path(dir: &Path, shard: u32) -> PathBuf {
+    dir.join(format!("shard-{shard:05}.safetensors"))
+}
+
+fn read_meta(dir: &Path) -> Result<Meta, DatasetError> {
+    let path = meta_path(dir);
+    let bytes = std::fs::read(&path).map_err(io(&path))?;
+    let meta: Meta = serde_json::from_slice(&bytes).map_err(|e| invalid(&path, format!("not a vpdd dataset meta.json: {e}")))?;
+    if meta.schema != SCHEMA_VERSION {
+        return Err(invalid(&path, format!("schema {} (this vpdd reads schema {SCHEMA_VERSION})", meta.schema)));
+    }
+    Ok(meta)
+}
+
+/// Writes episodes shard by shard; resumes an incomplete dataset.
+pub struct EpisodeWriter {
+    dir: PathBuf,
+    meta: Meta,
+    pending: Vec<Episode>,
+    /// Episodes per shard.
+    pub shard_episodes: usize,
+}
+
+impl EpisodeWriter {
+    /// Creates `dir`, or resumes it when it holds an incomplete dataset of the
+    /// same spec. A complete dataset, or one with another spec, is refused.
+    pub fn create_or_resume(dir: &Path, spec: DatasetSpec) -> Result<Self, DatasetError> {
+        let meta = if meta_path(dir).exists() {
+            let meta = read_meta(dir)?;
+            if meta.complete {
+                return Err(invalid(dir, "already holds a complete dataset; remove it or write elsewhere"));
+            }
+            if meta.spec != spec {
+                return Err(invalid(
+                    dir,
+                    format!(
+                        "holds an unfinished dataset made with other settings ({}); remove it or use the same settings to resume",
+                        serde_json::to_string(&meta.spec).unwrap_or_default()
+                    ),
+                ));
+            }
+            meta
+        } else {
+            if dir.exists() && std::fs::read_dir(dir).map_err(io(dir))?.next().is_some() {
+                return Err(invalid(dir, "exists, is not empty and holds no dataset; refusing to write into it"));
+            }
+            let meta = Meta { schema: SCHEMA_VERSION, spec, action_bounds: vec![], episodes: vec![], shards: 0, complete: false };
+            std::fs::create_dir_all(dir).map_err(io(dir))?;
+            let w = Self { dir: dir.to_path_buf(), meta, pending: vec![], shard_episodes: 16 };
+            w.write_meta()?;
+            return Ok(w);
+        };
+        Ok(Self { dir: dir.to_path_buf(), meta, pending: vec![], shard_episodes: 16 })
+    }
+
+    /// Episodes already on disk (to skip when resuming).
+    pub fn done(&self) -> &[EpisodeRecord] {
+        &self.meta.episodes
+    }
+
+    fn write_meta(&self) -> Result<(), DatasetError> {
+        let path = meta_path(&self.dir);
+        let json = serde_json::to_vec_pretty(&self.meta).expect("meta serialises");
+        atomic::write(&path, &json).map_err(io(&path))
+    }
+
+    pub fn push(&mut self, episode: Episode) -> Result<(), DatasetError> {
+        let size = self.meta.spec.frame_size as usize;
+        let dims = self.meta.spec.action_dims as usize;
+        let steps = episode.actions.len() / dims.max(1);
+        if episode.actions.len() != steps * dims || episode.frames.len() != (steps + 1) * size * size * 3 {
+            return Err(invalid(
+                &self.dir,
+                format!("episode of {} actions and {} frame bytes does not fit {dims} dims and {size}×{size} frames", episode.actions.len(), episode.frames.len()),
+            ));
+        }
+        self.pending.push(episode);
+        if self.pending.len() >= self.shard_episodes {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Writes the pending episodes as one shard, then records them.
+    pub fn flush(&mut self) -> Result<(), DatasetError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let size = self.meta.spec.frame_size as usize;
+        let dims = self.meta.spec.action_dims as usize;
+        let shard = self.meta.shards;
+        let mut frames = Vec::new();
+        let mut actions = Vec::new();
+        let mut records = Vec::new();
+        for e in self.pending.drain(..) {
+            records.push(EpisodeRecord {
+                task: e.task,
+                instruction: e.instruction,
+                slot: e.slot,
+                seed: e.seed,
+                success: e.success,
+                length: (e.actions.len() / dims) as u32,
+                shard,
+                offset: (actions.len() / dims) as u64,
+            });
+            frames.extend_from_slice(&e.frames);
+            actions.extend_from_slice(&e.actions);
+        }
+        let frame_rows = frames.len() / (size * size * 3);
+        let action_bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_le_bytes()).collect();
+        let tensors = [
+            ("frames", TensorView::new(Dtype::U8, vec![frame_rows, size, size, 3], &frames).expect("frame shape")),
+            ("actions", TensorView::new(Dtype::F32, vec![actions.len() / dims, dims], &action_bytes).expect("action shape")),
+        ];
+        let bytes = safetensors::tensor::serialize(tensors, &None).map_err(|e| invalid(&self.dir, e.to_string()))?;
+        let path = shard_path(&self.dir, shard);
+        atomic::write(&path, &bytes).map_err(io(&path))?;
+        for chunk in actions.chunks(dims) {
+            if self.meta.action_bounds.is_empty() {
+                self.meta.action_bounds = chunk.iter().map(|&a| [a, a]).collect();
+            }
+            for (b, &a) in self.meta.action_bounds.iter_mut().zip(chunk) {
+                b[0] = b[0].min(a);
+                b[1] = b[1].max(a);
+            }
+        }
+        self.meta.episodes.extend(records);
+        self.meta.shards += 1;
+        self.write_meta()
+    }
+
+    /// Flushes and marks the dataset complete.
+    pub fn finish(mut self) -> Result<Meta, DatasetError> {
+        self.flush()?;
+        self.meta.complete = true;
+        self.write_meta()?;
+        Ok(self.meta)
+    }
+}
+
+/// A complete dataset, opened for reading; shards are memory-mapped on first use.
+pub struct EpisodeDataset {
+    pub dir: PathBuf,
+    pub meta: Meta,
+    shards: Mutex<HashMap<u32, std::sync::Arc<Mmap>>>,
+}
+
+/// One episode, borrowed from its mapped shard.
+pub struct EpisodeView<'a> {
+    pub record: &'a EpisodeRecord,
+    /// `(length + 1) × size × size × 3`.
+    pub frames: Vec<u8>,
+    /// `length × dims`.
+    pub actions: Vec<f32>,
+}
+
+impl EpisodeDataset {
+    pub fn open(dir: &Path) -> Result<Self, DatasetError> {
+        if !dir.is_dir() {
+            return Err(invalid(dir, "no such folder"));
+        }
+        if !meta_path(dir).exists() {
+            return Err(invalid(dir, "has no meta.json: not a vpdd dataset"));
+        }
+        let meta = read_meta(dir)?;
+        if !meta.complete {
+            return Err(invalid(dir, format!("is incomplete ({} episodes written); re-run the command that made it to resume", meta.episodes.len())));
+        }
+        Ok(Self { dir: dir.to_path_buf(), meta, shards: Mutex::new(HashMap::new()) })
+    }
+
+    pub fn len(&self) -> usize {
+        self.meta.episodes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.meta.episodes.is_empty()
+    }
+
+    fn shard(&self, shard: u32) -> Result<std::sync::Arc<Mmap>, DatasetError> {
+        let mut shards = self.shards.lock().unwrap();
+        if let Some(m) = shards.get(&shard) {
+            return Ok(m.clone());
+        }
+        let path = shard_path(&self.dir, shard);
+        let file = File::open(&path).map_err(io(&path))?;
+        // SAFETY: shards are written once (temp file + rename) and never modified in place.
+        let map = std::sync::Arc::new(unsafe { Mmap::map(&file) }.map_err(io(&path))?);
+        SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("not a readable shard: {e:?}")))?;
+        shards.insert(shard, map.clone());
+        Ok(map)
+    }
+
+    pub fn episode(&self, index: usize) -> Result<EpisodeView<'_>, DatasetError> {
+        let record = self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))?;
+        let map = self.shard(record.shard)?;
+        let path = shard_path(&self.dir, record.shard);
+        let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
+        let (frames, actions) = (st.tensor("frames"), st.tensor("actions"));
+        let (frames, actions) = match (frames, actions) {
+            (Ok(f), Ok(a)) if f.dtype() == Dtype::U8 && a.dtype() == Dtype::F32 => (f, a),
+            _ => return Err(invalid(&path, "lacks u8 `frames` or f32 `actions`")),
+        };
+        let size = self.meta.spec.frame_size as usize;
+        let dims = self.meta.spec.action_dims as usize;
+        let frame_bytes = size * size * 3;
+        // Frames of earlier episodes in this shard: their lengths plus one each.
+        let before = self.meta.episodes.iter().filter(|e| e.shard == record.shard && e.offset < record.offset).count();
+        let f0 = (record.offset as usize + before) * frame_bytes;
+        let f1 = f0 + (record.length as usize + 1) * frame_bytes;
+        let a0 = record.offset as usize * dims * 4;
+        let a1 = a0 + record.length as usize * dims * 4;
+        if frames.data().len() < f1 || actions.data().len() < a1 {
+            return Err(invalid(&path, "is shorter than meta.json says"));
+        }
+        Ok(EpisodeView {
+            record,
+            frames: frames.data()[f0..f1].to_vec(),
+            actions: actions.data()[a0..a1].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,120 @@
+use super::*;
+
+fn spec() -> DatasetSpec {
+    DatasetSpec {
+        producer: "test".into(),
+        frame_size: 4,
+        camera: "corner2".into(),
+        tasks: vec!["a".into(), "b".into()],
+        action_dims: 2,
+        settings: serde_json::json!({"noise": 0.0}),
+    }
+}
+
+fn episode(task: &str, slot: u32, len: usize) -> Episode {
+    Episode {
+        task: task.into(),
+        instruction: format!("do {task}"),
+        slot,
+        seed: 100 + slot as u64,
+        success: true,
+        frames: (0..(len + 1) * 4 * 4 * 3).map(|i| (i as u32 * 7 + slot) as u8).collect(),
+        actions: (0..len * 2).map(|i| i as f32 * 0.1 - slot as f32).collect(),
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("vpdd-ds-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn round_trip_across_shards() {
+    let dir = tmp("rt");
+    let mut w = EpisodeWriter::create_or_resume(&dir, spec()).unwrap();
+    w.shard_episodes = 2;
+    let eps: Vec<Episode> = (0..5).map(|i| episode(if i % 2 == 0 { "a" } else { "b" }, i, 3 + i as usize)).collect();
+    for e in &eps {
+        w.push(e.clone()).unwrap();
+    }
+    let meta = w.finish().unwrap();
+    assert_eq!(meta.shards, 3);
+    let ds = EpisodeDataset::open(&dir).unwrap();
+    assert_eq!(ds.len(), 5);
+    for (i, e) in eps.iter().enumerate() {
+        let v = ds.episode(i).unwrap();
+        assert_eq!(v.frames, e.frames, "episode {i} frames");
+        assert_eq!(v.actions, e.actions, "episode {i} actions");
+        assert_eq!(v.record.task, e.task);
+        assert_eq!(v.record.seed, e.seed);
+    }
+    let lo = eps.iter().flat_map(|e| e.actions.iter().step_by(2)).cloned().fold(f32::INFINITY, f32::min);
+    assert_eq!(ds.meta.action_bounds[0][0], lo);
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn interrupted_writer_leaves_an_incomplete_dataset_that_resumes() {
+    let dir = tmp("resume");
+    let mut w = EpisodeWriter::create_or_resume(&dir, spec()).unwrap();
+    w.shard_episodes = 1;
+    w.push(episode("a", 0, 3)).unwrap();
+    w.push(episode("a", 1, 3)).unwrap(); // flushed too
+    drop(w); // "killed" before finish
+    let e = EpisodeDataset::open(&dir).err().unwrap().to_string();
+    assert!(e.contains("incomplete"), "{e}");
+
+    let mut other = spec();
+    other.frame_size = 8;
+    let e = EpisodeWriter::create_or_resume(&dir, other).err().unwrap().to_string();
+    assert!(e.contains("other settings"), "{e}");
+
+    let mut w = EpisodeWriter::create_or_resume(&dir, spec()).unwrap();
+    assert_eq!(w.done().len(), 2);
+    w.push(episode("b", 0, 2)).unwrap();
+    w.finish().unwrap();
+    let ds = EpisodeDataset::open(&dir).unwrap();
+    assert_eq!(ds.len(), 3);
+    assert_eq!(ds.episode(2).unwrap().actions, episode("b", 0, 2).actions);
+    let e = EpisodeWriter::create_or_resume(&dir, spec()).err().unwrap().to_string();
+    assert!(e.contains("complete dataset"), "{e}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn bad_folders_and_files_are_clear_errors() {
+    let e = EpisodeDataset::open(Path::new("/no/such/dataset")).err().unwrap().to_string();
+    assert!(e.contains("/no/such/dataset") && e.contains("no such folder"), "{e}");
+    let dir = tmp("bad");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("notes.txt"), "x").unwrap();
+    let e = EpisodeWriter::create_or_resume(&dir, spec()).err().unwrap().to_string();
+    assert!(e.contains("not empty"), "{e}");
+    std::fs::write(dir.join("meta.json"), "{\"schema\": 1, \"oops\": true}").unwrap();
+    let e = EpisodeDataset::open(&dir).err().unwrap().to_string();
+    assert!(e.contains("not a vpdd dataset meta.json"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    // a truncated shard
+    let mut w = EpisodeWriter::create_or_resume(&dir, spec()).unwrap();
+    w.push(episode("a", 0, 3)).unwrap();
+    w.finish().unwrap();
+    let shard = dir.join("shard-00000.safetensors");
+    let bytes = std::fs::read(&shard).unwrap();
+    std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
+    let ds = EpisodeDataset::open(&dir).unwrap();
+    let e = ds.episode(0).err().unwrap().to_string();
+    assert!(e.contains("shard-00000.safetensors"), "{e}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn episode_that_does_not_fit_the_spec_is_refused() {
+    let dir = tmp("fit");
+    let mut w = EpisodeWriter::create_or_resume(&dir, spec()).unwrap();
+    let mut e = episode("a", 0, 3);
+    e.frames.pop();
+    assert!(w.push(e).is_err());
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -1,0 +1,226 @@
+//! Scripted-expert demonstrations from Meta-World, collected by several
+//! simulator processes in parallel into an episode dataset.
+
+use crate::client::{EnvSpec, MetaWorld};
+use crate::protocol::SimError;
+use crate::tasks;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::{HashSet, VecDeque};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::Duration;
+use vpdd_data::{DatasetSpec, Episode, EpisodeWriter};
+
+#[derive(Debug, Clone)]
+pub struct CollectOptions {
+    pub out: PathBuf,
+    pub tasks: Vec<String>,
+    pub demos_per_task: u32,
+    pub frame_size: u32,
+    pub camera: String,
+    pub max_steps: u32,
+    /// Std of the Gaussian noise added to the expert's actions (then clipped).
+    pub noise: f64,
+    pub seed: u64,
+    pub processes: usize,
+    /// Keep failed episodes too (one attempt per demo); by default a demo is
+    /// retried with new seeds until it succeeds.
+    pub keep_failures: bool,
+    /// Attempts per demo before giving up on it.
+    pub max_attempts: u32,
+    pub python: PathBuf,
+    /// Extra environment of the simulator processes.
+    pub sim_env: Vec<(String, String)>,
+    pub timeout: Duration,
+    pub progress: bool,
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TaskSummary {
+    pub task: String,
+    pub kept: u32,
+    pub attempts: u32,
+    pub successes: u32,
+    pub steps: u64,
+}
+
+impl TaskSummary {
+    pub fn success_rate(&self) -> f64 {
+        if self.attempts == 0 { f64::NAN } else { self.successes as f64 / self.attempts as f64 }
+    }
+}
+
+/// A reproducible seed per (task, demo, attempt).
+pub fn episode_seed(base: u64, task: &str, slot: u32, attempt: u32) -> u64 {
+    let mut h = base ^ 0x9e37_79b9_7f4a_7c15;
+    for b in task.bytes().chain(slot.to_le_bytes()).chain(attempt.to_le_bytes()) {
+        h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+    }
+    // splitmix64 finaliser; Meta-World seeds numpy, which takes 32 bits
+    h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (h ^ (h >> 31)) & 0xffff_ffff
+}
+
+/// One episode of the scripted expert from `seed`.
+pub fn expert_episode(env: &mut MetaWorld, seed: u64, noise: f64) -> Result<Episode, SimError> {
+    let first = env.reset(seed)?;
+    let mut frames = first.frame;
+    let mut actions = Vec::new();
+    let mut success = false;
+    for _ in 0..env.spec.max_steps {
+        let step = env.step_expert(noise)?;
+        frames.extend_from_slice(&step.frame);
+        actions.extend_from_slice(&step.action);
+        if step.success {
+            success = true;
+            break;
+        }
+        if step.truncated {
+            break;
+        }
+    }
+    let task = env.spec.task.clone();
+    Ok(Episode { instruction: tasks::instruction(&task).unwrap_or("").to_string(), task, slot: 0, seed, success, frames, actions })
+}
+
+enum Report {
+    Attempt { task: String, success: bool, steps: u64 },
+    Kept(Episode),
+    Failed(String),
+}
+
+/// Collects the demos into `opts.out`, resuming an unfinished collection
+/// there. Returns the per-task summary.
+pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> {
+    let task_names = tasks::expand(&opts.tasks).map_err(anyhow::Error::msg)?;
+    let spec = DatasetSpec {
+        producer: "vpdd collect metaworld".into(),
+        frame_size: opts.frame_size,
+        camera: opts.camera.clone(),
+        tasks: task_names.clone(),
+        action_dims: 4,
+        settings: serde_json::json!({
+            "demos_per_task": opts.demos_per_task, "max_steps": opts.max_steps, "noise": opts.noise,
+            "seed": opts.seed, "keep_failures": opts.keep_failures,
+        }),
+    };
+    let mut writer = EpisodeWriter::create_or_resume(&opts.out, spec)?;
+    let done: HashSet<(String, u32)> = writer.done().iter().map(|e| (e.task.clone(), e.slot)).collect();
+    let mut summary: Vec<TaskSummary> = task_names.iter().map(|t| TaskSummary { task: t.clone(), ..Default::default() }).collect();
+    for e in writer.done() {
+        if let Some(s) = summary.iter_mut().find(|s| s.task == e.task) {
+            s.kept += 1;
+        }
+    }
+    let jobs: VecDeque<(String, u32)> =
+        task_names.iter().flat_map(|t| (0..opts.demos_per_task).map(move |slot| (t.clone(), slot))).filter(|j| !done.contains(j)).collect();
+    let total = jobs.len() as u64;
+    let queue = Arc::new(Mutex::new(jobs));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (tx, rx) = mpsc::channel::<Report>();
+    let workers = opts.processes.clamp(1, total.max(1) as usize);
+
+    let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} demos {msg} ({elapsed}, eta {eta})").expect("template").progress_chars("=> "));
+    bar.set_prefix("collect");
+
+    let mut handles = Vec::new();
+    for _ in 0..workers {
+        let (queue, stop, tx, opts) = (queue.clone(), stop.clone(), tx.clone(), opts.clone());
+        handles.push(std::thread::spawn(move || {
+            let mut env: Option<MetaWorld> = None;
+            while !stop.load(Ordering::Relaxed) {
+                let Some((task, slot)) = queue.lock().unwrap().pop_front() else { break };
+                let spec = EnvSpec { task: task.clone(), camera: opts.camera.clone(), size: opts.frame_size, max_steps: opts.max_steps };
+                let ready = match env.as_mut() {
+                    Some(e) => e.set_spec(spec),
+                    None => MetaWorld::with_env(spec, &opts.python, opts.timeout, opts.sim_env.clone()).map(|e| env = Some(e)),
+                };
+                if let Err(e) = ready {
+                    let _ = tx.send(Report::Failed(format!("{task}: {e}")));
+                    return;
+                }
+                let env = env.as_mut().expect("env is ready");
+                let attempts = if opts.keep_failures { 1 } else { opts.max_attempts };
+                for attempt in 0..attempts {
+                    let seed = episode_seed(opts.seed, &task, slot, attempt);
+                    match expert_episode(env, seed, opts.noise) {
+                        Ok(mut ep) => {
+                            let steps = (ep.actions.len() / 4) as u64;
+                            let _ = tx.send(Report::Attempt { task: task.clone(), success: ep.success, steps });
+                            if ep.success || opts.keep_failures {
+                                ep.slot = slot;
+                                let _ = tx.send(Report::Kept(ep));
+                                break;
+                            }
+                        }
+                        Err(e) => {
+                            let _ = tx.send(Report::Failed(format!("{task}, demo {slot}, seed {seed}: {e}")));
+                            return;
+                        }
+                    }
+                }
+            }
+        }));
+    }
+    drop(tx);
+
+    let mut failure = None;
+    for report in rx {
+        match report {
+            Report::Attempt { task, success, steps } => {
+                let s = summary.iter_mut().find(|s| s.task == task).expect("known task");
+                s.attempts += 1;
+                s.successes += success as u32;
+                s.steps += steps;
+            }
+            Report::Kept(ep) => {
+                let task = ep.task.clone();
+                if let Err(e) = writer.push(ep) {
+                    failure.get_or_insert_with(|| e.to_string());
+                    stop.store(true, Ordering::Relaxed);
+                }
+                summary.iter_mut().find(|s| s.task == task).expect("known task").kept += 1;
+                bar.set_message(task);
+                bar.inc(1);
+            }
+            Report::Failed(msg) => {
+                failure.get_or_insert(msg);
+                stop.store(true, Ordering::Relaxed);
+            }
+        }
+    }
+    for h in handles {
+        let _ = h.join();
+    }
+    bar.finish_and_clear();
+    // What was collected stays on disk either way, for a re-run to resume.
+    writer.flush()?;
+    if let Some(msg) = failure {
+        anyhow::bail!("collection stopped: {msg}\nthe episodes collected so far are kept in {}; re-run the same command to resume", opts.out.display());
+    }
+    let missing: Vec<String> =
+        summary.iter().filter(|s| s.kept < opts.demos_per_task).map(|s| format!("{} ({} of {})", s.task, s.kept, opts.demos_per_task)).collect();
+    if !missing.is_empty() {
+        anyhow::bail!(
+            "the expert did not succeed often enough within {} attempts per demo for: {}; the dataset in {} stays unfinished",
+            opts.max_attempts,
+            missing.join(", "),
+            opts.out.display()
+        );
+    }
+    writer.finish()?;
+    Ok(summary)
+}
+
+/// The summary as a Markdown table.
+pub fn summary_table(summary: &[TaskSummary]) -> String {
+    let mut s = String::from("| task | demos kept | expert episodes | expert success | mean length |\n|---|---:|---:|---:|---:|\n");
+    for t in summary {
+        let mean = if t.attempts > 0 { t.steps as f64 / t.attempts as f64 } else { f64::NAN };
+        s += &format!("| {} | {} | {} | {:.0} % | {:.1} |\n", t.task, t.kept, t.attempts, 100.0 * t.success_rate(), mean);
+    }
+    s
+}

@@ -1,0 +1,109 @@
+//! Against the real simulator (Meta-World in the project's virtualenv).
+
+use std::path::PathBuf;
+use std::time::Duration;
+use vpdd_data::EpisodeDataset;
+use vpdd_sim::collect::{collect_demos, expert_episode, CollectOptions};
+use vpdd_sim::{find_python, EnvSpec, MetaWorld, SimError};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("vpdd-sim-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn options(out: PathBuf) -> CollectOptions {
+    CollectOptions {
+        out,
+        tasks: vec!["button-press-v3".into(), "reach-v3".into()],
+        demos_per_task: 2,
+        frame_size: 32,
+        camera: "corner2".into(),
+        max_steps: 150,
+        noise: 0.0,
+        seed: 0,
+        processes: 2,
+        keep_failures: false,
+        max_attempts: 4,
+        python: find_python(),
+        sim_env: vec![],
+        timeout: Duration::from_secs(60),
+        progress: false,
+    }
+}
+
+#[test]
+fn collects_successful_demos_that_reopen_and_replay() {
+    let out = tmp("collect");
+    let summary = collect_demos(&options(out.clone())).unwrap();
+    assert_eq!(summary.len(), 2);
+    assert!(summary.iter().all(|s| s.kept == 2 && s.successes >= 2));
+
+    let ds = EpisodeDataset::open(&out).unwrap();
+    assert_eq!(ds.len(), 4);
+    assert_eq!(ds.meta.spec.frame_size, 32);
+    for b in &ds.meta.action_bounds {
+        assert!(b[0] >= -1.0 && b[1] <= 1.0, "action bounds {b:?}");
+    }
+    for i in 0..ds.len() {
+        let ep = ds.episode(i).unwrap();
+        let len = ep.record.length as usize;
+        assert!(ep.record.success, "episode {i} kept without success");
+        assert_eq!(ep.frames.len(), (len + 1) * 32 * 32 * 3);
+        assert_eq!(ep.actions.len(), len * 4);
+        assert!(ep.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+        let first = &ep.frames[..32 * 32 * 3];
+        let mean = first.iter().map(|&p| p as f64).sum::<f64>() / first.len() as f64;
+        let var = first.iter().map(|&p| (p as f64 - mean).powi(2)).sum::<f64>() / first.len() as f64;
+        assert!(var.sqrt() > 10.0, "episode {i}: first frame is nearly blank (std {})", var.sqrt());
+        assert!(!ep.record.instruction.is_empty());
+    }
+    // The recorded seed replays the same episode.
+    let ep = ds.episode(0).unwrap();
+    let spec = EnvSpec { task: ep.record.task.clone(), camera: "corner2".into(), size: 32, max_steps: 150 };
+    let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
+    let again = expert_episode(&mut env, ep.record.seed, 0.0).unwrap();
+    assert_eq!(again.actions, ep.actions);
+    assert_eq!(again.frames, ep.frames);
+    // A second run refuses the complete dataset.
+    let e = collect_demos(&options(out.clone())).unwrap_err().to_string();
+    assert!(e.contains("complete dataset"), "{e}");
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+#[test]
+fn a_simulator_that_dies_mid_episode_is_a_clear_error_and_leaves_no_complete_dataset() {
+    let out = tmp("crash");
+    let mut opts = options(out.clone());
+    opts.processes = 1;
+    opts.tasks = vec!["reach-v3".into()];
+    opts.sim_env = vec![("VPDD_SIM_DIE_AFTER_STEPS".into(), "30".into())];
+    let e = collect_demos(&opts).unwrap_err().to_string();
+    assert!(e.contains("simulator process exited"), "{e}");
+    assert!(e.contains("fault injection"), "stderr tail missing: {e}");
+    let e = EpisodeDataset::open(&out).err().expect("an incomplete dataset must not open").to_string();
+    assert!(e.contains("incomplete"), "{e}");
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+#[test]
+fn a_killed_process_is_restarted_at_the_next_episode_and_bad_names_are_listed() {
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, max_steps: 50 };
+    let mut env = MetaWorld::new(spec.clone(), &find_python(), Duration::from_secs(60)).unwrap();
+    env.reset(1).unwrap();
+    env.step(&[0.1, 0.0, 0.0, 0.0]).unwrap();
+    let pid = env.process().unwrap().id();
+    std::process::Command::new("kill").arg("-9").arg(pid.to_string()).status().unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let e = env.step(&[0.1, 0.0, 0.0, 0.0]).unwrap_err();
+    assert!(matches!(e, SimError::Died { .. }), "{e}");
+    let first = env.reset(1).unwrap();
+    assert_eq!(first.frame.len(), 32 * 32 * 3);
+    let s = env.step(&[0.0, 0.0, 0.0, 2.0]).unwrap();
+    assert_eq!(s.action, vec![0.0, 0.0, 0.0, 1.0], "actions are clipped to [-1, 1]");
+
+    let e = env.set_spec(EnvSpec { task: "reach-v9".into(), ..spec.clone() }).unwrap_err().to_string();
+    assert!(e.contains("reach-v9") && e.contains("reach-v3"), "{e}");
+    let e = env.set_spec(EnvSpec { camera: "nowhere".into(), ..spec }).unwrap_err().to_string();
+    assert!(e.contains("corner2"), "{e}");
+}
