@@ -22,6 +22,9 @@ import sys
 import traceback
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# llvmpipe renders 64×64 frames faster on one thread, and parallel simulator
+# processes then do not oversubscribe the cores.
+os.environ.setdefault("LP_NUM_THREADS", "1")
 
 PROTOCOL_VERSION = 1
 
@@ -157,6 +160,18 @@ class Server:
         }
         return header, self.frame()
 
+    def render_bench(self, req):
+        """The render-only cost per frame, for `vpdd bench collect`."""
+        import time
+
+        self.need_env()
+        n = int(req.get("frames", 100))
+        self.frame()
+        t = time.perf_counter()
+        for _ in range(n):
+            self.frame()
+        return {"ok": True, "ms_per_frame": (time.perf_counter() - t) * 1000.0 / n}
+
     def need_env(self):
         if self.env is None:
             raise ValueError("no environment: send make first")
@@ -191,6 +206,8 @@ class Server:
                     self.reply(*self.step(req))
                 elif cmd == "tasks":
                     self.reply({"ok": True, "tasks": self.tasks()})
+                elif cmd == "render_bench":
+                    self.reply(self.render_bench(req))
                 elif cmd == "hello":
                     self.reply({"ok": True, "protocol": PROTOCOL_VERSION})
                 else:

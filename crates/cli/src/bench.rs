@@ -141,3 +141,37 @@ pub fn diffusion_self_check(config: &Config) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(Args, Debug)]
+pub struct CollectBenchArgs {
+    /// Frame size.
+    #[arg(long, default_value_t = 64)]
+    size: u32,
+    /// Expert steps per process and measurement.
+    #[arg(long, default_value_t = 300)]
+    steps: u32,
+    /// Up to this many processes in parallel.
+    #[arg(long, default_value_t = 2)]
+    processes: usize,
+}
+
+impl CollectBenchArgs {
+    pub fn run(&self) -> Result<()> {
+        ensure!(self.processes >= 1 && self.steps >= 1, "--processes and --steps must be at least 1");
+        let b = vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), self.size, self.steps, self.processes)?;
+        let limit = 1000.0 / b.render_ms;
+        println!("collection at {}×{} (reach-v3, scripted expert, noise 0.2)", b.size, b.size);
+        println!("render only: {:.2} ms per frame = {:.0} frames/s per process", b.render_ms, limit);
+        println!("| processes | frames/s | render-bound limit | ratio |");
+        println!("|---:|---:|---:|---:|");
+        for (n, fps) in &b.fps {
+            let bound = limit * (*n as f64).min(num_cores() as f64);
+            println!("| {n} | {fps:.0} | {bound:.0} | {:.2}× |", bound / fps);
+        }
+        Ok(())
+    }
+}
+
+fn num_cores() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}

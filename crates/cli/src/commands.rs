@@ -41,10 +41,16 @@ pub enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
-    /// [not built yet] Collect scripted-expert demos from the simulator (`collect metaworld`).
-    Collect(Pending),
-    /// [not built yet] Inspect a dataset (`dataset info|show`).
-    Dataset(Pending),
+    /// Collect scripted-expert demos from the simulator.
+    Collect {
+        #[command(subcommand)]
+        what: CollectCommand,
+    },
+    /// Inspect a dataset.
+    Dataset {
+        #[command(subcommand)]
+        what: DatasetCommand,
+    },
     /// [not built yet] Cut actionless videos into clips (`ingest videos DIR`).
     Ingest(Pending),
     /// [not built yet] Train the video VQ-VAE, encode clips to tokens, decode tokens to video (`vqvae train|encode|decode`).
@@ -65,6 +71,34 @@ pub enum Command {
 pub enum BenchCommand {
     /// q-sample + VLB loss + posterior of the diffusion core.
     Diffusion(crate::bench::DiffusionBench),
+    /// Frames per second of expert collection with 1..N processes, next to the render-only cost.
+    Collect(crate::bench::CollectBenchArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum CollectCommand {
+    /// Meta-World's scripted experts, N successful demos per task, random goals, in parallel processes.
+    Metaworld(crate::collect::CollectArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum DatasetCommand {
+    /// Counts, per-task stats and action ranges.
+    Info {
+        /// The dataset folder.
+        dir: std::path::PathBuf,
+    },
+    /// A PNG contact sheet and a GIF of one episode.
+    Show {
+        /// The dataset folder.
+        dir: std::path::PathBuf,
+        /// Which episode.
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Output prefix: writes PREFIX.png and PREFIX.gif (default: DIR/episode-N).
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+    },
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -86,8 +120,21 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { what: BenchCommand::Diffusion(b) } => b.run(threads),
-        Command::Collect(_) => pending("collect", 3),
-        Command::Dataset(_) => pending("dataset", 3),
+        Command::Bench { what: BenchCommand::Collect(b) } => b.run(),
+        Command::Collect { what: CollectCommand::Metaworld(args) } => args.run(),
+        Command::Dataset { what: DatasetCommand::Info { dir } } => {
+            print!("{}", vpdd_data::EpisodeDataset::open(&dir)?.report());
+            Ok(())
+        }
+        Command::Dataset { what: DatasetCommand::Show { dir, episode, out } } => {
+            let ds = vpdd_data::EpisodeDataset::open(&dir)?;
+            let prefix = out.unwrap_or_else(|| dir.join(format!("episode-{episode}")));
+            let (png, gif) = ds.write_pictures(episode, &prefix)?;
+            let r = &ds.meta.episodes[episode];
+            println!("episode {episode}: {} \"{}\", {} steps, success {}, seed {}", r.task, r.instruction, r.length, r.success, r.seed);
+            println!("wrote {} and {}", png.display(), gif.display());
+            Ok(())
+        }
         Command::Ingest(_) => pending("ingest", 5),
         Command::Vqvae(_) => pending("vqvae", 4),
         Command::Pretrain(_) => pending("pretrain", 6),

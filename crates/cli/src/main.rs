@@ -1,6 +1,7 @@
 //! `vpdd`: the command line. It parses, then calls the pipeline's crates.
 
 mod bench;
+mod collect;
 mod commands;
 
 use clap::Parser;

@@ -329,3 +329,87 @@ impl EpisodeDataset {
 
 #[cfg(test)]
 mod tests;
+
+/// Per-task counts of a dataset.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskStats {
+    pub task: String,
+    pub episodes: usize,
+    pub successes: usize,
+    pub steps: u64,
+    pub min_length: u32,
+    pub max_length: u32,
+}
+
+impl EpisodeDataset {
+    pub fn task_stats(&self) -> Vec<TaskStats> {
+        let mut out: Vec<TaskStats> = Vec::new();
+        for e in &self.meta.episodes {
+            let i = match out.iter().position(|s| s.task == e.task) {
+                Some(i) => i,
+                None => {
+                    out.push(TaskStats { task: e.task.clone(), episodes: 0, successes: 0, steps: 0, min_length: u32::MAX, max_length: 0 });
+                    out.len() - 1
+                }
+            };
+            let s = &mut out[i];
+            s.episodes += 1;
+            s.successes += e.success as usize;
+            s.steps += e.length as u64;
+            s.min_length = s.min_length.min(e.length);
+            s.max_length = s.max_length.max(e.length);
+        }
+        out
+    }
+
+    /// A human-readable report: what the dataset is, per-task counts, action ranges.
+    pub fn report(&self) -> String {
+        let m = &self.meta;
+        let steps: u64 = m.episodes.iter().map(|e| e.length as u64).sum();
+        let mut s = format!(
+            "dataset {}\n  made by {}; {} episodes, {} steps, {} shards; frames {}×{} from camera {}\n\n",
+            self.dir.display(),
+            m.spec.producer,
+            m.episodes.len(),
+            steps,
+            m.shards,
+            m.spec.frame_size,
+            m.spec.frame_size,
+            m.spec.camera
+        );
+        s += "| task | episodes | success | steps | length min / mean / max |\n|---|---:|---:|---:|---|\n";
+        for t in self.task_stats() {
+            s += &format!(
+                "| {} | {} | {} | {} | {} / {:.1} / {} |\n",
+                t.task,
+                t.episodes,
+                t.successes,
+                t.steps,
+                t.min_length,
+                t.steps as f64 / t.episodes as f64,
+                t.max_length
+            );
+        }
+        s += "\naction ranges:\n";
+        for (d, [lo, hi]) in m.action_bounds.iter().enumerate() {
+            s += &format!("  dim {d}: [{lo:.3}, {hi:.3}]\n");
+        }
+        s
+    }
+
+    /// Writes `<prefix>.png` (every `every`-th frame of episode `index` in a
+    /// grid) and `<prefix>.gif` (the whole episode); returns both paths.
+    pub fn write_pictures(&self, index: usize, prefix: &Path) -> Result<(PathBuf, PathBuf), DatasetError> {
+        let ep = self.episode(index)?;
+        let size = self.meta.spec.frame_size;
+        let scale = (128 / size).max(1);
+        let images: Vec<_> = crate::visual::frames_to_images(&ep.frames, size).iter().map(|i| crate::visual::upscale(i, scale)).collect();
+        let every = images.len().div_ceil(24).max(1);
+        let picked: Vec<_> = images.iter().step_by(every).cloned().collect();
+        let png = prefix.with_extension("png");
+        let gif = prefix.with_extension("gif");
+        crate::visual::save_png(&crate::visual::grid(&picked, 8), &png).map_err(io(&png))?;
+        crate::visual::save_gif(&images, 20, &gif).map_err(io(&gif))?;
+        Ok((png, gif))
+    }
+}

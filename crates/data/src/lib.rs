@@ -8,6 +8,7 @@
 pub mod actions;
 pub mod atomic;
 pub mod episodes;
+pub mod visual;
 
-pub use episodes::{DatasetError, DatasetSpec, Episode, EpisodeDataset, EpisodeRecord, EpisodeWriter, Meta};
+pub use episodes::{DatasetError, DatasetSpec, Episode, EpisodeDataset, EpisodeRecord, EpisodeWriter, Meta, TaskStats};
 pub use actions::{ActionError, ActionTokenizer, DimBins, EpisodeActions};

@@ -224,3 +224,51 @@ pub fn summary_table(summary: &[TaskSummary]) -> String {
     }
     s
 }
+
+/// Figures of `vpdd bench collect`.
+#[derive(Debug, Clone)]
+pub struct CollectBench {
+    pub size: u32,
+    /// Render-only cost of one frame (no physics, no protocol).
+    pub render_ms: f64,
+    /// (processes, frames per second of expert collection).
+    pub fps: Vec<(usize, f64)>,
+}
+
+/// Frames per second of expert collection with 1..=`max_processes`
+/// processes (each runs `steps` expert steps on reach-v3), next to the
+/// render-only cost per frame.
+pub fn bench_collect(python: &std::path::Path, size: u32, steps: u32, max_processes: usize) -> anyhow::Result<CollectBench> {
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size, max_steps: steps };
+    let mut envs: Vec<MetaWorld> = (0..max_processes).map(|_| MetaWorld::new(spec.clone(), python, Duration::from_secs(120))).collect::<Result<_, _>>()?;
+    envs[0].reset(0)?;
+    let reply = envs[0].process().expect("live").request(&serde_json::json!({"cmd": "render_bench", "frames": 200}))?;
+    let render_ms = reply.header["ms_per_frame"].as_f64().unwrap_or(f64::NAN);
+    let mut fps = Vec::new();
+    for n in 1..=max_processes {
+        let start = std::time::Instant::now();
+        let frames: Vec<u64> = std::thread::scope(|scope| {
+            let handles: Vec<_> = envs[..n]
+                .iter_mut()
+                .map(|env| {
+                    scope.spawn(move || -> Result<u64, SimError> {
+                        env.reset(1)?;
+                        let mut frames = 1;
+                        while frames <= steps as u64 {
+                            let s = env.step_expert(0.2)?;
+                            frames += 1;
+                            if s.truncated {
+                                env.reset(frames)?;
+                                frames += 1;
+                            }
+                        }
+                        Ok(frames)
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("bench thread")).collect::<Result<_, _>>()
+        })?;
+        fps.push((n, frames.iter().sum::<u64>() as f64 / start.elapsed().as_secs_f64()));
+    }
+    Ok(CollectBench { size, render_ms, fps })
+}

@@ -1,0 +1,77 @@
+//! `vpdd collect metaworld`.
+
+use anyhow::Result;
+use clap::Args;
+use std::path::PathBuf;
+use std::time::Duration;
+use vpdd_config::Config;
+use vpdd_sim::collect::{collect_demos, summary_table, CollectOptions};
+
+#[derive(Args, Debug)]
+pub struct CollectArgs {
+    /// Output dataset folder (an unfinished one there is resumed).
+    #[arg(long)]
+    out: PathBuf,
+    /// Config (file or preset) whose [data] section gives the defaults below.
+    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
+    config: String,
+    /// Task names, comma-separated, or mt10 / mt50.
+    #[arg(long, value_delimiter = ',')]
+    tasks: Option<Vec<String>>,
+    /// Successful demos per task (paper: 20).
+    #[arg(long)]
+    demos: Option<u32>,
+    /// Frame size in pixels (square).
+    #[arg(long)]
+    size: Option<u32>,
+    #[arg(long)]
+    camera: Option<String>,
+    /// Std of Gaussian noise on the expert's actions (official: 0.2), clipped to [-1, 1].
+    #[arg(long)]
+    noise: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Simulator processes in parallel (default: one per core).
+    #[arg(long)]
+    processes: Option<usize>,
+    /// Keep failed episodes too (one attempt per demo).
+    #[arg(long)]
+    keep_failures: bool,
+    /// Attempts per demo before giving up on it.
+    #[arg(long, default_value_t = 5)]
+    max_attempts: u32,
+    /// Seconds to wait for each simulator reply.
+    #[arg(long, default_value_t = 60)]
+    timeout: u64,
+}
+
+impl CollectArgs {
+    pub fn run(self) -> Result<()> {
+        let c = Config::load(&self.config)?;
+        let opts = CollectOptions {
+            out: self.out,
+            tasks: self.tasks.unwrap_or(c.data.tasks),
+            demos_per_task: self.demos.unwrap_or(c.data.demos_per_task),
+            frame_size: self.size.unwrap_or(c.data.frame_size),
+            camera: self.camera.unwrap_or(c.data.camera),
+            max_steps: c.data.max_episode_steps,
+            noise: self.noise.unwrap_or(c.data.action_noise),
+            seed: self.seed.unwrap_or(c.seed),
+            processes: self.processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
+            keep_failures: self.keep_failures,
+            max_attempts: self.max_attempts,
+            python: vpdd_sim::find_python(),
+            sim_env: vec![],
+            timeout: Duration::from_secs(self.timeout),
+            progress: true,
+        };
+        anyhow::ensure!(opts.demos_per_task >= 1, "--demos must be at least 1");
+        anyhow::ensure!(opts.frame_size >= 8, "--size must be at least 8");
+        anyhow::ensure!(opts.noise.is_finite() && opts.noise >= 0.0, "--noise must be a non-negative number");
+        let start = std::time::Instant::now();
+        let summary = collect_demos(&opts)?;
+        println!("{}", summary_table(&summary));
+        println!("wrote {} in {:.0} s", opts.out.display(), start.elapsed().as_secs_f64());
+        Ok(())
+    }
+}

@@ -1,0 +1,48 @@
+//! The `vpdd` binary as a user runs it.
+
+use std::process::Command;
+
+fn vpdd(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_vpdd")).args(args).output().expect("vpdd runs");
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn commands_not_built_yet_say_so_and_fail() {
+    for cmd in ["vqvae", "pretrain", "finetune", "eval", "predict", "ingest", "embed"] {
+        let (code, _, err) = vpdd(&[cmd, "anything"]);
+        assert_ne!(code, 0, "{cmd}");
+        assert!(err.contains("not built yet"), "{cmd}: {err}");
+        let (code, out, _) = vpdd(&[cmd, "--help"]);
+        assert_eq!(code, 0, "{cmd} --help");
+        assert!(out.contains("not built yet"), "{cmd} --help: {out}");
+    }
+}
+
+#[test]
+fn a_bad_config_is_one_line_naming_the_key() {
+    let dir = std::env::temp_dir().join(format!("vpdd-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = vpdd_config::PRESETS[0].1.replace("heads = 2", "heads = 0");
+    let path = dir.join("bad.toml");
+    std::fs::write(&path, text).unwrap();
+    let (code, _, err) = vpdd(&["config", path.to_str().unwrap()]);
+    assert_ne!(code, 0);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("action_model.heads"), "{err}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn run_checks_the_diffusion_core_at_the_config_sizes() {
+    let (code, _, err) = vpdd(&["run", "--config", "micro"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("diffusion core") && err.contains("reproduced the data"), "{err}");
+}
+
+#[test]
+fn dataset_commands_on_a_missing_folder_fail_cleanly() {
+    let (code, _, err) = vpdd(&["dataset", "info", "/no/such/dir"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("/no/such/dir") && !err.contains("panicked"), "{err}");
+}
