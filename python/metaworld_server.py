@@ -22,9 +22,6 @@ import sys
 import traceback
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-# llvmpipe renders 64×64 frames faster on one thread, and parallel simulator
-# processes then do not oversubscribe the cores.
-os.environ.setdefault("LP_NUM_THREADS", "1")
 
 PROTOCOL_VERSION = 1
 

@@ -158,15 +158,19 @@ pub struct CollectBenchArgs {
 impl CollectBenchArgs {
     pub fn run(&self) -> Result<()> {
         ensure!(self.processes >= 1 && self.steps >= 1, "--processes and --steps must be at least 1");
-        let b = vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), self.size, self.steps, self.processes)?;
-        let limit = 1000.0 / b.render_ms;
-        println!("collection at {}×{} (reach-v3, scripted expert, noise 0.2)", b.size, b.size);
-        println!("render only: {:.2} ms per frame = {:.0} frames/s per process", b.render_ms, limit);
-        println!("| processes | frames/s | render-bound limit | ratio |");
-        println!("|---:|---:|---:|---:|");
-        for (n, fps) in &b.fps {
-            let bound = limit * (*n as f64).min(num_cores() as f64);
-            println!("| {n} | {fps:.0} | {bound:.0} | {:.2}× |", bound / fps);
+        let rows = vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), self.size, self.steps, self.processes)?;
+        println!("collection at {}×{} (reach-v3, scripted expert, noise 0.2), {} cores", self.size, self.size, num_cores());
+        println!("| processes | collect frames/s | render-only frames/s (limit) | render ms/frame | ratio |");
+        println!("|---:|---:|---:|---:|---:|");
+        for r in &rows {
+            println!(
+                "| {} | {:.0} | {:.0} | {:.1} | {:.2}× |",
+                r.processes,
+                r.collect_fps,
+                r.render_fps,
+                1000.0 * r.processes as f64 / r.render_fps,
+                r.render_fps / r.collect_fps
+            );
         }
         Ok(())
     }

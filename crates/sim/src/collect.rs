@@ -225,27 +225,39 @@ pub fn summary_table(summary: &[TaskSummary]) -> String {
     s
 }
 
-/// Figures of `vpdd bench collect`.
+/// Figures of `vpdd bench collect`, per number of processes.
 #[derive(Debug, Clone)]
 pub struct CollectBench {
-    pub size: u32,
-    /// Render-only cost of one frame (no physics, no protocol).
-    pub render_ms: f64,
-    /// (processes, frames per second of expert collection).
-    pub fps: Vec<(usize, f64)>,
+    pub processes: usize,
+    /// Render-only frames per second of all processes together (no physics,
+    /// no protocol): the render-bound limit.
+    pub render_fps: f64,
+    /// Frames per second of expert collection, all processes together.
+    pub collect_fps: f64,
 }
 
-/// Frames per second of expert collection with 1..=`max_processes`
-/// processes (each runs `steps` expert steps on reach-v3), next to the
-/// render-only cost per frame.
-pub fn bench_collect(python: &std::path::Path, size: u32, steps: u32, max_processes: usize) -> anyhow::Result<CollectBench> {
+/// For 1..=`max_processes` simulator processes in parallel: render-only
+/// throughput and expert-collection throughput (reach-v3, `steps` expert
+/// steps per process, noise 0.2).
+pub fn bench_collect(python: &std::path::Path, size: u32, steps: u32, max_processes: usize) -> anyhow::Result<Vec<CollectBench>> {
     let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size, max_steps: steps };
     let mut envs: Vec<MetaWorld> = (0..max_processes).map(|_| MetaWorld::new(spec.clone(), python, Duration::from_secs(120))).collect::<Result<_, _>>()?;
-    envs[0].reset(0)?;
-    let reply = envs[0].process().expect("live").request(&serde_json::json!({"cmd": "render_bench", "frames": 200}))?;
-    let render_ms = reply.header["ms_per_frame"].as_f64().unwrap_or(f64::NAN);
-    let mut fps = Vec::new();
+    let mut out = Vec::new();
     for n in 1..=max_processes {
+        // llvmpipe renders with several threads, so n processes do not render n times as fast.
+        let render_ms: Vec<f64> = std::thread::scope(|scope| {
+            let handles: Vec<_> = envs[..n]
+                .iter_mut()
+                .map(|env| {
+                    scope.spawn(move || -> Result<f64, SimError> {
+                        env.reset(0)?;
+                        let reply = env.process().expect("live").request(&serde_json::json!({"cmd": "render_bench", "frames": 100}))?;
+                        Ok(reply.header["ms_per_frame"].as_f64().unwrap_or(f64::NAN))
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("bench thread")).collect::<Result<_, _>>()
+        })?;
         let start = std::time::Instant::now();
         let frames: Vec<u64> = std::thread::scope(|scope| {
             let handles: Vec<_> = envs[..n]
@@ -268,7 +280,11 @@ pub fn bench_collect(python: &std::path::Path, size: u32, steps: u32, max_proces
                 .collect();
             handles.into_iter().map(|h| h.join().expect("bench thread")).collect::<Result<_, _>>()
         })?;
-        fps.push((n, frames.iter().sum::<u64>() as f64 / start.elapsed().as_secs_f64()));
+        out.push(CollectBench {
+            processes: n,
+            render_fps: render_ms.iter().map(|ms| 1000.0 / ms).sum(),
+            collect_fps: frames.iter().sum::<u64>() as f64 / start.elapsed().as_secs_f64(),
+        });
     }
-    Ok(CollectBench { size, render_ms, fps })
+    Ok(out)
 }
