@@ -245,40 +245,24 @@ pub fn bench_collect(python: &std::path::Path, size: u32, steps: u32, max_proces
     let mut out = Vec::new();
     for n in 1..=max_processes {
         // llvmpipe renders with several threads, so n processes do not render n times as fast.
-        let render_ms: Vec<f64> = std::thread::scope(|scope| {
-            let handles: Vec<_> = envs[..n]
-                .iter_mut()
-                .map(|env| {
-                    scope.spawn(move || -> Result<f64, SimError> {
-                        env.reset(0)?;
-                        let reply = env.process().expect("live").request(&serde_json::json!({"cmd": "render_bench", "frames": 100}))?;
-                        Ok(reply.header["ms_per_frame"].as_f64().unwrap_or(f64::NAN))
-                    })
-                })
-                .collect();
-            handles.into_iter().map(|h| h.join().expect("bench thread")).collect::<Result<_, _>>()
+        let render_ms = in_parallel(&mut envs[..n], |env| {
+            env.reset(0)?;
+            let reply = env.process().expect("live").request(&serde_json::json!({"cmd": "render_bench", "frames": 100}))?;
+            Ok(reply.header["ms_per_frame"].as_f64().unwrap_or(f64::NAN))
         })?;
         let start = std::time::Instant::now();
-        let frames: Vec<u64> = std::thread::scope(|scope| {
-            let handles: Vec<_> = envs[..n]
-                .iter_mut()
-                .map(|env| {
-                    scope.spawn(move || -> Result<u64, SimError> {
-                        env.reset(1)?;
-                        let mut frames = 1;
-                        while frames <= steps as u64 {
-                            let s = env.step_expert(0.2)?;
-                            frames += 1;
-                            if s.truncated {
-                                env.reset(frames)?;
-                                frames += 1;
-                            }
-                        }
-                        Ok(frames)
-                    })
-                })
-                .collect();
-            handles.into_iter().map(|h| h.join().expect("bench thread")).collect::<Result<_, _>>()
+        let frames = in_parallel(&mut envs[..n], |env| {
+            env.reset(1)?;
+            let mut frames = 1;
+            while frames <= steps as u64 {
+                let s = env.step_expert(0.2)?;
+                frames += 1;
+                if s.truncated {
+                    env.reset(frames)?;
+                    frames += 1;
+                }
+            }
+            Ok(frames)
         })?;
         out.push(CollectBench {
             processes: n,
@@ -287,4 +271,12 @@ pub fn bench_collect(python: &std::path::Path, size: u32, steps: u32, max_proces
         });
     }
     Ok(out)
+}
+
+/// Runs `f` on every environment at once, one thread each.
+fn in_parallel<T: Send>(envs: &mut [MetaWorld], f: impl Fn(&mut MetaWorld) -> Result<T, SimError> + Sync) -> Result<Vec<T>, SimError> {
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = envs.iter_mut().map(|env| scope.spawn(|| f(env))).collect();
+        handles.into_iter().map(|h| h.join().expect("bench thread")).collect()
+    })
 }
