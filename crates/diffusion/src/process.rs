@@ -113,14 +113,15 @@ impl Diffusion {
 
         let zero = at_xk.full_like(LOG_ZERO);
         let pick = |cond: &Tensor, a: &Tensor, b: &Tensor| a.where_self(cond, b);
-        let exp_diag_k = |beta: &Tensor| (ck.alpha.exp() + beta.exp()).log();
+        // log(α + β): a transition's diagonal, the chance of keeping a token or redrawing it.
+        let log_diag = |alpha: &Tensor, beta: &Tensor| (alpha.exp() + beta.exp()).log();
         // One modality m whose own tokens x_k may be (m's β at k, s and s→k, its rest mass, its full mass).
         let block = |is_m: &Tensor, beta_k: &Tensor, beta_s: &Tensor, beta_sk: &Tensor, rest: &Tensor, mass: &Tensor| {
             // x_k ∈ m: u(c) = x̃0(c)/β̄_k off x_k, x̃0(x_k)/(ᾱ_k+β̄_k) at x_k.
-            let log_s_m = (rest - beta_k).logaddexp(&(&at_xk - exp_diag_k(beta_k)));
+            let log_s_m = (rest - beta_k).logaddexp(&(&at_xk - log_diag(&ck.alpha, beta_k)));
             let a_own = beta_sk - beta_k;
             let b_own = beta_s + &log_s_m + beta_k;
-            let spike = (sk.alpha.exp() + beta_sk.exp()).log() + (&at_xk + &cs.alpha - exp_diag_k(beta_k)).logaddexp(&(beta_s + &log_s_m));
+            let spike = log_diag(&sk.alpha, beta_sk) + (&at_xk + &cs.alpha - log_diag(&ck.alpha, beta_k)).logaddexp(&(beta_s + &log_s_m));
             // x_k = [MASK]: u = x̃0/γ̄_k on every ordinary token.
             let a_mask = &sk.gamma - &ck.gamma;
             let b_mask = beta_s + mass;
