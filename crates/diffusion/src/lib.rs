@@ -16,6 +16,7 @@
 
 mod layout;
 mod loss;
+mod posterior;
 mod process;
 mod sampler;
 mod schedule;

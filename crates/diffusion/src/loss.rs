@@ -3,11 +3,6 @@
 use crate::Diffusion;
 use tch::{Kind, Tensor};
 
-/// KL(p ‖ q) over the last axis of two log-distributions.
-fn kl_categorical(log_p: &Tensor, log_q: &Tensor) -> Tensor {
-    (log_p.exp() * (log_p - log_q)).sum_dim_intlist(-1, false, log_p.kind())
-}
-
 impl Diffusion {
     /// The VLB term L_{k-1} of each sequence, `[B]`, averaged over the
     /// positions where `loss_mask` `[B, L]` (or `[L]`) is true.
@@ -21,9 +16,8 @@ impl Diffusion {
         let kind = log_x0_model.kind();
         let device = log_x0_model.device();
         let s: Vec<usize> = k.iter().map(|&k| k - 1).collect();
-        let log_true = self.q_posterior(&self.log_onehot(x0, kind), x_k, k, &s);
         let log_model = self.q_posterior(log_x0_model, x_k, k, &s);
-        let kl = kl_categorical(&log_true, &log_model);
+        let kl = self.kl_true_posterior(x0, x_k, k, &s, &log_model);
         let decoder_nll = -log_model.gather(-1, &x0.unsqueeze(-1), false).squeeze_dim(-1);
         let first: Vec<bool> = k.iter().map(|&k| k == 1).collect();
         let first = Tensor::from_slice(&first).to_device(device).unsqueeze(-1);

@@ -173,3 +173,37 @@ fn q_sample_follows_the_closed_form_marginals() {
         }
     }
 }
+
+/// KL(q(x_{k-1} | x_k, x0) ‖ p) computed densely from the posterior, the
+/// reference for the loss's sparse KL.
+fn dense_kl(d: &Diffusion, x0: &Tensor, x_k: &Tensor, k: &[usize], log_p: &Tensor) -> Tensor {
+    let s: Vec<usize> = k.iter().map(|k| k - 1).collect();
+    let log_q = d.q_posterior(&d.log_onehot(x0, Kind::Double), x_k, k, &s);
+    (log_q.exp() * (&log_q - log_p)).sum_dim_intlist(-1, false, Kind::Double)
+}
+
+#[test]
+fn sparse_kl_equals_the_dense_kl() {
+    for (a, g) in [([0.99999, 0.000009], [0.000009, 0.99999]), ([0.9, 0.01], [0.02, 0.6])] {
+        let d = Diffusion::new(Vocab::new(7, 4), Schedule::linear(12, a, g));
+        let layout = SeqLayout::new(9, 5);
+        for k in 2..=12 {
+            tch::manual_seed(k as i64);
+            let b = 6;
+            let mut x0 = random_x0(&d, &layout, b);
+            let _ = x0.narrow(1, 12, 2).fill_(d.vocab.mask() as i64); // absent actions
+            let ks = vec![k; b as usize];
+            let x_k = d.q_sample(&x0, &ks);
+            // make sure x_k = x0, x_k = another token and x_k = [MASK] all occur
+            let _ = x_k.narrow(1, 0, 1).copy_(&x0.narrow(1, 0, 1));
+            let _ = x_k.narrow(1, 1, 1).fill_(d.vocab.mask() as i64);
+            let _ = x_k.narrow(1, 2, 1).copy_(&((x0.narrow(1, 2, 1) + 1).remainder(7)));
+            let (v, a) = random_logits(&d, &layout, b);
+            let log_p = d.q_posterior(&d.log_x0_from_logits(&layout, Some(&v), Some(&a)), &x_k, &ks, &vec![k - 1; b as usize]);
+            let got = d.kl_true_posterior(&x0, &x_k, &ks, &vec![k - 1; b as usize], &log_p);
+            let want = dense_kl(&d, &x0, &x_k, &ks, &log_p);
+            let err = (&got - &want).abs().max().double_value(&[]);
+            assert!(err < 1e-9, "k={k}: sparse KL differs from the dense one by {err}");
+        }
+    }
+}
