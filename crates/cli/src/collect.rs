@@ -48,23 +48,17 @@ pub struct CollectArgs {
 impl CollectArgs {
     pub fn run(self) -> Result<()> {
         let c = Config::load(&self.config)?;
-        let opts = CollectOptions {
-            out: self.out,
-            tasks: self.tasks.unwrap_or(c.data.tasks),
-            demos_per_task: self.demos.unwrap_or(c.data.demos_per_task),
-            frame_size: self.size.unwrap_or(c.data.frame_size),
-            camera: self.camera.unwrap_or(c.data.camera),
-            max_steps: c.data.max_episode_steps,
-            noise: self.noise.unwrap_or(c.data.action_noise),
-            seed: self.seed.unwrap_or(c.seed),
-            processes: self.processes.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)),
-            keep_failures: self.keep_failures,
-            max_attempts: self.max_attempts,
-            python: vpdd_sim::find_python(),
-            sim_env: vec![],
-            timeout: Duration::from_secs(self.timeout),
-            progress: true,
-        };
+        let mut opts = CollectOptions::from_config(&c, self.out);
+        opts.tasks = self.tasks.unwrap_or(opts.tasks);
+        opts.demos_per_task = self.demos.unwrap_or(opts.demos_per_task);
+        opts.frame_size = self.size.unwrap_or(opts.frame_size);
+        opts.camera = self.camera.unwrap_or(opts.camera);
+        opts.noise = self.noise.unwrap_or(opts.noise);
+        opts.seed = self.seed.unwrap_or(opts.seed);
+        opts.processes = self.processes.unwrap_or(opts.processes);
+        opts.keep_failures = self.keep_failures;
+        opts.max_attempts = self.max_attempts;
+        opts.timeout = Duration::from_secs(self.timeout);
         anyhow::ensure!(opts.demos_per_task >= 1, "--demos must be at least 1");
         anyhow::ensure!(opts.frame_size >= 8, "--size must be at least 8");
         anyhow::ensure!(opts.noise.is_finite() && opts.noise >= 0.0, "--noise must be a non-negative number");

@@ -29,6 +29,9 @@ pub enum Command {
         /// A config file, or a preset name (tiny, paper, micro).
         #[arg(long, default_value = DEFAULT_PRESET)]
         config: String,
+        /// The run's folder (default: runs/<config name>).
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
     },
     /// Check a config and print it with every default filled in.
     Config {
@@ -105,7 +108,11 @@ pub fn run(cli: Cli) -> Result<()> {
     let threads = cli.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     tch::set_num_threads(threads as i32);
     match cli.command {
-        Command::Run { config } => run_pipeline(&Config::load(&config)?),
+        Command::Run { config, out } => {
+            let config = Config::load(&config)?;
+            let out = out.unwrap_or_else(|| std::path::Path::new("runs").join(&config.name));
+            run_pipeline(&config, &out)
+        }
         Command::Config { config } => {
             let c = Config::load(&config)?;
             print!("{}", c.to_toml());
@@ -149,12 +156,24 @@ fn pending(name: &str, issue: u32) -> Result<()> {
     bail!("`vpdd {name}` is not built yet (issue #{issue})")
 }
 
-/// Runs the stages that exist and names the ones that do not yet.
-fn run_pipeline(config: &Config) -> Result<()> {
-    eprintln!("vpdd run: config `{}` (hash {})", config.name, Config::hash_of(config));
+/// Runs the stages that exist and names the ones that do not yet. A stage
+/// whose output is complete is skipped; an interrupted one resumes.
+fn run_pipeline(config: &Config, out: &std::path::Path) -> Result<()> {
+    eprintln!("vpdd run: config `{}` (hash {}) in {}", config.name, Config::hash_of(config), out.display());
     crate::bench::diffusion_self_check(config)?;
-    for (stage, issue) in [("collect", 3), ("ingest", 5), ("vqvae train/encode", 4), ("pretrain", 6), ("finetune", 6), ("eval", 6)] {
-        eprintln!("  stage {stage:<20} not built yet (issue #{issue}): skipped");
+    let demos = out.join("demos");
+    let opts = vpdd_sim::CollectOptions::from_config(config, demos.clone());
+    match vpdd_data::EpisodeDataset::open(&demos) {
+        Ok(ds) if ds.meta.spec == opts.dataset_spec()? => eprintln!("  stage collect                skipped: {} holds {} demos", demos.display(), ds.len()),
+        _ => {
+            let start = std::time::Instant::now();
+            let summary = vpdd_sim::collect_demos(&opts)?;
+            println!("{}", vpdd_sim::collect::summary_table(&summary));
+            eprintln!("  stage collect                ok: {} ({:.0} s)", demos.display(), start.elapsed().as_secs_f64());
+        }
+    }
+    for (stage, issue) in [("ingest", 5), ("vqvae train/encode", 4), ("pretrain", 6), ("finetune", 6), ("eval", 6)] {
+        eprintln!("  stage {stage:<22} not built yet (issue #{issue}): skipped");
     }
     Ok(())
 }

@@ -34,10 +34,19 @@ fn a_bad_config_is_one_line_naming_the_key() {
 }
 
 #[test]
-fn run_checks_the_diffusion_core_at_the_config_sizes() {
-    let (code, _, err) = vpdd(&["run", "--config", "micro"]);
+fn run_checks_the_diffusion_core_collects_demos_and_skips_them_the_second_time() {
+    let out = std::env::temp_dir().join(format!("vpdd-run-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let (code, _, err) = vpdd(&["run", "--config", "micro", "--out", out.to_str().unwrap()]);
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("diffusion core") && err.contains("reproduced the data"), "{err}");
+    assert!(err.contains("stage collect                ok"), "{err}");
+    let ds = vpdd_data::EpisodeDataset::open(&out.join("demos")).unwrap();
+    assert_eq!(ds.len(), 4);
+    let (code, _, err) = vpdd(&["run", "--config", "micro", "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("stage collect                skipped"), "{err}");
+    std::fs::remove_dir_all(out).unwrap();
 }
 
 #[test]

@@ -36,6 +36,48 @@ pub struct CollectOptions {
     pub progress: bool,
 }
 
+impl CollectOptions {
+    /// The options a config's `[data]` section gives, writing to `out`.
+    pub fn from_config(config: &vpdd_config::Config, out: PathBuf) -> Self {
+        let d = &config.data;
+        Self {
+            out,
+            tasks: d.tasks.clone(),
+            demos_per_task: d.demos_per_task,
+            frame_size: d.frame_size,
+            camera: d.camera.clone(),
+            max_steps: d.max_episode_steps,
+            noise: d.action_noise,
+            seed: config.seed,
+            processes: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            keep_failures: false,
+            max_attempts: 5,
+            python: crate::client::find_python(),
+            sim_env: vec![],
+            timeout: Duration::from_secs(60),
+            progress: true,
+        }
+    }
+}
+
+impl CollectOptions {
+    /// The spec of the dataset these options make (what a resumed or
+    /// skipped collection must match).
+    pub fn dataset_spec(&self) -> anyhow::Result<DatasetSpec> {
+        Ok(DatasetSpec {
+            producer: "vpdd collect metaworld".into(),
+            frame_size: self.frame_size,
+            camera: self.camera.clone(),
+            tasks: tasks::expand(&self.tasks).map_err(anyhow::Error::msg)?,
+            action_dims: 4,
+            settings: serde_json::json!({
+                "demos_per_task": self.demos_per_task, "max_steps": self.max_steps, "noise": self.noise,
+                "seed": self.seed, "keep_failures": self.keep_failures,
+            }),
+        })
+    }
+}
+
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TaskSummary {
     pub task: String,
@@ -94,18 +136,8 @@ enum Report {
 /// Collects the demos into `opts.out`, resuming an unfinished collection
 /// there. Returns the per-task summary.
 pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> {
-    let task_names = tasks::expand(&opts.tasks).map_err(anyhow::Error::msg)?;
-    let spec = DatasetSpec {
-        producer: "vpdd collect metaworld".into(),
-        frame_size: opts.frame_size,
-        camera: opts.camera.clone(),
-        tasks: task_names.clone(),
-        action_dims: 4,
-        settings: serde_json::json!({
-            "demos_per_task": opts.demos_per_task, "max_steps": opts.max_steps, "noise": opts.noise,
-            "seed": opts.seed, "keep_failures": opts.keep_failures,
-        }),
-    };
+    let spec = opts.dataset_spec()?;
+    let task_names = spec.tasks.clone();
     let mut writer = EpisodeWriter::create_or_resume(&opts.out, spec)?;
     let done: HashSet<(String, u32)> = writer.done().iter().map(|e| (e.task.clone(), e.slot)).collect();
     let mut summary: Vec<TaskSummary> = task_names.iter().map(|t| TaskSummary { task: t.clone(), ..Default::default() }).collect();

@@ -1,0 +1,386 @@
+//! The video VQ-VAE (VideoGPT, as the paper uses it): strided 3D convolutions
+//! down to a (t, h, w) grid, residual blocks with axial attention, a codebook
+//! learned by EMA with dead-code restart, and the mirror-image decoder with
+//! transposed 3D convolutions.
+//!
+//! Clips are `[B, 3, T, H, W]` floats in [-0.5, 0.5]; codes are `[B, t, h, w]`
+//! indices into the J × d codebook.
+
+use std::path::Path;
+use tch::nn::{self, ModuleT};
+use tch::{Device, Kind, Tensor};
+use thiserror::Error;
+use vpdd_config::Config;
+
+#[derive(Debug, Error)]
+pub enum VqVaeError {
+    #[error("clip batch has shape {got:?}, the VQ-VAE takes [batch, 3, {frames}, {size}, {size}]")]
+    Shape { got: Vec<i64>, frames: i64, size: i64 },
+    #[error("codes have shape {got:?}, the VQ-VAE decodes [batch, {t}, {h}, {w}] in 0..{codes}")]
+    Codes { got: Vec<i64>, t: i64, h: i64, w: i64, codes: i64 },
+    #[error("VQ-VAE checkpoint {path}: {reason}")]
+    Checkpoint { path: String, reason: String },
+}
+
+/// VideoGPT scales the reconstruction MSE by the data variance of its clips.
+const DATA_VARIANCE: f64 = 0.06;
+
+/// A 3D convolution (or its transpose) with its own stride per axis.
+#[derive(Debug)]
+struct Conv3d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    stride: [i64; 3],
+    padding: [i64; 3],
+    transposed: bool,
+}
+
+impl Conv3d {
+    fn new(vs: nn::Path, cin: i64, cout: i64, kernel: [i64; 3], stride: [i64; 3], padding: [i64; 3], bias: bool, transposed: bool) -> Self {
+        let [kt, kh, kw] = kernel;
+        let shape = if transposed { [cin, cout, kt, kh, kw] } else { [cout, cin, kt, kh, kw] };
+        let weight = vs.var("weight", &shape, nn::init::DEFAULT_KAIMING_UNIFORM);
+        let bias = bias.then(|| vs.var("bias", &[cout], nn::Init::Const(0.0)));
+        Self { weight, bias, stride, padding, transposed }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        if self.transposed {
+            x.conv_transpose3d(&self.weight, self.bias.as_ref(), self.stride, self.padding, [0, 0, 0], 1, [1, 1, 1])
+        } else {
+            x.conv3d(&self.weight, self.bias.as_ref(), self.stride, self.padding, [1, 1, 1], 1)
+        }
+    }
+}
+
+/// BN → ReLU → conv 3³ (h → h/2) → BN → ReLU → conv 1³ (h/2 → h) → BN → ReLU → axial attention, plus the input.
+#[derive(Debug)]
+struct ResBlock {
+    bn1: nn::BatchNorm,
+    conv1: Conv3d,
+    bn2: nn::BatchNorm,
+    conv2: Conv3d,
+    bn3: nn::BatchNorm,
+    attn: crate::layers::AxialAttention,
+}
+
+impl ResBlock {
+    fn new(vs: nn::Path, h: i64) -> Self {
+        Self {
+            bn1: nn::batch_norm3d(&vs / "bn1", h, Default::default()),
+            conv1: Conv3d::new(&vs / "conv1", h, h / 2, [3, 3, 3], [1, 1, 1], [1, 1, 1], false, false),
+            bn2: nn::batch_norm3d(&vs / "bn2", h / 2, Default::default()),
+            conv2: Conv3d::new(&vs / "conv2", h / 2, h, [1, 1, 1], [1, 1, 1], [0, 0, 0], false, false),
+            bn3: nn::batch_norm3d(&vs / "bn3", h, Default::default()),
+            attn: crate::layers::AxialAttention::new(&vs / "attn", h, 2),
+        }
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Tensor {
+        let y = self.conv1.forward(&self.bn1.forward_t(x, train).relu());
+        let y = self.conv2.forward(&self.bn2.forward_t(&y, train).relu());
+        let y = self.attn.forward(&self.bn3.forward_t(&y, train).relu());
+        x + y
+    }
+}
+
+#[derive(Debug)]
+struct ResStack {
+    blocks: Vec<ResBlock>,
+    bn: nn::BatchNorm,
+}
+
+impl ResStack {
+    fn new(vs: nn::Path, h: i64, n: i64) -> Self {
+        Self { blocks: (0..n).map(|i| ResBlock::new(&vs / i, h)).collect(), bn: nn::batch_norm3d(&vs / "bn", h, Default::default()) }
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Tensor {
+        let y = self.blocks.iter().fold(x.shallow_clone(), |y, b| b.forward(&y, train));
+        self.bn.forward_t(&y, train).relu()
+    }
+}
+
+/// The codebook, learned by exponential moving averages of the encoder
+/// outputs assigned to each code (not by gradients).
+#[derive(Debug)]
+pub struct Codebook {
+    /// J × d.
+    pub embeddings: Tensor,
+    /// EMA of how many encoder outputs each code received, `[J]`.
+    pub ema_count: Tensor,
+    /// EMA of their sum, `[J, d]`.
+    pub ema_sum: Tensor,
+    /// 1 once initialised from encoder outputs.
+    initialised: Tensor,
+    pub decay: f64,
+}
+
+impl Codebook {
+    fn new(vs: &nn::Path, codes: i64, dim: i64, decay: f64) -> Self {
+        Self {
+            embeddings: vs.randn("embeddings", &[codes, dim], 0.0, 1.0).set_requires_grad(false),
+            ema_count: vs.ones_no_train("ema_count", &[codes]),
+            ema_sum: vs.zeros_no_train("ema_sum", &[codes, dim]),
+            initialised: vs.zeros_no_train("initialised", &[1]),
+            decay,
+        }
+    }
+
+    pub fn size(&self) -> i64 {
+        self.embeddings.size()[0]
+    }
+
+    /// Nearest code of each row of `z` `[N, d]`.
+    pub fn nearest(&self, z: &Tensor) -> Tensor {
+        let zz = z.pow_tensor_scalar(2).sum_dim_intlist(-1, true, Kind::Float);
+        let ee = self.embeddings.pow_tensor_scalar(2).sum_dim_intlist(-1, false, Kind::Float).unsqueeze(0);
+        let d: Tensor = zz - z.matmul(&self.embeddings.tr()) * 2.0 + ee;
+        d.argmin(-1, false)
+    }
+
+    /// One EMA step from encoder outputs `z` `[N, d]` assigned to `codes`
+    /// `[N]` (VideoGPT): counts and sums decay towards this batch's, the
+    /// embeddings become sum / (Laplace-smoothed) count, and every code whose
+    /// EMA count fell below 1 is restarted at an encoder output of this
+    /// batch, taken from `pool` `[M, d]` (M ≥ J) in order.
+    pub fn ema_update(&mut self, z: &Tensor, codes: &Tensor, pool: &Tensor) {
+        let _guard = tch::no_grad_guard();
+        let j = self.size();
+        let onehot = codes.one_hot(j).to_kind(z.kind());
+        let count = onehot.sum_dim_intlist(0, false, z.kind());
+        let sum = onehot.tr().matmul(z);
+        let _ = self.ema_count.g_mul_scalar_(self.decay).g_add_(&(count * (1.0 - self.decay)));
+        let _ = self.ema_sum.g_mul_scalar_(self.decay).g_add_(&(sum * (1.0 - self.decay)));
+        let n = self.ema_count.sum(Kind::Float);
+        let smoothed = (&self.ema_count + 1e-7) / (&n + j as f64 * 1e-7) * &n;
+        let _ = self.embeddings.copy_(&(&self.ema_sum / smoothed.unsqueeze(1)));
+        let alive = self.ema_count.ge(1.0).unsqueeze(1);
+        let restart = pool.narrow(0, 0, j);
+        let _ = self.embeddings.copy_(&self.embeddings.where_self(&alive, &restart));
+    }
+
+    /// First training batch: the codebook starts at encoder outputs, so no
+    /// code begins far from the data.
+    fn initialise_from(&mut self, pool: &Tensor) {
+        let _guard = tch::no_grad_guard();
+        let j = self.size();
+        let _ = self.embeddings.copy_(&pool.narrow(0, 0, j));
+        let _ = self.ema_sum.copy_(&pool.narrow(0, 0, j));
+        let _ = self.ema_count.fill_(1.0);
+        let _ = self.initialised.fill_(1.0);
+    }
+
+    fn is_initialised(&self) -> bool {
+        self.initialised.double_value(&[0]) > 0.5
+    }
+}
+
+/// `m` rows of `z` in random order, repeating rows (with a little noise,
+/// VideoGPT's tiling) when `z` has fewer than `m`.
+fn random_rows(z: &Tensor, m: i64) -> Tensor {
+    let n = z.size()[0];
+    let tiled = if n < m {
+        let reps = (m + n - 1) / n;
+        let t = z.repeat([reps, 1]);
+        &t + t.randn_like() * (0.01 / (z.size()[1] as f64).sqrt())
+    } else {
+        z.shallow_clone()
+    };
+    let perm = Tensor::randperm(tiled.size()[0], (Kind::Int64, z.device()));
+    tiled.index_select(0, &perm).narrow(0, 0, m)
+}
+
+/// What one forward pass gives.
+pub struct VqOutput {
+    pub reconstruction: Tensor,
+    pub codes: Tensor,
+    /// Reconstruction MSE / data variance + commitment × ‖z - sg(e)‖².
+    pub loss: Tensor,
+    pub mse: Tensor,
+    /// exp(entropy) of this batch's code usage.
+    pub perplexity: f64,
+    /// Fraction of the codebook used by this batch.
+    pub used: f64,
+}
+
+#[derive(Debug)]
+pub struct VqVae {
+    encoder: Vec<Conv3d>,
+    enc_last: Conv3d,
+    enc_res: ResStack,
+    pre_vq: Conv3d,
+    pub codebook: Codebook,
+    post_vq: Conv3d,
+    dec_res: ResStack,
+    decoder: Vec<Conv3d>,
+    frames: i64,
+    size: i64,
+    grid: [i64; 3],
+    commitment: f64,
+}
+
+impl VqVae {
+    /// The model of `config.vqvae` for clips of `config.data` (frames, size).
+    pub fn new(vs: &nn::Path, config: &Config) -> Self {
+        let v = &config.vqvae;
+        let (h, d, j) = (v.hidden as i64, v.code_dim as i64, v.codebook_size as i64);
+        let halvings: Vec<u32> = v.downsample.iter().map(|f| f.trailing_zeros()).collect();
+        let layers = *halvings.iter().max().unwrap_or(&0) as usize;
+        // Layer i halves an axis while that axis still has halvings left.
+        let stride = |i: usize| -> [i64; 3] { std::array::from_fn(|a| if (i as u32) < halvings[a] { 2 } else { 1 }) };
+        let kernel = |s: [i64; 3]| -> [i64; 3] { s.map(|s| if s == 2 { 4 } else { 3 }) };
+        let enc = vs / "encoder";
+        let dec = vs / "decoder";
+        let encoder = (0..layers).map(|i| Conv3d::new(&enc / i, if i == 0 { 3 } else { h }, h, kernel(stride(i)), stride(i), [1, 1, 1], true, false)).collect();
+        let decoder = (0..layers)
+            .map(|i| {
+                let s = stride(layers - 1 - i);
+                Conv3d::new(&dec / i, h, if i + 1 == layers { 3 } else { h }, kernel(s), s, [1, 1, 1], true, true)
+            })
+            .collect();
+        let grid = config.token_grid().map(|x| x as i64);
+        Self {
+            encoder,
+            enc_last: Conv3d::new(&enc / "last", h, h, [3, 3, 3], [1, 1, 1], [1, 1, 1], true, false),
+            enc_res: ResStack::new(&enc / "res", h, v.res_blocks as i64),
+            pre_vq: Conv3d::new(vs / "pre_vq", h, d, [1, 1, 1], [1, 1, 1], [0, 0, 0], true, false),
+            codebook: Codebook::new(&(vs / "codebook"), j, d, v.ema_decay),
+            post_vq: Conv3d::new(vs / "post_vq", d, h, [1, 1, 1], [1, 1, 1], [0, 0, 0], true, false),
+            dec_res: ResStack::new(&dec / "res", h, v.res_blocks as i64),
+            decoder,
+            frames: config.data.clip_frames as i64,
+            size: config.data.frame_size as i64,
+            grid,
+            commitment: v.commitment,
+        }
+    }
+
+    /// (t, h, w) of the code grid.
+    pub fn grid(&self) -> [i64; 3] {
+        self.grid
+    }
+
+    fn check_clips(&self, x: &Tensor) -> Result<(), VqVaeError> {
+        let s = x.size();
+        if s.len() != 5 || s[1] != 3 || s[2] != self.frames || s[3] != self.size || s[4] != self.size {
+            return Err(VqVaeError::Shape { got: s, frames: self.frames, size: self.size });
+        }
+        Ok(())
+    }
+
+    /// Encoder output before quantisation, `[B, d, t, h, w]`.
+    pub fn encode_continuous(&self, x: &Tensor, train: bool) -> Result<Tensor, VqVaeError> {
+        self.check_clips(x)?;
+        let n = self.encoder.len();
+        let mut y = x.shallow_clone();
+        for (i, c) in self.encoder.iter().enumerate() {
+            y = c.forward(&y);
+            if i + 1 < n {
+                y = y.relu();
+            }
+        }
+        let y = self.enc_res.forward(&self.enc_last.forward(&y), train);
+        Ok(self.pre_vq.forward(&y))
+    }
+
+    /// Codes `[B, t, h, w]` of clips `[B, 3, T, H, W]` (no codebook update).
+    pub fn encode(&self, x: &Tensor) -> Result<Tensor, VqVaeError> {
+        let z = self.encode_continuous(x, false)?;
+        let (b, d, t, h, w) = z.size5().expect("5-d");
+        let flat = z.permute([0, 2, 3, 4, 1]).reshape([-1, d]);
+        Ok(self.codebook.nearest(&flat).view([b, t, h, w]))
+    }
+
+    fn decode_embeddings(&self, e: &Tensor, train: bool) -> Tensor {
+        let mut y = self.dec_res.forward(&self.post_vq.forward(e), train);
+        let n = self.decoder.len();
+        for (i, c) in self.decoder.iter().enumerate() {
+            y = c.forward(&y);
+            if i + 1 < n {
+                y = y.relu();
+            }
+        }
+        y
+    }
+
+    /// Clips `[B, 3, T, H, W]` from codes `[B, t, h, w]`.
+    pub fn decode(&self, codes: &Tensor) -> Result<Tensor, VqVaeError> {
+        let s = codes.size();
+        let [t, h, w] = self.grid;
+        let j = self.codebook.size();
+        let in_range = s.len() == 4 && s[1..] == [t, h, w] && codes.numel() > 0 && codes.min().int64_value(&[]) >= 0 && codes.max().int64_value(&[]) < j;
+        if !in_range {
+            return Err(VqVaeError::Codes { got: s, t, h, w, codes: j });
+        }
+        let e = self.codebook.embeddings.index_select(0, &codes.flatten(0, -1)).view([s[0], t, h, w, -1]).permute([0, 4, 1, 2, 3]);
+        Ok(self.decode_embeddings(&e, false))
+    }
+
+    /// A training (or evaluation) pass: quantise with the straight-through
+    /// estimator, update the codebook by EMA when `train`.
+    pub fn forward(&mut self, x: &Tensor, train: bool) -> Result<VqOutput, VqVaeError> {
+        let z = self.encode_continuous(x, train)?;
+        let (b, d, t, h, w) = z.size5().expect("5-d");
+        let flat = z.permute([0, 2, 3, 4, 1]).reshape([-1, d]);
+        let j = self.codebook.size();
+        if train {
+            let pool = random_rows(&flat.detach(), j);
+            if !self.codebook.is_initialised() {
+                self.codebook.initialise_from(&pool);
+            }
+        }
+        let codes = self.codebook.nearest(&flat.detach());
+        let e = self.codebook.embeddings.index_select(0, &codes).detach();
+        let commitment = (&flat - &e).pow_tensor_scalar(2).mean(Kind::Float) * self.commitment;
+        if train {
+            let pool = random_rows(&flat.detach(), j);
+            self.codebook.ema_update(&flat.detach(), &codes, &pool);
+        }
+        // Straight-through: the decoder sees the code, the encoder gets its gradient.
+        let quantised = &flat + (&e - &flat).detach();
+        let quantised = quantised.view([b, t, h, w, d]).permute([0, 4, 1, 2, 3]);
+        let reconstruction = self.decode_embeddings(&quantised, train);
+        let mse = (&reconstruction - x).pow_tensor_scalar(2).mean(Kind::Float);
+        let loss = &mse / DATA_VARIANCE + commitment;
+        let counts = codes.bincount::<Tensor>(None, j).to_kind(Kind::Double);
+        let p = &counts / counts.sum(Kind::Double);
+        let entropy = -(&p * (&p + 1e-12).log()).sum(Kind::Double).double_value(&[]);
+        let used = counts.gt(0.0).to_kind(Kind::Double).mean(Kind::Double).double_value(&[]);
+        Ok(VqOutput { reconstruction, codes: codes.view([b, t, h, w]), loss, mse, perplexity: entropy.exp(), used })
+    }
+}
+
+/// Saves `vs` as safetensors, atomically (temp file + rename).
+pub fn save_checkpoint(vs: &nn::VarStore, path: &Path) -> Result<(), VqVaeError> {
+    let err = |reason: String| VqVaeError::Checkpoint { path: path.display().to_string(), reason };
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    // tch picks the format from the extension, so the temp name keeps it.
+    let tmp = path.with_file_name(format!(".{}.{}.tmp.safetensors", name, std::process::id()));
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
+    }
+    vs.save(&tmp).map_err(|e| err(e.to_string()))?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        err(e.to_string())
+    })
+}
+
+/// Loads a checkpoint written by [`save_checkpoint`] into `vs`.
+pub fn load_checkpoint(vs: &mut nn::VarStore, path: &Path) -> Result<(), VqVaeError> {
+    let err = |reason: String| VqVaeError::Checkpoint { path: path.display().to_string(), reason };
+    if !path.is_file() {
+        return Err(err("no such file".into()));
+    }
+    vs.load(path).map_err(|e| err(format!("unreadable or from another model ({})", e.to_string().lines().next().unwrap_or(""))))
+}
+
+/// The device a config asks for.
+pub fn device(config: &Config) -> Device {
+    match config.device {
+        vpdd_config::Device::Cpu => Device::Cpu,
+        vpdd_config::Device::Cuda => Device::Cuda(0),
+        vpdd_config::Device::Auto => Device::cuda_if_available(),
+    }
+}
