@@ -117,9 +117,11 @@ pub struct Codebook {
 }
 
 impl Codebook {
-    fn new(vs: &nn::Path, codes: i64, dim: i64, decay: f64) -> Self {
+    pub fn new(vs: &nn::Path, codes: i64, dim: i64, decay: f64) -> Self {
+        let mut embeddings = vs.zeros_no_train("embeddings", &[codes, dim]);
+        tch::no_grad(|| embeddings.copy_(&Tensor::randn([codes, dim], (Kind::Float, embeddings.device()))));
         Self {
-            embeddings: vs.randn("embeddings", &[codes, dim], 0.0, 1.0).set_requires_grad(false),
+            embeddings,
             ema_count: vs.ones_no_train("ema_count", &[codes]),
             ema_sum: vs.zeros_no_train("ema_sum", &[codes, dim]),
             initialised: vs.zeros_no_train("initialised", &[1]),
