@@ -190,7 +190,7 @@ fn sparse_kl_equals_the_dense_kl() {
         for k in 2..=12 {
             tch::manual_seed(k as i64);
             let b = 6;
-            let mut x0 = random_x0(&d, &layout, b);
+            let x0 = random_x0(&d, &layout, b);
             let _ = x0.narrow(1, 12, 2).fill_(d.vocab.mask() as i64); // absent actions
             let ks = vec![k; b as usize];
             let x_k = d.q_sample(&x0, &ks);

@@ -53,12 +53,26 @@ fn shapes_for_both_presets_and_clear_errors() {
     }
 }
 
-#[test]
-fn straight_through_gradient_reaches_the_encoder() {
-    tch::manual_seed(1);
+/// The small model, seeded.
+fn small_model(seed: i64) -> (nn::VarStore, VqVae, Config) {
+    tch::manual_seed(seed);
     let c = small_config();
     let vs = nn::VarStore::new(Device::Cpu);
-    let mut m = VqVae::new(&vs.root(), &c);
+    let m = VqVae::new(&vs.root(), &c);
+    (vs, m, c)
+}
+
+fn train(vs: &nn::VarStore, m: &mut VqVae, clips: &Tensor, steps: usize) {
+    let mut opt = nn::Adam::default().build(vs, 1e-3).unwrap();
+    for _ in 0..steps {
+        let out = m.forward(clips, true).unwrap();
+        opt.backward_step(&out.loss);
+    }
+}
+
+#[test]
+fn straight_through_gradient_reaches_the_encoder() {
+    let (vs, mut m, _) = small_model(1);
     let out = m.forward(&moving_squares(2, 16), true).unwrap();
     out.loss.backward();
     let vars = vs.variables();
@@ -103,35 +117,20 @@ fn ema_update_and_dead_code_restart_match_hand_computation() {
 
 #[test]
 fn overfits_a_handful_of_clips() {
-    tch::manual_seed(2);
-    tch::set_num_threads(2);
-    let c = small_config();
-    let vs = nn::VarStore::new(Device::Cpu);
-    let mut m = VqVae::new(&vs.root(), &c);
+    let (vs, mut m, _) = small_model(2);
     let clips = moving_squares(4, 16);
     let mse = |m: &mut VqVae| tch::no_grad(|| m.forward(&clips, false).unwrap().mse.double_value(&[]));
     let before = mse(&mut m);
-    let mut opt = nn::Adam::default().build(&vs, 1e-3).unwrap();
-    for _ in 0..300 {
-        let out = m.forward(&clips, true).unwrap();
-        opt.backward_step(&out.loss);
-    }
+    train(&vs, &mut m, &clips, 300);
     let after = mse(&mut m);
     assert!(after * 10.0 <= before, "reconstruction MSE {before:.5} → {after:.5}, less than 10× lower");
 }
 
 #[test]
 fn checkpoint_round_trip_gives_identical_codes_and_truncation_is_an_error() {
-    tch::manual_seed(3);
-    let c = small_config();
-    let vs = nn::VarStore::new(Device::Cpu);
-    let mut m = VqVae::new(&vs.root(), &c);
+    let (vs, mut m, c) = small_model(3);
     let clips = moving_squares(3, 16);
-    let mut opt = nn::Adam::default().build(&vs, 1e-3).unwrap();
-    for _ in 0..3 {
-        let out = m.forward(&clips, true).unwrap();
-        opt.backward_step(&out.loss);
-    }
+    train(&vs, &mut m, &clips, 3);
     let dir = std::env::temp_dir().join(format!("vpdd-vq-{}", std::process::id()));
     let path = dir.join("vqvae.safetensors");
     save_checkpoint(&vs, &path).unwrap();
