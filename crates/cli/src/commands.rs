@@ -56,8 +56,11 @@ pub enum Command {
     },
     /// [not built yet] Cut actionless videos into clips (`ingest videos DIR`).
     Ingest(Pending),
-    /// [not built yet] Train the video VQ-VAE, encode clips to tokens, decode tokens to video (`vqvae train|encode|decode`).
-    Vqvae(Pending),
+    /// The video VQ-VAE: train it, encode clips to tokens, decode tokens to video.
+    Vqvae {
+        #[command(subcommand)]
+        what: VqvaeCommand,
+    },
     /// [not built yet] Pre-train the video denoiser p_θ1 on robot and actionless clip tokens.
     Pretrain(Pending),
     /// [not built yet] Fine-tune the action denoiser p_θ2 on robot demos, p_θ1 frozen.
@@ -76,6 +79,16 @@ pub enum BenchCommand {
     Diffusion(crate::bench::DiffusionBench),
     /// Frames per second of expert collection with 1..N processes, next to the render-only cost.
     Collect(crate::bench::CollectBenchArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum VqvaeCommand {
+    /// Train on one or more clip datasets (robot and human mixed), with a held-out split by episode.
+    Train(crate::vqvae::TrainArgs),
+    /// [not built yet] Encode a clip dataset to token shards.
+    Encode(Pending),
+    /// [not built yet] Decode token shards or a clip to PNG / GIF.
+    Decode(Pending),
 }
 
 #[derive(Subcommand, Debug)]
@@ -143,7 +156,9 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Ingest(_) => pending("ingest", 5),
-        Command::Vqvae(_) => pending("vqvae", 4),
+        Command::Vqvae { what: VqvaeCommand::Train(args) } => args.run(),
+        Command::Vqvae { what: VqvaeCommand::Encode(_) } => pending("vqvae encode", 4),
+        Command::Vqvae { what: VqvaeCommand::Decode(_) } => pending("vqvae decode", 4),
         Command::Pretrain(_) => pending("pretrain", 6),
         Command::Finetune(_) => pending("finetune", 6),
         Command::Eval(_) => pending("eval", 6),

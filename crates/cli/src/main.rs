@@ -2,6 +2,7 @@
 
 mod bench;
 mod collect;
+mod vqvae;
 mod commands;
 
 use clap::Parser;

@@ -9,7 +9,7 @@ fn vpdd(args: &[&str]) -> (i32, String, String) {
 
 #[test]
 fn commands_not_built_yet_say_so_and_fail() {
-    for cmd in ["vqvae", "pretrain", "finetune", "eval", "predict", "ingest", "embed"] {
+    for cmd in ["pretrain", "finetune", "eval", "predict", "ingest", "embed"] {
         let (code, _, err) = vpdd(&[cmd, "anything"]);
         assert_ne!(code, 0, "{cmd}");
         assert!(err.contains("not built yet"), "{cmd}: {err}");

@@ -7,6 +7,7 @@
 
 pub mod actions;
 pub mod atomic;
+pub mod clips;
 pub mod episodes;
 pub mod visual;
 

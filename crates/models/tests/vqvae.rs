@@ -6,16 +6,8 @@ use vpdd_config::Config;
 use vpdd_models::vqvae::{load_checkpoint, save_checkpoint, Codebook};
 use vpdd_models::VqVae;
 
-/// A tiny model for 16×16 clips: grid 2×8×8.
 fn small_config() -> Config {
-    let mut c = Config::preset("tiny").unwrap();
-    c.data.frame_size = 16;
-    c.vqvae.downsample = [2, 2, 2];
-    c.vqvae.hidden = 32;
-    c.vqvae.res_blocks = 1;
-    c.vqvae.codebook_size = 32;
-    c.vqvae.code_dim = 16;
-    c
+    vpdd_models::testing::small_vqvae_config()
 }
 
 /// Clips of a bright square moving across a dark background, in [-0.5, 0.5].

@@ -1,0 +1,181 @@
+//! `vpdd vqvae train`: the VQ-VAE on one or more clip datasets.
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tch::nn::{self, OptimizerConfig};
+use tch::{Kind, Tensor};
+use vpdd_config::{Config, DataConfig, VqVaeConfig};
+use vpdd_data::clips::{load_clip, split_clips, ClipRef};
+use vpdd_data::EpisodeDataset;
+use vpdd_models::vqvae::{device, load_checkpoint, save_checkpoint};
+use vpdd_models::VqVae;
+
+#[derive(Debug, Clone)]
+pub struct VqVaeTrain {
+    pub datasets: Vec<PathBuf>,
+    pub out: PathBuf,
+    pub config: Config,
+    /// Continue from the checkpoint in `out` instead of refusing it.
+    pub resume: bool,
+    /// Fraction of episodes held out for evaluation.
+    pub held_out: f64,
+    pub eval_every: u64,
+    pub checkpoint_every: u64,
+    pub progress: bool,
+}
+
+/// What a checkpoint's JSON says about it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VqVaeCheckpoint {
+    pub step: u64,
+    pub data: DataConfig,
+    pub vqvae: VqVaeConfig,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Metrics {
+    pub step: u64,
+    pub loss: f64,
+    pub mse: f64,
+    pub psnr: f64,
+    pub perplexity: f64,
+    pub codes_used: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub held_out_psnr: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub held_out_codes_used: Option<f64>,
+}
+
+/// PSNR of clips in [-0.5, 0.5] (peak-to-peak 1).
+pub fn psnr(mse: f64) -> f64 {
+    -10.0 * mse.max(1e-12).log10()
+}
+
+/// Whether weights of one config fit the model of the other (the training
+/// settings — steps, lr, batch — may differ between runs).
+pub fn same_architecture(a: &VqVaeConfig, b: &VqVaeConfig) -> bool {
+    (a.codebook_size, a.code_dim, a.hidden, a.res_blocks, a.downsample) == (b.codebook_size, b.code_dim, b.hidden, b.res_blocks, b.downsample)
+}
+
+pub fn weights_path(out: &Path) -> PathBuf {
+    out.join("vqvae.safetensors")
+}
+
+fn meta_path(out: &Path) -> PathBuf {
+    out.join("vqvae.json")
+}
+
+fn batch(datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, size: i64) -> Result<Tensor> {
+    let mut bytes = Vec::new();
+    for &c in clips {
+        bytes.extend(load_clip(datasets, c, frames)?);
+    }
+    Ok(crate::clips_to_tensor(&bytes, clips.len() as i64, frames as i64, size))
+}
+
+/// Mean MSE and the fraction of codes used over (up to 64 of) the held-out clips.
+fn evaluate(model: &mut VqVae, datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, size: i64, dev: tch::Device) -> Result<(f64, f64)> {
+    let _guard = tch::no_grad_guard();
+    let every = clips.len().div_ceil(64).max(1);
+    let picked: Vec<ClipRef> = clips.iter().step_by(every).copied().collect();
+    let mut sum = 0.0;
+    let mut used = vec![false; model.codebook.size() as usize];
+    for chunk in picked.chunks(16) {
+        let out = model.forward(&batch(datasets, chunk, frames, size)?.to_device(dev), false)?;
+        sum += out.mse.double_value(&[]) * chunk.len() as f64;
+        for c in Vec::<i64>::try_from(out.codes.flatten(0, -1))? {
+            used[c as usize] = true;
+        }
+    }
+    Ok((sum / picked.len() as f64, used.iter().filter(|&&u| u).count() as f64 / used.len() as f64))
+}
+
+pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
+    let c = &opts.config;
+    let datasets: Vec<EpisodeDataset> = opts.datasets.iter().map(|d| EpisodeDataset::open(d)).collect::<Result<_, _>>()?;
+    if datasets.is_empty() {
+        bail!("no clip dataset given");
+    }
+    for ds in &datasets {
+        if ds.meta.spec.frame_size != c.data.frame_size {
+            bail!("dataset {} has {}×{} frames, config data.frame_size is {}", ds.dir.display(), ds.meta.spec.frame_size, ds.meta.spec.frame_size, c.data.frame_size);
+        }
+    }
+    let frames = c.data.clip_frames as usize;
+    let size = c.data.frame_size as i64;
+    let (train, held) = split_clips(&datasets, frames, 1, opts.held_out);
+    if train.is_empty() {
+        bail!("the datasets hold no clip of {frames} frames to train on");
+    }
+
+    let dev = device(c);
+    let mut vs = nn::VarStore::new(dev);
+    let mut model = VqVae::new(&vs.root(), c);
+    let mut step = 0;
+    if meta_path(&opts.out).exists() {
+        if !opts.resume {
+            bail!("{} already holds a VQ-VAE checkpoint; pass --resume to continue it or choose another --out", opts.out.display());
+        }
+        let text = std::fs::read_to_string(meta_path(&opts.out))?;
+        let meta: VqVaeCheckpoint = serde_json::from_str(&text).with_context(|| format!("{}: not a VQ-VAE checkpoint description", meta_path(&opts.out).display()))?;
+        if !same_architecture(&meta.vqvae, &c.vqvae) || meta.data.frame_size != c.data.frame_size || meta.data.clip_frames != c.data.clip_frames {
+            bail!("the checkpoint in {} was made with another [vqvae] / frame size config; it cannot be resumed with this one", opts.out.display());
+        }
+        load_checkpoint(&mut vs, &weights_path(&opts.out))?;
+        // Adam's moments are not in the checkpoint (tch does not expose
+        // them), so a resumed run restarts them; weights, codebook EMA and
+        // the step count continue.
+        step = meta.step;
+    }
+    std::fs::create_dir_all(&opts.out)?;
+    let mut opt = nn::Adam::default().build(&vs, c.vqvae.lr)?;
+    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("metrics.jsonl"))?;
+    let total = c.vqvae.steps;
+    let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("vqvae [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})")?.progress_chars("=> "));
+    bar.set_position(step);
+    let save = |vs: &nn::VarStore, step: u64| -> Result<()> {
+        save_checkpoint(vs, &weights_path(&opts.out))?;
+        let meta = VqVaeCheckpoint { step, data: c.data.clone(), vqvae: c.vqvae.clone() };
+        vpdd_data::atomic::write(&meta_path(&opts.out), serde_json::to_string_pretty(&meta)?.as_bytes())?;
+        Ok(())
+    };
+    let b = c.vqvae.batch_size as i64;
+    let mut last = None;
+    while step < total {
+        let idx = Vec::<i64>::try_from(Tensor::randint(train.len() as i64, [b], (Kind::Int64, tch::Device::Cpu)))?;
+        let picked: Vec<ClipRef> = idx.iter().map(|&i| train[i as usize]).collect();
+        let x = batch(&datasets, &picked, frames, size)?.to_device(dev);
+        let out = model.forward(&x, true)?;
+        opt.backward_step(&out.loss);
+        step += 1;
+        let mse = out.mse.double_value(&[]);
+        let mut m = Metrics {
+            step,
+            loss: out.loss.double_value(&[]),
+            mse,
+            psnr: psnr(mse),
+            perplexity: out.perplexity,
+            codes_used: out.used,
+            held_out_psnr: None,
+            held_out_codes_used: None,
+        };
+        if !held.is_empty() && (step % opts.eval_every == 0 || step == total) {
+            let (mse, used) = evaluate(&mut model, &datasets, &held, frames, size, dev)?;
+            m.held_out_psnr = Some(psnr(mse));
+            m.held_out_codes_used = Some(used);
+        }
+        writeln!(log, "{}", serde_json::to_string(&m)?)?;
+        bar.set_message(format!("loss {:.4} psnr {:.1} dB", m.loss, m.psnr));
+        bar.set_position(step);
+        if step % opts.checkpoint_every == 0 || step == total {
+            save(&vs, step)?;
+        }
+        last = Some(m);
+    }
+    bar.finish_and_clear();
+    last.ok_or_else(|| anyhow::anyhow!("the checkpoint in {} is already at step {step} of {total}", opts.out.display()))
+}
