@@ -88,7 +88,8 @@ impl DiffusionBench {
                 total.push(t_q + t_l + t_p);
             }
         }
-        let rows = [("q_sample", median(q_sample)), ("vlb_loss", median(loss)), ("q_posterior", median(posterior)), ("total", median(total))];
+        let rows =
+            [("q_sample", median(q_sample)), ("vlb_loss", median(loss)), ("q_posterior", median(posterior)), ("total", median(total))];
         println!(
             "diffusion core: batch {} × ({} video + {} action) tokens, J={}, J*={}, K={}, {} threads, median of {}",
             self.batch, self.video_tokens, self.action_tokens, self.codes, self.bins, self.timesteps, threads, self.repeats

@@ -179,7 +179,9 @@ fn run_pipeline(config: &Config, out: &std::path::Path) -> Result<()> {
     let demos = out.join("demos");
     let opts = vpdd_sim::CollectOptions::from_config(config, demos.clone());
     match vpdd_data::EpisodeDataset::open(&demos) {
-        Ok(ds) if ds.meta.spec == opts.dataset_spec()? => eprintln!("  stage collect                skipped: {} holds {} demos", demos.display(), ds.len()),
+        Ok(ds) if ds.meta.spec == opts.dataset_spec()? => {
+            eprintln!("  stage collect                skipped: {} holds {} demos", demos.display(), ds.len())
+        }
         _ => {
             let start = std::time::Instant::now();
             let summary = vpdd_sim::collect_demos(&opts)?;

@@ -2,8 +2,8 @@
 
 mod bench;
 mod collect;
-mod vqvae;
 mod commands;
+mod vqvae;
 
 use clap::Parser;
 

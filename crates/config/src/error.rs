@@ -42,5 +42,9 @@ fn key_at(text: &str, offset: usize) -> String {
         }
         pos += line.len();
     }
-    if section.is_empty() { key } else { format!("{section}.{key}") }
+    if section.is_empty() {
+        key
+    } else {
+        format!("{section}.{key}")
+    }
 }

@@ -205,13 +205,16 @@ impl Config {
     pub fn load(path_or_preset: &str) -> Result<Self, ConfigError> {
         let path = Path::new(path_or_preset);
         if path.exists() {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| ConfigError::Io { origin: path_or_preset.to_string(), reason: e.to_string() })?;
+            let text =
+                std::fs::read_to_string(path).map_err(|e| ConfigError::Io { origin: path_or_preset.to_string(), reason: e.to_string() })?;
             Self::from_toml_str(&text, path_or_preset)
         } else if PRESETS.iter().any(|(n, _)| *n == path_or_preset) {
             Self::preset(path_or_preset)
         } else {
-            Err(ConfigError::Io { origin: path_or_preset.to_string(), reason: "no such file (and not a preset name: tiny, paper, micro)".into() })
+            Err(ConfigError::Io {
+                origin: path_or_preset.to_string(),
+                reason: "no such file (and not a preset name: tiny, paper, micro)".into(),
+            })
         }
     }
 

@@ -106,7 +106,10 @@ impl Config {
         in_range("diffusion.gamma_bar[1]", gk, g1, 0.999999999, "in [gamma_bar[0], 1): γ̄ increases with k")?;
         // Both are linear in k, so checking the ends covers every k.
         if a1 + g1 >= 1.0 || ak + gk >= 1.0 {
-            return fail("diffusion.gamma_bar", "ᾱ + γ̄ must stay below 1 at every k (the rest is the replace mass β̄, which must not vanish)");
+            return fail(
+                "diffusion.gamma_bar",
+                "ᾱ + γ̄ must stay below 1 at every k (the rest is the replace mass β̄, which must not vanish)",
+            );
         }
         in_range("diffusion.truncation", df.truncation, f64::MIN_POSITIVE, 1.0, "in (0, 1]")?;
         if df.sample_steps == 0 || df.sample_steps > df.timesteps {

@@ -141,7 +141,8 @@ impl ActionTokenizer {
     /// position axis over the scene bounds, 1° bins for each Euler angle in
     /// [-180°, 180°), and the binary gripper state.
     pub fn rlbench(position_bounds: [[f32; 2]; 3]) -> Self {
-        let uniform = |lo: f32, hi: f32, n: usize| DimBins::Edges { edges: (0..=n).map(|i| lo + (hi - lo) * i as f32 / n as f32).collect() };
+        let uniform =
+            |lo: f32, hi: f32, n: usize| DimBins::Edges { edges: (0..=n).map(|i| lo + (hi - lo) * i as f32 / n as f32).collect() };
         let mut dims: Vec<DimBins> = position_bounds.iter().map(|[lo, hi]| uniform(*lo, *hi, 360)).collect();
         dims.extend((0..3).map(|_| uniform(-180.0, 180.0, 360)));
         dims.push(DimBins::Binary { threshold: 0.5 });
@@ -174,7 +175,15 @@ impl ActionTokenizer {
         bins.iter()
             .zip(&self.dims)
             .enumerate()
-            .map(|(dim, (&b, d))| if (b as usize) < d.bins() { Ok(d.decode(b)) } else { Err(ActionError::Bin { dim, bin: b, bins: d.bins() }) })
+            .map(
+                |(dim, (&b, d))| {
+                    if (b as usize) < d.bins() {
+                        Ok(d.decode(b))
+                    } else {
+                        Err(ActionError::Bin { dim, bin: b, bins: d.bins() })
+                    }
+                },
+            )
             .collect()
     }
 

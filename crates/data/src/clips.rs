@@ -35,7 +35,11 @@ pub fn split_clips(datasets: &[EpisodeDataset], frames: usize, stride: usize, he
     for ((d, e, n, _), held) in episodes.into_iter().zip(hold) {
         let starts = (0..n.saturating_sub(frames - 1)).step_by(stride.max(1));
         let refs = starts.map(|start| ClipRef { dataset: d, episode: e, start });
-        if held { test.extend(refs) } else { train.extend(refs) }
+        if held {
+            test.extend(refs)
+        } else {
+            train.extend(refs)
+        }
     }
     (train, test)
 }
@@ -58,12 +62,28 @@ mod tests {
     fn clips_cover_episodes_and_the_split_is_by_episode() {
         let dir = std::env::temp_dir().join(format!("vpdd-clips-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let spec = DatasetSpec { producer: "t".into(), frame_size: 2, camera: "c".into(), tasks: vec!["a".into()], action_dims: 1, settings: serde_json::json!({}) };
+        let spec = DatasetSpec {
+            producer: "t".into(),
+            frame_size: 2,
+            camera: "c".into(),
+            tasks: vec!["a".into()],
+            action_dims: 1,
+            settings: serde_json::json!({}),
+        };
         let mut w = EpisodeWriter::create_or_resume(&dir, spec).unwrap();
         for i in 0..10u32 {
             // 6 actions → 7 frames, frame f filled with 10·episode + f
             let frames = (0..7).flat_map(|f| vec![(10 * i + f) as u8; 12]).collect();
-            w.push(Episode { task: "a".into(), slot: i, seed: i as u64, success: true, frames, actions: vec![0.0; 6], ..Default::default() }).unwrap();
+            w.push(Episode {
+                task: "a".into(),
+                slot: i,
+                seed: i as u64,
+                success: true,
+                frames,
+                actions: vec![0.0; 6],
+                ..Default::default()
+            })
+            .unwrap();
         }
         w.finish().unwrap();
         let ds = vec![EpisodeDataset::open(&dir).unwrap()];

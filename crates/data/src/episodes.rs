@@ -177,7 +177,11 @@ impl EpisodeWriter {
         if episode.actions.len() != steps * dims || episode.frames.len() != (steps + 1) * size * size * 3 {
             return Err(invalid(
                 &self.dir,
-                format!("episode of {} actions and {} frame bytes does not fit {dims} dims and {size}×{size} frames", episode.actions.len(), episode.frames.len()),
+                format!(
+                    "episode of {} actions and {} frame bytes does not fit {dims} dims and {size}×{size} frames",
+                    episode.actions.len(),
+                    episode.frames.len()
+                ),
             ));
         }
         self.pending.push(episode);
@@ -270,7 +274,10 @@ impl EpisodeDataset {
         }
         let meta = read_meta(dir)?;
         if !meta.complete {
-            return Err(invalid(dir, format!("is incomplete ({} episodes written); re-run the command that made it to resume", meta.episodes.len())));
+            return Err(invalid(
+                dir,
+                format!("is incomplete ({} episodes written); re-run the command that made it to resume", meta.episodes.len()),
+            ));
         }
         Ok(Self { dir: dir.to_path_buf(), meta, shards: Mutex::new(HashMap::new()) })
     }
@@ -298,7 +305,8 @@ impl EpisodeDataset {
     }
 
     pub fn episode(&self, index: usize) -> Result<EpisodeView<'_>, DatasetError> {
-        let record = self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))?;
+        let record =
+            self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))?;
         let map = self.shard(record.shard)?;
         let path = shard_path(&self.dir, record.shard);
         let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;

@@ -11,5 +11,5 @@ pub mod clips;
 pub mod episodes;
 pub mod visual;
 
-pub use episodes::{DatasetError, DatasetSpec, Episode, EpisodeDataset, EpisodeRecord, EpisodeWriter, Meta, TaskStats};
 pub use actions::{ActionError, ActionTokenizer, DimBins, EpisodeActions};
+pub use episodes::{DatasetError, DatasetSpec, Episode, EpisodeDataset, EpisodeRecord, EpisodeWriter, Meta, TaskStats};

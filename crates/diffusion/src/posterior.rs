@@ -76,7 +76,9 @@ impl Diffusion {
     /// The same summary for a one-hot x0 given as ids, without a dense tensor.
     fn summarize_onehot(&self, x0: &Tensor, c: &Cases, kind: Kind) -> X0Summary {
         let x0 = x0.unsqueeze(-1);
-        let log_if = |cond: &Tensor| Tensor::zeros(cond.size(), (kind, cond.device())).where_self(cond, &Tensor::full(cond.size(), LOG_ZERO, (kind, cond.device())));
+        let log_if = |cond: &Tensor| {
+            Tensor::zeros(cond.size(), (kind, cond.device())).where_self(cond, &Tensor::full(cond.size(), LOG_ZERO, (kind, cond.device())))
+        };
         let off_xk = x0.ne_tensor(&c.x);
         let x0_video = x0.lt(self.vocab.video as i64);
         let x0_mask = x0.eq(self.vocab.mask() as i64);
@@ -114,7 +116,8 @@ impl Diffusion {
             (a, b, at_xk)
         };
         let (a_video, b_video, xk_video) = block(&c.is_video, &ck.beta_video, &cs.beta_video, &sk.beta_video, &x0.rest_video, &mass_video);
-        let (a_action, b_action, xk_action) = block(&c.is_action, &ck.beta_action, &cs.beta_action, &sk.beta_action, &x0.rest_action, &mass_action);
+        let (a_action, b_action, xk_action) =
+            block(&c.is_action, &ck.beta_action, &cs.beta_action, &sk.beta_action, &x0.rest_action, &mass_action);
         // [MASK] stays [MASK] (r = 1) and came from x̃0's ordinary mass via γ̄_s/γ̄_k or from x̃0([MASK]).
         let xk_mask = (&cs.gamma + mass_video.logaddexp(&mass_action) - gamma_k).logaddexp(&x0.at_mask);
         let at_xk = pick(&c.is_video, &xk_video, &pick(&c.is_action, &xk_action, &xk_mask));

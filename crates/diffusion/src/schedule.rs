@@ -61,10 +61,7 @@ impl Schedule {
     /// unmasked.
     pub fn between(&self, s: usize, k: usize) -> Transition {
         assert!(s <= k && k <= self.timesteps(), "need 0 ≤ s ≤ k ≤ K, got s={s}, k={k}");
-        Transition {
-            alpha: self.alpha_bar[k] / self.alpha_bar[s],
-            gamma: 1.0 - (1.0 - self.gamma_bar[k]) / (1.0 - self.gamma_bar[s]),
-        }
+        Transition { alpha: self.alpha_bar[k] / self.alpha_bar[s], gamma: 1.0 - (1.0 - self.gamma_bar[k]) / (1.0 - self.gamma_bar[s]) }
     }
 
     /// The one-step Q_k.

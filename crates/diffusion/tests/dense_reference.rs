@@ -43,7 +43,13 @@ fn cumulative() -> (Vec<f64>, Vec<f64>) {
 }
 
 fn modality(c: usize) -> usize {
-    if c < J { 0 } else if c < M { 1 } else { 2 }
+    if c < J {
+        0
+    } else if c < M {
+        1
+    } else {
+        2
+    }
 }
 
 /// The paper's unified Q_k: [Q_k]_{m,n} = q(x_k = m | x_{k-1} = n).
@@ -112,7 +118,11 @@ fn random_in_modality(c: usize, seed: u64) -> Vec<f64> {
     let mut v: Vec<f64> = (0..N)
         .map(|i| {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            if modality(i) == modality(c) { 0.05 + (state >> 33) as f64 / (1u64 << 31) as f64 } else { 0.0 }
+            if modality(i) == modality(c) {
+                0.05 + (state >> 33) as f64 / (1u64 << 31) as f64
+            } else {
+                0.0
+            }
         })
         .collect();
     let s: f64 = v.iter().sum();
@@ -206,7 +216,8 @@ fn posterior_equals_bayes_rule_on_dense_matrices() {
                 let mut cases = vec![];
                 for xk in 0..N {
                     // x0 of the modality that x_k can have come from.
-                    let sources: Vec<usize> = if xk == M { vec![0, 3, J, J + 2] } else { vec![xk, if xk < J { (xk + 1) % J } else { J + (xk - J + 1) % JA }] };
+                    let sources: Vec<usize> =
+                        if xk == M { vec![0, 3, J, J + 2] } else { vec![xk, if xk < J { (xk + 1) % J } else { J + (xk - J + 1) % JA }] };
                     for &x0 in &sources {
                         cases.push((onehot(x0), xk));
                         cases.push((random_in_modality(x0, (k * 31 + xk * 7 + x0) as u64), xk));

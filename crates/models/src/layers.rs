@@ -14,7 +14,11 @@ pub struct SelfAttention {
 impl SelfAttention {
     pub fn new(vs: nn::Path, dim: i64, heads: i64) -> Self {
         assert_eq!(dim % heads, 0, "attention width {dim} must be a multiple of its {heads} heads");
-        Self { qkv: nn::linear(&vs / "qkv", dim, 3 * dim, Default::default()), out: nn::linear(&vs / "out", dim, dim, Default::default()), heads }
+        Self {
+            qkv: nn::linear(&vs / "qkv", dim, 3 * dim, Default::default()),
+            out: nn::linear(&vs / "out", dim, dim, Default::default()),
+            heads,
+        }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {

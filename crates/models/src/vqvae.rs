@@ -234,7 +234,9 @@ impl VqVae {
         let kernel = |s: [i64; 3]| -> [i64; 3] { s.map(|s| if s == 2 { 4 } else { 3 }) };
         let enc = vs / "encoder";
         let dec = vs / "decoder";
-        let encoder = (0..layers).map(|i| Conv3d::new(&enc / i, if i == 0 { 3 } else { h }, h, kernel(stride(i)), stride(i), [1, 1, 1], true, false)).collect();
+        let encoder = (0..layers)
+            .map(|i| Conv3d::new(&enc / i, if i == 0 { 3 } else { h }, h, kernel(stride(i)), stride(i), [1, 1, 1], true, false))
+            .collect();
         let decoder = (0..layers)
             .map(|i| {
                 let s = stride(layers - 1 - i);
@@ -311,7 +313,11 @@ impl VqVae {
         let s = codes.size();
         let [t, h, w] = self.grid;
         let j = self.codebook.size();
-        let in_range = s.len() == 4 && s[1..] == [t, h, w] && codes.numel() > 0 && codes.min().int64_value(&[]) >= 0 && codes.max().int64_value(&[]) < j;
+        let in_range = s.len() == 4
+            && s[1..] == [t, h, w]
+            && codes.numel() > 0
+            && codes.min().int64_value(&[]) >= 0
+            && codes.max().int64_value(&[]) < j;
         if !in_range {
             return Err(VqVaeError::Codes { got: s, t, h, w, codes: j });
         }

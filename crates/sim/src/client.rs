@@ -244,7 +244,8 @@ impl MetaWorld {
         if frame.len() != want {
             return Err(garbage(format!("frame of {} bytes, expected {want} ({}×{}×3)", frame.len(), self.spec.size, self.spec.size)));
         }
-        let floats = |key: &str| -> Vec<f64> { h[key].as_array().map(|a| a.iter().filter_map(Value::as_f64).collect()).unwrap_or_default() };
+        let floats =
+            |key: &str| -> Vec<f64> { h[key].as_array().map(|a| a.iter().filter_map(Value::as_f64).collect()).unwrap_or_default() };
         Ok(Step {
             frame,
             state: floats("obs"),

@@ -89,7 +89,11 @@ pub struct TaskSummary {
 
 impl TaskSummary {
     pub fn success_rate(&self) -> f64 {
-        if self.attempts == 0 { f64::NAN } else { self.successes as f64 / self.attempts as f64 }
+        if self.attempts == 0 {
+            f64::NAN
+        } else {
+            self.successes as f64 / self.attempts as f64
+        }
     }
 }
 
@@ -155,7 +159,11 @@ pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> 
     let workers = opts.processes.clamp(1, total.max(1) as usize);
 
     let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} demos {msg} ({elapsed}, eta {eta})").expect("template").progress_chars("=> "));
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} demos {msg} ({elapsed}, eta {eta})")
+            .expect("template")
+            .progress_chars("=> "),
+    );
     bar.set_prefix("collect");
 
     let mut handles = Vec::new();
@@ -231,10 +239,16 @@ pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> 
     // What was collected stays on disk either way, for a re-run to resume.
     writer.flush()?;
     if let Some(msg) = failure {
-        anyhow::bail!("collection stopped: {msg}\nthe episodes collected so far are kept in {}; re-run the same command to resume", opts.out.display());
+        anyhow::bail!(
+            "collection stopped: {msg}\nthe episodes collected so far are kept in {}; re-run the same command to resume",
+            opts.out.display()
+        );
     }
-    let missing: Vec<String> =
-        summary.iter().filter(|s| s.kept < opts.demos_per_task).map(|s| format!("{} ({} of {})", s.task, s.kept, opts.demos_per_task)).collect();
+    let missing: Vec<String> = summary
+        .iter()
+        .filter(|s| s.kept < opts.demos_per_task)
+        .map(|s| format!("{} ({} of {})", s.task, s.kept, opts.demos_per_task))
+        .collect();
     if !missing.is_empty() {
         anyhow::bail!(
             "the expert did not succeed often enough within {} attempts per demo for: {}; the dataset in {} stays unfinished",
@@ -273,7 +287,8 @@ pub struct CollectBench {
 /// steps per process, noise 0.2).
 pub fn bench_collect(python: &std::path::Path, size: u32, steps: u32, max_processes: usize) -> anyhow::Result<Vec<CollectBench>> {
     let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size, max_steps: steps };
-    let mut envs: Vec<MetaWorld> = (0..max_processes).map(|_| MetaWorld::new(spec.clone(), python, Duration::from_secs(120))).collect::<Result<_, _>>()?;
+    let mut envs: Vec<MetaWorld> =
+        (0..max_processes).map(|_| MetaWorld::new(spec.clone(), python, Duration::from_secs(120))).collect::<Result<_, _>>()?;
     let mut out = Vec::new();
     for n in 1..=max_processes {
         // llvmpipe renders with several threads, so n processes do not render n times as fast.

@@ -12,8 +12,8 @@ mod protocol;
 pub mod tasks;
 
 pub use client::{find_python, EnvSpec, MetaWorld, SimProcess, Step};
-pub use protocol::{read_reply, Reply, SimError};
 pub use collect::{collect_demos, CollectOptions, TaskSummary};
+pub use protocol::{read_reply, Reply, SimError};
 
 /// The server script, embedded so the binary needs no source tree at run time.
 pub const SERVER_SCRIPT: &str = include_str!("../../../python/metaworld_server.py");

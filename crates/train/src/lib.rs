@@ -6,10 +6,5 @@ pub mod vqvae;
 /// Clips `frames × size × size × 3` u8, several back to back, as the
 /// VQ-VAE's input `[B, 3, T, H, W]` in [-0.5, 0.5].
 pub fn clips_to_tensor(bytes: &[u8], batch: i64, frames: i64, size: i64) -> tch::Tensor {
-    tch::Tensor::from_slice(bytes)
-        .view([batch, frames, size, size, 3])
-        .permute([0, 4, 1, 2, 3])
-        .to_kind(tch::Kind::Float)
-        / 255.0
-        - 0.5
+    tch::Tensor::from_slice(bytes).view([batch, frames, size, size, 3]).permute([0, 4, 1, 2, 3]).to_kind(tch::Kind::Float) / 255.0 - 0.5
 }

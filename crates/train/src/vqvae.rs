@@ -57,7 +57,8 @@ pub fn psnr(mse: f64) -> f64 {
 /// Whether weights of one config fit the model of the other (the training
 /// settings — steps, lr, batch — may differ between runs).
 pub fn same_architecture(a: &VqVaeConfig, b: &VqVaeConfig) -> bool {
-    (a.codebook_size, a.code_dim, a.hidden, a.res_blocks, a.downsample) == (b.codebook_size, b.code_dim, b.hidden, b.res_blocks, b.downsample)
+    (a.codebook_size, a.code_dim, a.hidden, a.res_blocks, a.downsample)
+        == (b.codebook_size, b.code_dim, b.hidden, b.res_blocks, b.downsample)
 }
 
 pub fn weights_path(out: &Path) -> PathBuf {
@@ -77,7 +78,14 @@ fn batch(datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, size: i6
 }
 
 /// Mean MSE and the fraction of codes used over (up to 64 of) the held-out clips.
-fn evaluate(model: &mut VqVae, datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, size: i64, dev: tch::Device) -> Result<(f64, f64)> {
+fn evaluate(
+    model: &mut VqVae,
+    datasets: &[EpisodeDataset],
+    clips: &[ClipRef],
+    frames: usize,
+    size: i64,
+    dev: tch::Device,
+) -> Result<(f64, f64)> {
     let _guard = tch::no_grad_guard();
     let every = clips.len().div_ceil(64).max(1);
     let picked: Vec<ClipRef> = clips.iter().step_by(every).copied().collect();
@@ -101,7 +109,13 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     }
     for ds in &datasets {
         if ds.meta.spec.frame_size != c.data.frame_size {
-            bail!("dataset {} has {}×{} frames, config data.frame_size is {}", ds.dir.display(), ds.meta.spec.frame_size, ds.meta.spec.frame_size, c.data.frame_size);
+            bail!(
+                "dataset {} has {}×{} frames, config data.frame_size is {}",
+                ds.dir.display(),
+                ds.meta.spec.frame_size,
+                ds.meta.spec.frame_size,
+                c.data.frame_size
+            );
         }
     }
     let frames = c.data.clip_frames as usize;
@@ -120,9 +134,16 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
             bail!("{} already holds a VQ-VAE checkpoint; pass --resume to continue it or choose another --out", opts.out.display());
         }
         let text = std::fs::read_to_string(meta_path(&opts.out))?;
-        let meta: VqVaeCheckpoint = serde_json::from_str(&text).with_context(|| format!("{}: not a VQ-VAE checkpoint description", meta_path(&opts.out).display()))?;
-        if !same_architecture(&meta.vqvae, &c.vqvae) || meta.data.frame_size != c.data.frame_size || meta.data.clip_frames != c.data.clip_frames {
-            bail!("the checkpoint in {} was made with another [vqvae] / frame size config; it cannot be resumed with this one", opts.out.display());
+        let meta: VqVaeCheckpoint = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a VQ-VAE checkpoint description", meta_path(&opts.out).display()))?;
+        if !same_architecture(&meta.vqvae, &c.vqvae)
+            || meta.data.frame_size != c.data.frame_size
+            || meta.data.clip_frames != c.data.clip_frames
+        {
+            bail!(
+                "the checkpoint in {} was made with another [vqvae] / frame size config; it cannot be resumed with this one",
+                opts.out.display()
+            );
         }
         load_checkpoint(&mut vs, &weights_path(&opts.out))?;
         // Adam's moments are not in the checkpoint (tch does not expose

@@ -14,7 +14,14 @@ fn tmp(name: &str) -> PathBuf {
 
 /// Episodes of a square moving across a 16×16 frame.
 fn square_dataset(dir: &Path, episodes: u32) {
-    let spec = DatasetSpec { producer: "test".into(), frame_size: 16, camera: "none".into(), tasks: vec!["square".into()], action_dims: 1, settings: serde_json::json!({}) };
+    let spec = DatasetSpec {
+        producer: "test".into(),
+        frame_size: 16,
+        camera: "none".into(),
+        tasks: vec!["square".into()],
+        action_dims: 1,
+        settings: serde_json::json!({}),
+    };
     let mut w = EpisodeWriter::create_or_resume(dir, spec).unwrap();
     for e in 0..episodes {
         let steps = 12;
@@ -28,7 +35,16 @@ fn square_dataset(dir: &Path, episodes: u32) {
                 }
             }
         }
-        w.push(Episode { task: "square".into(), slot: e, seed: e as u64, success: true, frames, actions: vec![0.0; steps], ..Default::default() }).unwrap();
+        w.push(Episode {
+            task: "square".into(),
+            slot: e,
+            seed: e as u64,
+            success: true,
+            frames,
+            actions: vec![0.0; steps],
+            ..Default::default()
+        })
+        .unwrap();
     }
     w.finish().unwrap();
 }
@@ -51,7 +67,16 @@ fn loss_falls_and_training_resumes_from_the_checkpoint() {
     let data = tmp("data");
     square_dataset(&data, 6);
     let out = tmp("out");
-    let mut opts = VqVaeTrain { datasets: vec![data.clone()], out: out.clone(), config: config(40), resume: false, held_out: 0.2, eval_every: 20, checkpoint_every: 20, progress: false };
+    let mut opts = VqVaeTrain {
+        datasets: vec![data.clone()],
+        out: out.clone(),
+        config: config(40),
+        resume: false,
+        held_out: 0.2,
+        eval_every: 20,
+        checkpoint_every: 20,
+        progress: false,
+    };
     let first = train_vqvae(&opts).unwrap();
     assert_eq!(first.step, 40);
     assert!(out.join("vqvae.safetensors").exists() && out.join("vqvae.json").exists());

@@ -43,7 +43,13 @@ fn round_trip_is_within_half_a_bin_for_both_binnings() {
                 let back = tok.decode(&bins).unwrap();
                 for dim in 0..4 {
                     let half = tok.dims[dim].width(bins[dim]) / 2.0;
-                    assert!((back[dim] - step[dim]).abs() <= half + 1e-6, "{binning:?} dim {dim}: {} -> bin {} -> {}", step[dim], bins[dim], back[dim]);
+                    assert!(
+                        (back[dim] - step[dim]).abs() <= half + 1e-6,
+                        "{binning:?} dim {dim}: {} -> bin {} -> {}",
+                        step[dim],
+                        bins[dim],
+                        back[dim]
+                    );
                 }
             }
         }
@@ -81,7 +87,8 @@ fn values_outside_the_fitted_range_clamp() {
 fn non_finite_action_names_episode_and_step() {
     let mut d = demos();
     d[2][4 * 7 + 1] = f32::NAN;
-    let eps: Vec<EpisodeActions> = d.iter().enumerate().map(|(i, a)| EpisodeActions { name: ["a", "b", "c", "d", "e"][i], actions: a }).collect();
+    let eps: Vec<EpisodeActions> =
+        d.iter().enumerate().map(|(i, a)| EpisodeActions { name: ["a", "b", "c", "d", "e"][i], actions: a }).collect();
     let e = ActionTokenizer::fit(Binning::Quantile, 48, 4, &eps).unwrap_err().to_string();
     assert!(e.contains("episode c") && e.contains("step 7") && e.contains("dim 1"), "{e}");
     d[2][4 * 7 + 1] = f32::INFINITY;
