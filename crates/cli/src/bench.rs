@@ -34,6 +34,13 @@ pub struct DiffusionBench {
     json: Option<std::path::PathBuf>,
 }
 
+/// `batch` sequences of `layout` with uniformly random codes and action bins.
+fn random_tokens(vocab: &Vocab, layout: &SeqLayout, batch: i64) -> Tensor {
+    let video = Tensor::randint(vocab.video as i64, [batch, layout.video as i64], (Kind::Int64, Device::Cpu));
+    let action = Tensor::randint(vocab.action as i64, [batch, layout.action as i64], (Kind::Int64, Device::Cpu)) + vocab.video as i64;
+    Tensor::cat(&[video, action], 1)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -54,13 +61,7 @@ impl DiffusionBench {
         let d = Diffusion::from_config(Vocab::new(self.codes, self.bins), &dcfg);
         let layout = SeqLayout::new(self.video_tokens, self.action_tokens);
         let b = self.batch as i64;
-        let x0 = Tensor::cat(
-            &[
-                Tensor::randint(self.codes as i64, [b, self.video_tokens as i64], (Kind::Int64, Device::Cpu)),
-                Tensor::randint(self.bins as i64, [b, self.action_tokens as i64], (Kind::Int64, Device::Cpu)) + self.codes as i64,
-            ],
-            1,
-        );
+        let x0 = random_tokens(&d.vocab, &layout, b);
         let video_logits = Tensor::randn([b, self.video_tokens as i64, self.codes as i64], (Kind::Float, Device::Cpu));
         let action_logits = Tensor::randn([b, self.action_tokens as i64, self.bins as i64], (Kind::Float, Device::Cpu));
         let mask = layout.positions(true, true, Device::Cpu);
@@ -119,13 +120,7 @@ pub fn diffusion_self_check(config: &Config) -> Result<()> {
     let d = Diffusion::from_config(vocab, &config.diffusion);
     let layout = SeqLayout::new(config.tokens_per_clip() as usize, config.action_tokens() as usize);
     tch::manual_seed(config.seed as i64);
-    let x0 = Tensor::cat(
-        &[
-            Tensor::randint(vocab.video as i64, [2, layout.video as i64], (Kind::Int64, Device::Cpu)),
-            Tensor::randint(vocab.action as i64, [2, layout.action as i64], (Kind::Int64, Device::Cpu)) + vocab.video as i64,
-        ],
-        1,
-    );
+    let x0 = random_tokens(&vocab, &layout, 2);
     let start = Instant::now();
     let steps = config.diffusion.sample_steps as usize;
     let got = d.sample(&layout, 2, steps, config.diffusion.truncation, Device::Cpu, |_, _| d.log_onehot(&x0, Kind::Float));

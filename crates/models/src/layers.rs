@@ -45,7 +45,7 @@ impl AxialAttention {
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let (b, c, t, h, w) = x.size5().expect("[B, C, T, H, W]");
+        let c = x.size5().expect("[B, C, T, H, W]").1;
         // channels last: [B, T, H, W, C]
         let xl = x.permute([0, 2, 3, 4, 1]);
         let along = |axis: i64, attn: &SelfAttention| {
@@ -61,7 +61,6 @@ impl AxialAttention {
             y.permute(inverse)
         };
         let y = along(1, &self.axes[0]) + along(2, &self.axes[1]) + along(3, &self.axes[2]);
-        let _ = (b, t, h, w);
         y.permute([0, 4, 1, 2, 3])
     }
 }

@@ -332,18 +332,19 @@ impl VqVae {
         let (b, d, t, h, w) = z.size5().expect("5-d");
         let flat = z.permute([0, 2, 3, 4, 1]).reshape([-1, d]);
         let j = self.codebook.size();
-        if train {
-            let pool = random_rows(&flat.detach(), j);
+        // One draw of encoder outputs per step serves both the first-batch
+        // initialisation and the dead-code restarts.
+        let pool = train.then(|| random_rows(&flat.detach(), j));
+        if let Some(pool) = &pool {
             if !self.codebook.is_initialised() {
-                self.codebook.initialise_from(&pool);
+                self.codebook.initialise_from(pool);
             }
         }
         let codes = self.codebook.nearest(&flat.detach());
         let e = self.codebook.embeddings.index_select(0, &codes).detach();
         let commitment = (&flat - &e).pow_tensor_scalar(2).mean(Kind::Float) * self.commitment;
-        if train {
-            let pool = random_rows(&flat.detach(), j);
-            self.codebook.ema_update(&flat.detach(), &codes, &pool);
+        if let Some(pool) = &pool {
+            self.codebook.ema_update(&flat.detach(), &codes, pool);
         }
         // Straight-through: the decoder sees the code, the encoder gets its gradient.
         let quantised = &flat + (&e - &flat).detach();
