@@ -54,8 +54,11 @@ pub enum Command {
         #[command(subcommand)]
         what: DatasetCommand,
     },
-    /// [not built yet] Cut actionless videos into clips (`ingest videos DIR`).
-    Ingest(Pending),
+    /// Cut actionless (human) videos into clip datasets.
+    Ingest {
+        #[command(subcommand)]
+        what: crate::ingest::IngestCommand,
+    },
     /// The video VQ-VAE: train it, encode clips to tokens, decode tokens to video.
     Vqvae {
         #[command(subcommand)]
@@ -69,8 +72,8 @@ pub enum Command {
     Eval(Pending),
     /// [not built yet] Predict the future clip from a history clip and an instruction, as a GIF.
     Predict(Pending),
-    /// [not built yet] Embed instructions with the language encoder.
-    Embed(Pending),
+    /// Embed instructions with the language encoder (MiniLM, or CLIP given its weights): vectors and cosine similarities.
+    Embed(crate::embed::EmbedArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -79,16 +82,22 @@ pub enum BenchCommand {
     Diffusion(crate::bench::DiffusionBench),
     /// Frames per second of expert collection with 1..N processes, next to the render-only cost.
     Collect(crate::bench::CollectBenchArgs),
+    /// VQ-VAE train-step time and encode throughput, for the tiny and paper presets.
+    Vqvae(crate::bench_models::VqVaeBench),
+    /// Frames per second of video ingestion (decode, cut, filter, write), by number of decoders.
+    Ingest(crate::bench_text::IngestBench),
+    /// Sentences per second through the language encoder.
+    Embed(crate::bench_text::EmbedBench),
 }
 
 #[derive(Subcommand, Debug)]
 pub enum VqvaeCommand {
     /// Train on one or more clip datasets (robot and human mixed), with a held-out split by episode.
     Train(crate::vqvae::TrainArgs),
-    /// [not built yet] Encode a clip dataset to token shards.
-    Encode(Pending),
-    /// [not built yet] Decode token shards or a clip to PNG / GIF.
-    Decode(Pending),
+    /// Encode an episode dataset to token shards (u16 codes + action bins), tagged with the checkpoint's hash.
+    Encode(crate::vqvae::EncodeArgs),
+    /// Decode token shards (or an episode's clips) to a PNG strip and a GIF, beside the original frames.
+    Decode(crate::vqvae::DecodeArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -141,6 +150,9 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench { what: BenchCommand::Diffusion(b) } => b.run(threads),
         Command::Bench { what: BenchCommand::Collect(b) } => b.run(),
+        Command::Bench { what: BenchCommand::Vqvae(b) } => b.run(threads),
+        Command::Bench { what: BenchCommand::Ingest(b) } => b.run(),
+        Command::Bench { what: BenchCommand::Embed(b) } => b.run(threads),
         Command::Collect { what: CollectCommand::Metaworld(args) } => args.run(),
         Command::Dataset { what: DatasetCommand::Info { dir } } => {
             print!("{}", vpdd_data::EpisodeDataset::open(&dir)?.report());
@@ -155,15 +167,15 @@ pub fn run(cli: Cli) -> Result<()> {
             println!("wrote {} and {}", png.display(), gif.display());
             Ok(())
         }
-        Command::Ingest(_) => pending("ingest", 5),
+        Command::Ingest { what } => what.run(),
         Command::Vqvae { what: VqvaeCommand::Train(args) } => args.run(),
-        Command::Vqvae { what: VqvaeCommand::Encode(_) } => pending("vqvae encode", 4),
-        Command::Vqvae { what: VqvaeCommand::Decode(_) } => pending("vqvae decode", 4),
+        Command::Vqvae { what: VqvaeCommand::Encode(args) } => args.run(),
+        Command::Vqvae { what: VqvaeCommand::Decode(args) } => args.run(),
         Command::Pretrain(_) => pending("pretrain", 6),
         Command::Finetune(_) => pending("finetune", 6),
         Command::Eval(_) => pending("eval", 6),
         Command::Predict(_) => pending("predict", 6),
-        Command::Embed(_) => pending("embed", 5),
+        Command::Embed(args) => args.run(),
     }
 }
 
@@ -189,7 +201,9 @@ fn run_pipeline(config: &Config, out: &std::path::Path) -> Result<()> {
             eprintln!("  stage collect                ok: {} ({:.0} s)", demos.display(), start.elapsed().as_secs_f64());
         }
     }
-    for (stage, issue) in [("ingest", 5), ("vqvae train/encode", 4), ("pretrain", 6), ("finetune", 6), ("eval", 6)] {
+    // The configs name no folder of human videos: those come in through `vpdd ingest videos`.
+    eprintln!("  stage ingest                 skipped: no video folder in the config (use `vpdd ingest videos DIR`)");
+    for (stage, issue) in [("vqvae train/encode", 4), ("pretrain", 6), ("finetune", 6), ("eval", 6)] {
         eprintln!("  stage {stage:<22} not built yet (issue #{issue}): skipped");
     }
     Ok(())

@@ -1,8 +1,12 @@
 //! `vpdd`: the command line. It parses, then calls the pipeline's crates.
 
 mod bench;
+mod bench_models;
+mod bench_text;
 mod collect;
 mod commands;
+mod embed;
+mod ingest;
 mod vqvae;
 
 use clap::Parser;

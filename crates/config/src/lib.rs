@@ -270,10 +270,13 @@ impl Config {
     /// A short stable hash of any serialisable part of a config, used to tell
     /// whether a stage's output was made from the same inputs.
     pub fn hash_of<T: Serialize>(part: &T) -> String {
-        let json = serde_json::to_vec(part).expect("config parts serialise");
-        let digest = Sha256::digest(&json);
-        digest.iter().take(8).map(|b| format!("{b:02x}")).collect()
+        hash_bytes(&serde_json::to_vec(part).expect("config parts serialise"))
     }
+}
+
+/// The id of a stage's input or output: the first 64 bits of its SHA-256, in hex.
+pub fn hash_bytes(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().take(8).map(|b| format!("{b:02x}")).collect()
 }
 
 #[cfg(test)]

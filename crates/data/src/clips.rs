@@ -46,11 +46,7 @@ pub fn split_clips(datasets: &[EpisodeDataset], frames: usize, stride: usize, he
 
 /// The frames of a clip, `frames × size × size × 3` u8.
 pub fn load_clip(datasets: &[EpisodeDataset], clip: ClipRef, frames: usize) -> Result<Vec<u8>, DatasetError> {
-    let ds = &datasets[clip.dataset];
-    let ep = ds.episode(clip.episode)?;
-    let size = ds.meta.spec.frame_size as usize;
-    let bytes = size * size * 3;
-    Ok(ep.frames[clip.start * bytes..(clip.start + frames) * bytes].to_vec())
+    datasets[clip.dataset].frames(clip.episode, clip.start, frames)
 }
 
 #[cfg(test)]

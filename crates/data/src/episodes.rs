@@ -8,7 +8,10 @@
 //!   `[steps + episodes, size, size, 3]` and `actions` f32 `[steps, dims]`.
 //!
 //! An episode of T actions has T + 1 frames: frame t is what the robot saw
-//! before action t, frame T what it saw at the end. Shards are written
+//! before action t, frame T what it saw at the end. Actionless videos (human
+//! clips, `action_dims = 0`) keep the same layout: an episode of F frames has
+//! `length = F - 1` and its `actions` array is `[steps, 0]`, so readers of
+//! frames never need to know whether actions exist. Shards are written
 //! atomically before `meta.json` names them, and `meta.json` says `complete`
 //! only once the writer finished, so an interrupted writer never leaves a
 //! dataset that looks complete, and a new writer can resume it.
@@ -123,8 +126,11 @@ pub struct EpisodeWriter {
     dir: PathBuf,
     meta: Meta,
     pending: Vec<Episode>,
-    /// Episodes per shard.
+    pending_bytes: usize,
+    /// A shard is written once it holds this many episodes...
     pub shard_episodes: usize,
+    /// ... or this many frame bytes (long actionless videos: few episodes, many frames).
+    pub shard_bytes: usize,
 }
 
 impl EpisodeWriter {
@@ -152,11 +158,15 @@ impl EpisodeWriter {
             }
             let meta = Meta { schema: SCHEMA_VERSION, spec, action_bounds: vec![], episodes: vec![], shards: 0, complete: false };
             std::fs::create_dir_all(dir).map_err(io(dir))?;
-            let w = Self { dir: dir.to_path_buf(), meta, pending: vec![], shard_episodes: 16 };
+            let w = Self::new(dir, meta);
             w.write_meta()?;
             return Ok(w);
         };
-        Ok(Self { dir: dir.to_path_buf(), meta, pending: vec![], shard_episodes: 16 })
+        Ok(Self::new(dir, meta))
+    }
+
+    fn new(dir: &Path, meta: Meta) -> Self {
+        Self { dir: dir.to_path_buf(), meta, pending: vec![], pending_bytes: 0, shard_episodes: 16, shard_bytes: usize::MAX }
     }
 
     /// Episodes already on disk (to skip when resuming).
@@ -173,7 +183,8 @@ impl EpisodeWriter {
     pub fn push(&mut self, episode: Episode) -> Result<(), DatasetError> {
         let size = self.meta.spec.frame_size as usize;
         let dims = self.meta.spec.action_dims as usize;
-        let steps = episode.actions.len() / dims.max(1);
+        // Without actions the frames alone say how long the episode is.
+        let steps = if dims == 0 { (episode.frames.len() / (size * size * 3)).max(1) - 1 } else { episode.actions.len() / dims };
         if episode.actions.len() != steps * dims || episode.frames.len() != (steps + 1) * size * size * 3 {
             return Err(invalid(
                 &self.dir,
@@ -184,8 +195,9 @@ impl EpisodeWriter {
                 ),
             ));
         }
+        self.pending_bytes += episode.frames.len();
         self.pending.push(episode);
-        if self.pending.len() >= self.shard_episodes {
+        if self.pending.len() >= self.shard_episodes || self.pending_bytes >= self.shard_bytes {
             self.flush()?;
         }
         Ok(())
@@ -198,34 +210,41 @@ impl EpisodeWriter {
         }
         let size = self.meta.spec.frame_size as usize;
         let dims = self.meta.spec.action_dims as usize;
+        let frame_bytes = size * size * 3;
         let shard = self.meta.shards;
         let mut frames = Vec::new();
         let mut actions = Vec::new();
         let mut records = Vec::new();
+        // Steps come from the frames (push checked they agree with the
+        // actions), which also holds for actionless episodes.
+        let mut steps = 0usize;
+        self.pending_bytes = 0;
         for e in self.pending.drain(..) {
+            let length = e.frames.len() / frame_bytes - 1;
             records.push(EpisodeRecord {
                 task: e.task,
                 instruction: e.instruction,
                 slot: e.slot,
                 seed: e.seed,
                 success: e.success,
-                length: (e.actions.len() / dims) as u32,
+                length: length as u32,
                 shard,
-                offset: (actions.len() / dims) as u64,
+                offset: steps as u64,
             });
+            steps += length;
             frames.extend_from_slice(&e.frames);
             actions.extend_from_slice(&e.actions);
         }
-        let frame_rows = frames.len() / (size * size * 3);
+        let frame_rows = frames.len() / frame_bytes;
         let action_bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_le_bytes()).collect();
         let tensors = [
             ("frames", TensorView::new(Dtype::U8, vec![frame_rows, size, size, 3], &frames).expect("frame shape")),
-            ("actions", TensorView::new(Dtype::F32, vec![actions.len() / dims, dims], &action_bytes).expect("action shape")),
+            ("actions", TensorView::new(Dtype::F32, vec![steps, dims], &action_bytes).expect("action shape")),
         ];
         let bytes = safetensors::tensor::serialize(tensors, &None).map_err(|e| invalid(&self.dir, e.to_string()))?;
         let path = shard_path(&self.dir, shard);
         atomic::write(&path, &bytes).map_err(io(&path))?;
-        for chunk in actions.chunks(dims) {
+        for chunk in actions.chunks(dims.max(1)) {
             if self.meta.action_bounds.is_empty() {
                 self.meta.action_bounds = chunk.iter().map(|&a| [a, a]).collect();
             }
@@ -248,11 +267,32 @@ impl EpisodeWriter {
     }
 }
 
+/// The first frame row of each episode in its shard: its first action row
+/// plus one frame for each episode before it in that shard (each has one frame
+/// more than actions). Episodes are ranked by (offset, order in meta.json), so
+/// episodes without actions, which share an offset, keep their write order.
+fn first_frame_rows(episodes: &[EpisodeRecord]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..episodes.len()).collect();
+    order.sort_by_key(|&i| (episodes[i].shard, episodes[i].offset, i));
+    let mut rows = vec![0; episodes.len()];
+    let mut before_in_shard = 0;
+    for (k, &i) in order.iter().enumerate() {
+        if k > 0 && episodes[order[k - 1]].shard != episodes[i].shard {
+            before_in_shard = 0;
+        }
+        rows[i] = episodes[i].offset as usize + before_in_shard;
+        before_in_shard += 1;
+    }
+    rows
+}
+
 /// A complete dataset, opened for reading; shards are memory-mapped on first use.
 pub struct EpisodeDataset {
     pub dir: PathBuf,
     pub meta: Meta,
     shards: Mutex<HashMap<u32, std::sync::Arc<Mmap>>>,
+    /// Per episode, the row of its first frame in its shard.
+    first_rows: Vec<usize>,
 }
 
 /// One episode, borrowed from its mapped shard.
@@ -279,7 +319,8 @@ impl EpisodeDataset {
                 format!("is incomplete ({} episodes written); re-run the command that made it to resume", meta.episodes.len()),
             ));
         }
-        Ok(Self { dir: dir.to_path_buf(), meta, shards: Mutex::new(HashMap::new()) })
+        let first_rows = first_frame_rows(&meta.episodes);
+        Ok(Self { dir: dir.to_path_buf(), meta, shards: Mutex::new(HashMap::new()), first_rows })
     }
 
     pub fn len(&self) -> usize {
@@ -305,33 +346,41 @@ impl EpisodeDataset {
     }
 
     pub fn episode(&self, index: usize) -> Result<EpisodeView<'_>, DatasetError> {
-        let record =
-            self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))?;
-        let map = self.shard(record.shard)?;
-        let path = shard_path(&self.dir, record.shard);
-        let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
-        let (frames, actions) = (st.tensor("frames"), st.tensor("actions"));
-        let (frames, actions) = match (frames, actions) {
-            (Ok(f), Ok(a)) if f.dtype() == Dtype::U8 && a.dtype() == Dtype::F32 => (f, a),
-            _ => return Err(invalid(&path, "lacks u8 `frames` or f32 `actions`")),
-        };
-        let size = self.meta.spec.frame_size as usize;
+        let record = self.record(index)?;
+        let frames = self.frames(index, 0, record.length as usize + 1)?;
         let dims = self.meta.spec.action_dims as usize;
-        let frame_bytes = size * size * 3;
-        // Frames of earlier episodes in this shard: their lengths plus one each.
-        let before = self.meta.episodes.iter().filter(|e| e.shard == record.shard && e.offset < record.offset).count();
-        let f0 = (record.offset as usize + before) * frame_bytes;
-        let f1 = f0 + (record.length as usize + 1) * frame_bytes;
+        let (path, map) = (shard_path(&self.dir, record.shard), self.shard(record.shard)?);
+        let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
+        let actions = st.tensor("actions").ok().filter(|a| a.dtype() == Dtype::F32).ok_or_else(|| invalid(&path, "lacks f32 `actions`"))?;
         let a0 = record.offset as usize * dims * 4;
         let a1 = a0 + record.length as usize * dims * 4;
-        if frames.data().len() < f1 || actions.data().len() < a1 {
-            return Err(invalid(&path, "is shorter than meta.json says"));
-        }
+        let bytes = actions.data().get(a0..a1).ok_or_else(|| invalid(&path, "is shorter than meta.json says"))?;
         Ok(EpisodeView {
             record,
-            frames: frames.data()[f0..f1].to_vec(),
-            actions: actions.data()[a0..a1].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+            frames,
+            actions: bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
         })
+    }
+
+    fn record(&self, index: usize) -> Result<&EpisodeRecord, DatasetError> {
+        self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))
+    }
+
+    /// Frames `start..start + count` of episode `index`, `count × size × size × 3`
+    /// u8, copied from the mapped shard without reading the rest of the episode.
+    pub fn frames(&self, index: usize, start: usize, count: usize) -> Result<Vec<u8>, DatasetError> {
+        let record = self.record(index)?;
+        if start + count > record.length as usize + 1 {
+            return Err(invalid(&self.dir, format!("episode {index} has {} frames, not {}", record.length + 1, start + count)));
+        }
+        let (path, map) = (shard_path(&self.dir, record.shard), self.shard(record.shard)?);
+        let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
+        let frames = st.tensor("frames").ok().filter(|f| f.dtype() == Dtype::U8).ok_or_else(|| invalid(&path, "lacks u8 `frames`"))?;
+        let size = self.meta.spec.frame_size as usize;
+        let frame_bytes = size * size * 3;
+        let f0 = (self.first_rows[index] + start) * frame_bytes;
+        let bytes = frames.data().get(f0..f0 + count * frame_bytes).ok_or_else(|| invalid(&path, "is shorter than meta.json says"))?;
+        Ok(bytes.to_vec())
     }
 }
 
@@ -397,6 +446,9 @@ impl EpisodeDataset {
                 t.steps as f64 / t.episodes as f64,
                 t.max_length
             );
+        }
+        if m.spec.action_dims == 0 {
+            return s + "\nno actions (actionless video)\n";
         }
         s += "\naction ranges:\n";
         for (d, [lo, hi]) in m.action_bounds.iter().enumerate() {

@@ -3,12 +3,16 @@
 //! - [`atomic`]: files are written to a temporary name and renamed, so an
 //!   interrupted writer never leaves a file that looks complete;
 //! - [`actions`]: the per-dimension action tokenizer (quantile or uniform
-//!   bins, or the RLBench layout).
+//!   bins, or the RLBench layout);
+//! - [`episodes`]: frames + actions; [`tokens`]: the same as VQ-VAE codes and action bins.
 
 pub mod actions;
 pub mod atomic;
 pub mod clips;
 pub mod episodes;
+pub mod ingest;
+pub mod locate;
+pub mod tokens;
 pub mod visual;
 
 pub use actions::{ActionError, ActionTokenizer, DimBins, EpisodeActions};

@@ -28,19 +28,7 @@ pub fn find_python() -> PathBuf {
     if let Some(p) = std::env::var_os("VPDD_PYTHON") {
         return PathBuf::from(p);
     }
-    let mut starts: Vec<PathBuf> = std::env::current_dir().into_iter().collect();
-    if let Ok(exe) = std::env::current_exe() {
-        starts.push(exe);
-    }
-    for start in starts {
-        for dir in start.ancestors() {
-            let p = dir.join(".venv/bin/python");
-            if p.exists() {
-                return p;
-            }
-        }
-    }
-    PathBuf::from("python3")
+    vpdd_data::locate::in_project_venv("bin/python").unwrap_or_else(|| PathBuf::from("python3"))
 }
 
 impl SimProcess {

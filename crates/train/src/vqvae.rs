@@ -69,6 +69,37 @@ fn meta_path(out: &Path) -> PathBuf {
     out.join("vqvae.json")
 }
 
+/// A trained VQ-VAE loaded for encoding and decoding, with the hash of its weights file.
+pub struct TrainedVqVae {
+    pub vs: nn::VarStore,
+    pub model: VqVae,
+    pub meta: VqVaeCheckpoint,
+    /// The config the model was built from: `data` and `vqvae` from the checkpoint.
+    pub config: Config,
+    pub hash: String,
+    pub weights: PathBuf,
+}
+
+/// The VQ-VAE in checkpoint folder `dir` (as `vpdd vqvae train --out` wrote it).
+pub fn load_vqvae(dir: &Path, device: tch::Device) -> Result<TrainedVqVae> {
+    let meta_file = meta_path(dir);
+    let text = std::fs::read_to_string(&meta_file)
+        .with_context(|| format!("{}: no VQ-VAE checkpoint there (train one with `vpdd vqvae train`)", meta_file.display()))?;
+    let meta: VqVaeCheckpoint =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a VQ-VAE checkpoint description", meta_file.display()))?;
+    let mut config = Config::load(vpdd_config::DEFAULT_PRESET)?;
+    config.data = meta.data.clone();
+    config.vqvae = meta.vqvae.clone();
+    let weights = weights_path(dir);
+    let bytes = std::fs::read(&weights).with_context(|| format!("{}: cannot read the VQ-VAE weights", weights.display()))?;
+    let hash = vpdd_config::hash_bytes(&bytes);
+    drop(bytes);
+    let mut vs = nn::VarStore::new(device);
+    let model = VqVae::new(&vs.root(), &config);
+    load_checkpoint(&mut vs, &weights)?;
+    Ok(TrainedVqVae { vs, model, meta, config, hash, weights })
+}
+
 fn batch(datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, size: i64) -> Result<Tensor> {
     let mut bytes = Vec::new();
     for &c in clips {
@@ -162,7 +193,13 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
         save_checkpoint(vs, &weights_path(&opts.out))?;
         let meta = VqVaeCheckpoint { step, data: c.data.clone(), vqvae: c.vqvae.clone() };
         vpdd_data::atomic::write(&meta_path(&opts.out), serde_json::to_string_pretty(&meta)?.as_bytes())?;
-        Ok(())
+        crate::curves::plot_metrics(
+            &opts.out.join("metrics.jsonl"),
+            &opts.out.join("curves.png"),
+            &format!("VQ-VAE `{}`", c.name),
+            &["loss", "psnr", "held_out_psnr", "held_out_codes_used"],
+            &["loss"],
+        )
     };
     let b = c.vqvae.batch_size as i64;
     let mut last = None;

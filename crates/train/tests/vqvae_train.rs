@@ -103,3 +103,79 @@ fn loss_falls_and_training_resumes_from_the_checkpoint() {
     std::fs::remove_dir_all(data).unwrap();
     std::fs::remove_dir_all(out).unwrap();
 }
+
+#[test]
+fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
+    use vpdd_data::tokens::{clip_ending_at, TokenDataset};
+    use vpdd_train::encode::{decode_codes, encode_clips, encode_dataset, is_up_to_date, EncodeOptions};
+    use vpdd_train::vqvae::load_vqvae;
+    tch::manual_seed(1);
+    let data = tmp("enc-data");
+    square_dataset(&data, 3);
+    let ckpt = tmp("enc-ckpt");
+    let mut train = VqVaeTrain {
+        datasets: vec![data.clone()],
+        out: ckpt.clone(),
+        config: config(20),
+        resume: false,
+        held_out: 0.0,
+        eval_every: 10,
+        checkpoint_every: 10,
+        progress: false,
+    };
+    train_vqvae(&train).unwrap();
+    assert!(ckpt.join("curves.png").is_file(), "training draws its curves");
+    let vq = load_vqvae(&ckpt, tch::Device::Cpu).unwrap();
+    let tokens = tmp("enc-tokens");
+    let mut opts = EncodeOptions {
+        source: data.clone(),
+        out: tokens.clone(),
+        stride: 1,
+        pad_start: true,
+        batch: 5,
+        actions: vpdd_config::Config::preset("micro").unwrap().actions,
+        action_tokenizer: None,
+        progress: false,
+    };
+    opts.actions.dims = 1;
+    encode_dataset(&opts, &vq).unwrap();
+    assert!(is_up_to_date(&opts, &vq));
+    let ds = TokenDataset::open(&tokens).unwrap();
+    ds.require_vqvae(&vq.hash, &vq.weights).unwrap();
+    assert_eq!(ds.len(), 3);
+    let source = vpdd_data::EpisodeDataset::open(&data).unwrap();
+    let l = ds.meta.tokens_per_clip();
+    let frame_bytes = 16 * 16 * 3;
+    for e in 0..3 {
+        let ep = ds.episode(e).unwrap();
+        assert_eq!(ep.record.clips, 13, "a clip ending at each of the 13 frames");
+        assert_eq!(ep.video.len(), 13 * l);
+        assert_eq!(ep.actions.len(), 12, "one bin per action step and dim");
+        // The stored codes are those of the clips, cut with zero-filled history.
+        let frames = source.episode(e).unwrap().frames;
+        for c in [0usize, 2, 12] {
+            let clip = clip_ending_at(&frames, frame_bytes, c, 4);
+            assert_eq!(encode_clips(&vq, &clip).unwrap(), ep.video[c * l..(c + 1) * l], "episode {e} clip {c}");
+        }
+        let decoded = decode_codes(&vq, &ep.video[..l]).unwrap();
+        assert_eq!(decoded.len(), 4 * frame_bytes);
+        let x = vpdd_train::clips_to_tensor(&decoded, 1, 4, 16);
+        assert_eq!(vpdd_train::tensor_to_clips(&x), decoded, "u8 → tensor → u8 is exact");
+    }
+    assert!(tokens.join("actions.json").is_file());
+
+    // Another checkpoint: its hash differs, and the old tokens are refused by name.
+    train.resume = true;
+    train.config = config(30);
+    train_vqvae(&train).unwrap();
+    let newer = load_vqvae(&ckpt, tch::Device::Cpu).unwrap();
+    assert_ne!(newer.hash, vq.hash);
+    assert!(!is_up_to_date(&opts, &newer));
+    let e = ds.require_vqvae(&newer.hash, &newer.weights).unwrap_err().to_string();
+    assert!(e.contains(&vq.hash) && e.contains(&newer.hash) && e.contains("vpdd vqvae encode"), "{e}");
+    opts.stride = 0;
+    assert!(encode_dataset(&opts, &newer).unwrap_err().to_string().contains("--stride"));
+    for d in [data, ckpt, tokens] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}

@@ -118,3 +118,43 @@ fn episode_that_does_not_fit_the_spec_is_refused() {
     assert!(w.push(e).is_err());
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn actionless_episodes_round_trip_and_read_frame_ranges() {
+    let dir = tmp("actionless");
+    let mut s = spec();
+    s.action_dims = 0;
+    let mut w = EpisodeWriter::create_or_resume(&dir, s).unwrap();
+    w.shard_episodes = usize::MAX;
+    w.shard_bytes = 2 * 6 * 48; // two 6-frame episodes per shard
+    // frame f of episode e is filled with 10·e + f
+    let eps: Vec<Episode> = (0..5u32)
+        .map(|e| Episode {
+            task: "human".into(),
+            slot: e,
+            frames: (0..6).flat_map(|f| vec![(10 * e + f) as u8; 48]).collect(),
+            ..Default::default()
+        })
+        .collect();
+    for e in &eps {
+        w.push(e.clone()).unwrap();
+    }
+    let mut bad = eps[0].clone();
+    bad.frames.truncate(47);
+    assert!(w.push(bad).is_err(), "a partial frame is refused");
+    assert!(w.push(Episode { actions: vec![1.0], ..eps[0].clone() }).is_err(), "actions in an actionless dataset are refused");
+    let meta = w.finish().unwrap();
+    assert_eq!(meta.shards, 3);
+    assert!(meta.action_bounds.is_empty());
+    let ds = EpisodeDataset::open(&dir).unwrap();
+    for (i, e) in eps.iter().enumerate() {
+        let v = ds.episode(i).unwrap();
+        assert_eq!(v.record.length, 5);
+        assert_eq!(v.frames, e.frames, "episode {i}");
+        assert!(v.actions.is_empty());
+        assert_eq!(ds.frames(i, 2, 3).unwrap(), e.frames[2 * 48..5 * 48]);
+    }
+    let err = ds.frames(1, 4, 3).unwrap_err().to_string();
+    assert!(err.contains("has 6 frames"), "{err}");
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -1,0 +1,415 @@
+//! Token datasets: the clips of an episode dataset as VQ-VAE codes (u16),
+//! with each episode's actions as bins of the action tokenizer.
+//!
+//! A token dataset is a folder:
+//! - `tokens.json`: schema, the hash of the VQ-VAE checkpoint that made the
+//!   codes, the source dataset, the code grid and the clip layout, one record
+//!   per episode;
+//! - `tokens-NNNNN.safetensors`: `video` u16 `[clips, t·h·w]` (codes in
+//!   row-major (t, h, w)) and, for datasets with actions, `actions` u16
+//!   `[steps, dims]` (bins, 0..J*-1 per dimension);
+//! - `actions.json`: the action tokenizer the bins come from (robot data only).
+//!
+//! Clip c of an episode holds the `clip_frames` frames that end at frame
+//! `first_end + c·stride`; with `pad_start` the first clips reach before the
+//! episode's start and are zero-filled there, as the policy's history is at
+//! the start of an episode. The writer works in a `.partial` folder and
+//! renames it into place when done, so a dataset that opens is complete.
+
+use crate::atomic;
+use crate::episodes::DatasetError;
+use memmap2::Mmap;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+pub const TOKEN_SCHEMA: u32 = 1;
+
+fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
+    DatasetError::Invalid { path: path.display().to_string(), reason: reason.into() }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
+    move |source| DatasetError::Io { path: path.display().to_string(), source }
+}
+
+/// How clips are cut from an episode's frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ClipLayout {
+    pub clip_frames: u32,
+    pub stride: u32,
+    /// Clips end at every `stride`-th frame from frame 0 (zero-filled before
+    /// the start) instead of from frame `clip_frames - 1`.
+    pub pad_start: bool,
+}
+
+impl ClipLayout {
+    pub fn first_end(&self) -> usize {
+        if self.pad_start {
+            0
+        } else {
+            self.clip_frames as usize - 1
+        }
+    }
+
+    /// The frames each clip ends at, for an episode of `frames` frames.
+    pub fn clip_ends(&self, frames: usize) -> impl Iterator<Item = usize> {
+        (self.first_end()..frames).step_by(self.stride as usize)
+    }
+
+    /// The clip `gap` frames after clip `c` (rounded up to whole strides),
+    /// held at the episode's last clip.
+    pub fn clip_after(&self, c: usize, gap: usize, clips: usize) -> usize {
+        (c + gap.div_ceil(self.stride as usize)).min(clips.saturating_sub(1))
+    }
+}
+
+/// The `clip_frames` frames ending at frame `end` (`frames` is the episode's
+/// `n × frame_bytes` bytes), zero-filled before the episode's first frame.
+pub fn clip_ending_at(frames: &[u8], frame_bytes: usize, end: usize, clip_frames: usize) -> Vec<u8> {
+    let mut clip = vec![0u8; clip_frames * frame_bytes];
+    for i in 0..clip_frames {
+        if let Some(f) = (end + i + 1).checked_sub(clip_frames) {
+            clip[i * frame_bytes..(i + 1) * frame_bytes].copy_from_slice(&frames[f * frame_bytes..(f + 1) * frame_bytes]);
+        }
+    }
+    clip
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TokenEpisode {
+    pub task: String,
+    pub instruction: String,
+    /// Index of the episode in the source dataset.
+    pub source_episode: u32,
+    pub clips: u32,
+    /// Action steps (0 for actionless data).
+    pub steps: u32,
+    pub shard: u32,
+    pub clip_offset: u64,
+    pub step_offset: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TokenMeta {
+    pub schema: u32,
+    /// Hash of the VQ-VAE checkpoint (weights file) that made the codes.
+    pub vqvae_hash: String,
+    /// The episode dataset the clips come from, as given to the encoder.
+    pub source: String,
+    /// Hash of the source's `meta.json` when it was encoded.
+    pub source_hash: String,
+    /// (t, h, w) of each clip's code grid.
+    pub grid: [u32; 3],
+    pub codebook_size: u32,
+    pub layout: ClipLayout,
+    pub frame_size: u32,
+    pub action_dims: u32,
+    /// Bins per action dimension (J*), 0 without actions.
+    pub action_bins: u32,
+    pub episodes: Vec<TokenEpisode>,
+    pub shards: u32,
+}
+
+impl TokenMeta {
+    pub fn tokens_per_clip(&self) -> usize {
+        self.grid.iter().map(|&g| g as usize).product()
+    }
+}
+
+/// One episode's tokens, as the encoder produces them.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TokenEpisodeData {
+    pub task: String,
+    pub instruction: String,
+    pub source_episode: u32,
+    /// `clips × tokens_per_clip`.
+    pub video: Vec<u16>,
+    /// `steps × action_dims`.
+    pub actions: Vec<u16>,
+}
+
+fn meta_path(dir: &Path) -> PathBuf {
+    dir.join("tokens.json")
+}
+
+fn shard_path(dir: &Path, shard: u32) -> PathBuf {
+    dir.join(format!("tokens-{shard:05}.safetensors"))
+}
+
+pub fn partial_dir(dir: &Path) -> PathBuf {
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    dir.with_file_name(format!("{name}.partial"))
+}
+
+fn u16_bytes(v: &[u16]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// Writes a token dataset shard by shard into `DIR.partial`, then renames it to `DIR`.
+pub struct TokenWriter {
+    dir: PathBuf,
+    partial: PathBuf,
+    meta: TokenMeta,
+    pending: Vec<TokenEpisodeData>,
+    pending_tokens: usize,
+    /// Tokens per shard before it is written out.
+    pub shard_tokens: usize,
+}
+
+impl TokenWriter {
+    /// `meta` without episodes; an old `.partial` folder is discarded.
+    pub fn create(dir: &Path, mut meta: TokenMeta) -> Result<Self, DatasetError> {
+        let partial = partial_dir(dir);
+        if partial.exists() {
+            std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
+        }
+        std::fs::create_dir_all(&partial).map_err(io(&partial))?;
+        meta.episodes.clear();
+        meta.shards = 0;
+        Ok(Self { dir: dir.to_path_buf(), partial, meta, pending: Vec::new(), pending_tokens: 0, shard_tokens: 8 << 20 })
+    }
+
+    pub fn push(&mut self, episode: TokenEpisodeData) -> Result<(), DatasetError> {
+        let (l, d) = (self.meta.tokens_per_clip(), self.meta.action_dims as usize);
+        if episode.video.len() % l != 0 || (d == 0 && !episode.actions.is_empty()) || (d > 0 && episode.actions.len() % d != 0) {
+            return Err(invalid(&self.dir, format!("episode {}: ragged tokens", episode.source_episode)));
+        }
+        self.pending_tokens += episode.video.len() + episode.actions.len();
+        self.pending.push(episode);
+        if self.pending_tokens >= self.shard_tokens {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), DatasetError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let (l, d) = (self.meta.tokens_per_clip(), self.meta.action_dims as usize);
+        let shard = self.meta.shards;
+        let (mut video, mut actions) = (Vec::new(), Vec::new());
+        for e in self.pending.drain(..) {
+            self.meta.episodes.push(TokenEpisode {
+                task: e.task,
+                instruction: e.instruction,
+                source_episode: e.source_episode,
+                clips: (e.video.len() / l) as u32,
+                steps: if d == 0 { 0 } else { (e.actions.len() / d) as u32 },
+                shard,
+                clip_offset: (video.len() / l) as u64,
+                step_offset: if d == 0 { 0 } else { (actions.len() / d) as u64 },
+            });
+            video.extend(e.video);
+            actions.extend(e.actions);
+        }
+        self.pending_tokens = 0;
+        let (vb, ab) = (u16_bytes(&video), u16_bytes(&actions));
+        let mut tensors = vec![("video", TensorView::new(Dtype::U16, vec![video.len() / l, l], &vb).expect("video shape"))];
+        if d > 0 {
+            tensors.push(("actions", TensorView::new(Dtype::U16, vec![actions.len() / d, d], &ab).expect("action shape")));
+        }
+        let bytes = safetensors::tensor::serialize(tensors, &None).map_err(|e| invalid(&self.partial, e.to_string()))?;
+        let path = shard_path(&self.partial, shard);
+        atomic::write(&path, &bytes).map_err(io(&path))?;
+        self.meta.shards += 1;
+        Ok(())
+    }
+
+    /// Writes the last shard and `tokens.json`, then moves the folder into place
+    /// (replacing an older dataset there).
+    pub fn finish(mut self, extra_files: &[(&str, Vec<u8>)]) -> Result<TokenMeta, DatasetError> {
+        self.flush()?;
+        for (name, bytes) in extra_files {
+            let path = self.partial.join(name);
+            atomic::write(&path, bytes).map_err(io(&path))?;
+        }
+        let path = meta_path(&self.partial);
+        atomic::write(&path, &serde_json::to_vec_pretty(&self.meta).expect("meta serialises")).map_err(io(&path))?;
+        if self.dir.exists() {
+            std::fs::remove_dir_all(&self.dir).map_err(io(&self.dir))?;
+        }
+        std::fs::rename(&self.partial, &self.dir).map_err(io(&self.dir))?;
+        Ok(self.meta)
+    }
+}
+
+/// A token dataset opened for reading; shards are memory-mapped.
+pub struct TokenDataset {
+    pub dir: PathBuf,
+    pub meta: TokenMeta,
+    shards: Vec<Mmap>,
+}
+
+/// One episode's tokens.
+pub struct TokenEpisodeView<'a> {
+    pub record: &'a TokenEpisode,
+    /// `clips × tokens_per_clip`.
+    pub video: Vec<u16>,
+    /// `steps × action_dims`.
+    pub actions: Vec<u16>,
+}
+
+fn read_u16(t: &TensorView, from: usize, to: usize) -> Vec<u16> {
+    t.data()[2 * from..2 * to].chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect()
+}
+
+impl TokenDataset {
+    pub fn open(dir: &Path) -> Result<Self, DatasetError> {
+        let path = meta_path(dir);
+        if !path.is_file() {
+            let why = if partial_dir(dir).exists() {
+                "has no tokens.json: its encoding was interrupted (a .partial folder is beside it); re-run `vpdd vqvae encode`"
+            } else {
+                "has no tokens.json: not a vpdd token dataset (make one with `vpdd vqvae encode`)"
+            };
+            return Err(invalid(dir, why));
+        }
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        let meta: TokenMeta = serde_json::from_slice(&bytes).map_err(|e| invalid(&path, format!("not a token dataset description: {e}")))?;
+        if meta.schema != TOKEN_SCHEMA {
+            return Err(invalid(&path, format!("schema {} (this vpdd reads token schema {TOKEN_SCHEMA})", meta.schema)));
+        }
+        let mut shards = Vec::new();
+        for s in 0..meta.shards {
+            let p = shard_path(dir, s);
+            let file = File::open(&p).map_err(io(&p))?;
+            // SAFETY: shards are written once (temp file + rename) and never modified in place.
+            let map = unsafe { Mmap::map(&file) }.map_err(io(&p))?;
+            SafeTensors::deserialize(&map).map_err(|e| invalid(&p, format!("not a readable token shard: {e:?}")))?;
+            shards.push(map);
+        }
+        let ds = Self { dir: dir.to_path_buf(), meta, shards };
+        for i in 0..ds.meta.episodes.len() {
+            ds.episode(i)?;
+        }
+        Ok(ds)
+    }
+
+    /// Refuses tokens made by another VQ-VAE checkpoint than `hash` (the one at `checkpoint`).
+    pub fn require_vqvae(&self, hash: &str, checkpoint: &Path) -> Result<(), DatasetError> {
+        if self.meta.vqvae_hash != hash {
+            return Err(invalid(
+                &self.dir,
+                format!(
+                    "its tokens were made by VQ-VAE checkpoint {}, not by {} ({}); re-encode with `vpdd vqvae encode`",
+                    self.meta.vqvae_hash,
+                    hash,
+                    checkpoint.display()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn len(&self) -> usize {
+        self.meta.episodes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.meta.episodes.is_empty()
+    }
+
+    pub fn episode(&self, index: usize) -> Result<TokenEpisodeView<'_>, DatasetError> {
+        let record = self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))?;
+        let path = shard_path(&self.dir, record.shard);
+        let map = self.shards.get(record.shard as usize).ok_or_else(|| invalid(&path, "missing shard"))?;
+        let st = SafeTensors::deserialize(map).map_err(|e| invalid(&path, format!("{e:?}")))?;
+        let (l, d) = (self.meta.tokens_per_clip(), self.meta.action_dims as usize);
+        let video = st.tensor("video").map_err(|_| invalid(&path, "lacks `video`"))?;
+        let (c0, c1) = (record.clip_offset as usize * l, (record.clip_offset + record.clips as u64) as usize * l);
+        if video.dtype() != Dtype::U16 || video.data().len() < 2 * c1 {
+            return Err(invalid(&path, "its `video` is not u16 or shorter than tokens.json says"));
+        }
+        let actions = if d == 0 {
+            Vec::new()
+        } else {
+            let a = st.tensor("actions").map_err(|_| invalid(&path, "lacks `actions`"))?;
+            let (s0, s1) = (record.step_offset as usize * d, (record.step_offset + record.steps as u64) as usize * d);
+            if a.dtype() != Dtype::U16 || a.data().len() < 2 * s1 {
+                return Err(invalid(&path, "its `actions` are not u16 or shorter than tokens.json says"));
+            }
+            read_u16(&a, s0, s1)
+        };
+        Ok(TokenEpisodeView { record, video: read_u16(&video, c0, c1), actions })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta(dims: u32) -> TokenMeta {
+        TokenMeta {
+            schema: TOKEN_SCHEMA,
+            vqvae_hash: "abc".into(),
+            source: "demos".into(),
+            source_hash: "s".into(),
+            grid: [1, 2, 2],
+            codebook_size: 8,
+            layout: ClipLayout { clip_frames: 4, stride: 1, pad_start: true },
+            frame_size: 8,
+            action_dims: dims,
+            action_bins: if dims == 0 { 0 } else { 5 },
+            episodes: vec![],
+            shards: 0,
+        }
+    }
+
+    #[test]
+    fn round_trip_across_shards_and_stale_checkpoint_is_refused() {
+        let dir = std::env::temp_dir().join(format!("vpdd-tokens-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        for dims in [0u32, 2] {
+            let mut w = TokenWriter::create(&dir, meta(dims)).unwrap();
+            w.shard_tokens = 10;
+            let eps: Vec<TokenEpisodeData> = (0..5u16)
+                .map(|e| TokenEpisodeData {
+                    task: format!("t{e}"),
+                    instruction: "i".into(),
+                    source_episode: e as u32,
+                    video: (0..4 * (e + 1)).map(|x| x * 10 + e).collect(),
+                    actions: if dims == 0 { vec![] } else { (0..2 * e).collect() },
+                })
+                .collect();
+            for e in &eps {
+                w.push(e.clone()).unwrap();
+            }
+            assert!(TokenDataset::open(&dir).is_err() || dims == 2, "nothing is in place before finish");
+            let m = w.finish(&[]).unwrap();
+            assert!(m.shards > 1);
+            let ds = TokenDataset::open(&dir).unwrap();
+            assert!(!partial_dir(&dir).exists());
+            for (i, e) in eps.iter().enumerate() {
+                let v = ds.episode(i).unwrap();
+                assert_eq!((&v.video, &v.actions, &v.record.task), (&e.video, &e.actions, &e.task));
+                assert_eq!(v.record.clips as usize, i + 1);
+            }
+            ds.require_vqvae("abc", Path::new("x")).unwrap();
+            let err = ds.require_vqvae("def", Path::new("ckpt")).unwrap_err().to_string();
+            assert!(err.contains("made by VQ-VAE checkpoint abc, not by def (ckpt)"), "{err}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+        let err = TokenDataset::open(&dir).err().unwrap().to_string();
+        assert!(err.contains("not a vpdd token dataset"), "{err}");
+    }
+
+    #[test]
+    fn clips_end_at_each_stride_and_are_zero_filled_before_the_start() {
+        let frames: Vec<u8> = (1..=6).collect(); // 6 frames of 1 byte
+        assert_eq!(clip_ending_at(&frames, 1, 0, 4), vec![0, 0, 0, 1]);
+        assert_eq!(clip_ending_at(&frames, 1, 2, 4), vec![0, 1, 2, 3]);
+        assert_eq!(clip_ending_at(&frames, 1, 5, 4), vec![3, 4, 5, 6]);
+        let padded = ClipLayout { clip_frames: 4, stride: 1, pad_start: true };
+        assert_eq!(padded.clip_ends(6).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4, 5]);
+        let strided = ClipLayout { clip_frames: 4, stride: 8, pad_start: false };
+        assert_eq!(strided.clip_ends(20).collect::<Vec<_>>(), vec![3, 11, 19]);
+        assert_eq!(padded.clip_after(1, 20, 6), 5);
+        assert_eq!(padded.clip_after(1, 3, 6), 4);
+        assert_eq!(strided.clip_after(0, 20, 3), 2, "20 frames = 3 strides of 8, held at the last clip");
+    }
+}

@@ -1,0 +1,130 @@
+//! Training curves as PNG: one panel per metric of a `metrics.jsonl`, against the step.
+
+use anyhow::{Context, Result};
+use plotters::prelude::*;
+use std::path::Path;
+use std::sync::OnceLock;
+
+/// System font files tried in turn for the plots' text; plotters' pure-Rust
+/// text rendering needs the font's bytes, and no font ships with a crate.
+const FONT_FILES: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+];
+
+/// Registers a sans-serif font once; false when none was found (plots then have no text).
+fn have_font() -> bool {
+    static FONT: OnceLock<bool> = OnceLock::new();
+    *FONT.get_or_init(|| {
+        for f in FONT_FILES {
+            if let Ok(bytes) = std::fs::read(f) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return true;
+                }
+            }
+        }
+        tracing::warn!("no TrueType font found in {FONT_FILES:?}: curves are drawn without labels");
+        false
+    })
+}
+
+/// `(step, value)` series of the named fields; rows without a field are skipped.
+pub fn read_series(jsonl: &Path, fields: &[&str]) -> Result<Vec<Vec<(f64, f64)>>> {
+    let text = std::fs::read_to_string(jsonl).with_context(|| format!("{}: cannot read metrics", jsonl.display()))?;
+    let mut series = vec![Vec::new(); fields.len()];
+    for (n, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let row: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{}: line {}: not JSON", jsonl.display(), n + 1))?;
+        let Some(step) = row.get("step").and_then(|s| s.as_f64()) else { continue };
+        for (s, f) in series.iter_mut().zip(fields) {
+            if let Some(v) = row.get(*f).and_then(|v| v.as_f64()).filter(|v| v.is_finite()) {
+                s.push((step, v));
+            }
+        }
+    }
+    Ok(series)
+}
+
+/// Draws one panel per field of `jsonl` into `png` (log scale for the fields in `log_fields`).
+pub fn plot_metrics(jsonl: &Path, png: &Path, title: &str, fields: &[&str], log_fields: &[&str]) -> Result<()> {
+    let series = read_series(jsonl, fields)?;
+    let text = have_font();
+    let (w, h) = (420 * fields.len() as u32, 340);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let root = if text { root.titled(title, ("sans-serif", 20))? } else { root };
+        for ((panel, points), field) in root.split_evenly((1, fields.len())).iter().zip(&series).zip(fields) {
+            draw_panel(panel, points, field, log_fields.contains(field), text)?;
+        }
+        root.present()?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).expect("buffer size");
+    vpdd_data::visual::save_png(&img, png).with_context(|| format!("{}: cannot write", png.display()))
+}
+
+type Panel<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+fn draw_panel(panel: &Panel, points: &[(f64, f64)], field: &str, log: bool, text: bool) -> Result<()> {
+    if points.is_empty() {
+        return Ok(());
+    }
+    let x1 = points.iter().map(|p| p.0).fold(1.0, f64::max);
+    let x0 = points.iter().map(|p| p.0).fold(x1, f64::min).min(x1 - 1.0);
+    let (lo, hi) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let mut chart = ChartBuilder::on(panel);
+    chart.margin(12);
+    if text {
+        chart.caption(field, ("sans-serif", 16)).x_label_area_size(30).y_label_area_size(55);
+    }
+    let line = LineSeries::new(points.iter().copied(), BLUE.stroke_width(1));
+    if log && lo > 0.0 {
+        let mut c = chart.build_cartesian_2d(x0..x1, (lo * 0.9..hi * 1.1).log_scale())?;
+        if text {
+            c.configure_mesh().x_desc("step").draw()?;
+        }
+        c.draw_series(line)?;
+    } else {
+        let pad = ((hi - lo) * 0.05).max(1e-9);
+        let mut c = chart.build_cartesian_2d(x0..x1, lo - pad..hi + pad)?;
+        if text {
+            c.configure_mesh().x_desc("step").draw()?;
+        }
+        c.draw_series(line)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plots_each_field_and_skips_rows_without_it() {
+        let dir = std::env::temp_dir().join(format!("vpdd-curves-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let jsonl = dir.join("m.jsonl");
+        let rows: String = (1..=50)
+            .map(|s| {
+                if s % 10 == 0 {
+                    format!("{{\"step\":{s},\"loss\":{},\"psnr\":{}}}\n", 1.0 / s as f64, s)
+                } else {
+                    format!("{{\"step\":{s},\"loss\":{}}}\n", 1.0 / s as f64)
+                }
+            })
+            .collect();
+        std::fs::write(&jsonl, rows).unwrap();
+        let series = read_series(&jsonl, &["loss", "psnr"]).unwrap();
+        assert_eq!((series[0].len(), series[1].len()), (50, 5));
+        assert_eq!(series[1][2], (30.0, 30.0));
+        let png = dir.join("c.png");
+        plot_metrics(&jsonl, &png, "t", &["loss", "psnr"], &["loss"]).unwrap();
+        let img = image::open(&png).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (840, 340));
+        let blue = img.pixels().filter(|p| p[2] > 200 && p[0] < 80 && p[1] < 80).count();
+        assert!(blue > 200, "the curves are drawn ({blue} blue pixels)");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

@@ -1,0 +1,172 @@
+//! `vpdd vqvae encode`: an episode dataset → a token dataset (every clip as
+//! VQ-VAE codes; robot actions as bins of a tokenizer fitted on the demos).
+//! Episodes are read, encoded and written one at a time, so memory stays flat
+//! whatever the dataset's size.
+
+use crate::vqvae::TrainedVqVae;
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use tch::Tensor;
+use vpdd_config::ActionConfig;
+use vpdd_data::tokens::{clip_ending_at, ClipLayout, TokenDataset, TokenEpisodeData, TokenMeta, TokenWriter, TOKEN_SCHEMA};
+use vpdd_data::{ActionTokenizer, EpisodeActions, EpisodeDataset};
+
+pub struct EncodeOptions {
+    pub source: PathBuf,
+    pub out: PathBuf,
+    /// Clip stride in frames: 1 for robot demos (a history clip at every step).
+    pub stride: u32,
+    /// Zero-filled clips at the episode's start, as the policy sees them.
+    pub pad_start: bool,
+    /// Clips per encoder call.
+    pub batch: usize,
+    /// How actions are binned; an existing tokenizer to reuse instead of fitting one.
+    pub actions: ActionConfig,
+    pub action_tokenizer: Option<PathBuf>,
+    pub progress: bool,
+}
+
+pub fn source_hash(source: &Path) -> Result<String> {
+    let meta = source.join("meta.json");
+    Ok(vpdd_config::hash_bytes(&std::fs::read(&meta).with_context(|| format!("{}: cannot read", meta.display()))?))
+}
+
+/// Whether `out` already holds the tokens that `opts` would write with `vqvae`.
+pub fn is_up_to_date(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> bool {
+    match (TokenDataset::open(&opts.out), source_hash(&opts.source)) {
+        (Ok(ds), Ok(h)) => {
+            ds.meta.vqvae_hash == vqvae.hash
+                && ds.meta.source_hash == h
+                && ds.meta.layout == ClipLayout { clip_frames: vqvae.config.data.clip_frames, stride: opts.stride, pad_start: opts.pad_start }
+        }
+        _ => false,
+    }
+}
+
+fn fit_actions(opts: &EncodeOptions, ds: &EpisodeDataset) -> Result<Option<ActionTokenizer>> {
+    let dims = ds.meta.spec.action_dims as usize;
+    if dims == 0 {
+        return Ok(None);
+    }
+    if let Some(path) = &opts.action_tokenizer {
+        let t = ActionTokenizer::load(path)?;
+        if t.dims.len() != dims {
+            bail!("{}: action tokenizer of {} dims, dataset {} has {dims}", path.display(), t.dims.len(), ds.dir.display());
+        }
+        return Ok(Some(t));
+    }
+    if opts.actions.layout != vpdd_config::ActionLayout::Bins {
+        bail!("only actions.layout = \"bins\" can be fitted on a dataset; give --action-tokenizer for other layouts");
+    }
+    let views: Vec<_> = (0..ds.len()).map(|i| ds.episode(i)).collect::<Result<_, _>>()?;
+    let names: Vec<String> = views.iter().map(|v| format!("{} #{}", v.record.task, v.record.slot)).collect();
+    let episodes: Vec<EpisodeActions> = views.iter().zip(&names).map(|(v, n)| EpisodeActions { name: n, actions: &v.actions }).collect();
+    let mut t = ActionTokenizer::fit(opts.actions.binning, opts.actions.bins as usize, dims, &episodes)?;
+    t.fitted_on = ds.dir.display().to_string();
+    Ok(Some(t))
+}
+
+/// Codes `[clips, t·h·w]` of every clip of one episode.
+fn encode_episode(vqvae: &TrainedVqVae, frames: &[u8], layout: ClipLayout, batch: usize, bar: &ProgressBar) -> Result<Vec<u16>> {
+    let c = &vqvae.config.data;
+    let frame_bytes = (c.frame_size as usize).pow(2) * 3;
+    let ends: Vec<usize> = layout.clip_ends(frames.len() / frame_bytes).collect();
+    let mut codes = Vec::new();
+    for chunk in ends.chunks(batch.max(1)) {
+        let clips: Vec<u8> = chunk.iter().flat_map(|&e| clip_ending_at(frames, frame_bytes, e, c.clip_frames as usize)).collect();
+        codes.extend(encode_clips(vqvae, &clips)?);
+        bar.inc(chunk.len() as u64);
+    }
+    Ok(codes)
+}
+
+/// Encodes `opts.source` into `opts.out` and returns what it wrote.
+pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<TokenMeta> {
+    let ds = EpisodeDataset::open(&opts.source)?;
+    let data = &vqvae.config.data;
+    if ds.meta.spec.frame_size != data.frame_size {
+        bail!(
+            "dataset {} has {s}×{s} frames; the VQ-VAE in {} was trained on {f}×{f}",
+            ds.dir.display(),
+            vqvae.weights.display(),
+            s = ds.meta.spec.frame_size,
+            f = data.frame_size
+        );
+    }
+    if opts.stride == 0 {
+        bail!("--stride must be at least 1");
+    }
+    let layout = ClipLayout { clip_frames: data.clip_frames, stride: opts.stride, pad_start: opts.pad_start };
+    let tokenizer = fit_actions(opts, &ds)?;
+    let grid = vqvae.config.token_grid();
+    let meta = TokenMeta {
+        schema: TOKEN_SCHEMA,
+        vqvae_hash: vqvae.hash.clone(),
+        source: opts.source.display().to_string(),
+        source_hash: source_hash(&opts.source)?,
+        grid,
+        codebook_size: vqvae.config.vqvae.codebook_size,
+        layout,
+        frame_size: data.frame_size,
+        action_dims: ds.meta.spec.action_dims,
+        action_bins: tokenizer.as_ref().map_or(0, |t| t.vocab_size() as u32),
+        episodes: vec![],
+        shards: 0,
+    };
+    let frame_bytes = (data.frame_size as usize).pow(2) * 3;
+    let total: u64 = (0..ds.len()).map(|i| layout.clip_ends(ds.meta.episodes[i].length as usize + 1).count() as u64).sum();
+    let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("encode [{bar:30}] {pos}/{len} clips ({per_sec}, eta {eta})")?.progress_chars("=> "));
+    let mut writer = TokenWriter::create(&opts.out, meta)?;
+    for i in 0..ds.len() {
+        let ep = ds.episode(i)?;
+        debug_assert_eq!(ep.frames.len() % frame_bytes, 0);
+        let video = encode_episode(vqvae, &ep.frames, layout, opts.batch, &bar)?;
+        let actions = match &tokenizer {
+            Some(t) => t.encode_episode(&EpisodeActions { name: &ep.record.task, actions: &ep.actions })?,
+            None => Vec::new(),
+        };
+        writer.push(TokenEpisodeData {
+            task: ep.record.task.clone(),
+            instruction: ep.record.instruction.clone(),
+            source_episode: i as u32,
+            video,
+            actions,
+        })?;
+    }
+    bar.finish_and_clear();
+    let extra = match &tokenizer {
+        Some(t) => vec![("actions.json", serde_json::to_vec_pretty(t)?)],
+        None => vec![],
+    };
+    Ok(writer.finish(&extra)?)
+}
+
+/// Frames `n × T × S × S × 3` (u8) of the clips whose codes are `codes` (`n × t·h·w`).
+pub fn decode_codes(vqvae: &TrainedVqVae, codes: &[u16]) -> Result<Vec<u8>> {
+    let [t, h, w] = vqvae.model.grid();
+    let l = (t * h * w) as usize;
+    if codes.is_empty() || codes.len() % l != 0 {
+        bail!("{} codes are not whole clips of {t}×{h}×{w}", codes.len());
+    }
+    let _guard = tch::no_grad_guard();
+    let ids: Vec<i64> = codes.iter().map(|&c| c as i64).collect();
+    let codes = Tensor::from_slice(&ids).view([-1, t, h, w]).to_device(vqvae.vs.device());
+    let mut frames = Vec::with_capacity(codes.size()[0] as usize * l);
+    for chunk in codes.split(32, 0) {
+        frames.extend(crate::tensor_to_clips(&vqvae.model.decode(&chunk)?));
+    }
+    Ok(frames)
+}
+
+/// Codes (`n × t·h·w`) of clips given as frames `n × T × S × S × 3` (u8).
+pub fn encode_clips(vqvae: &TrainedVqVae, clips: &[u8]) -> Result<Vec<u16>> {
+    let d = &vqvae.config.data;
+    let (f, s) = (d.clip_frames as i64, d.frame_size as i64);
+    let n = clips.len() as i64 / (f * s * s * 3);
+    let _guard = tch::no_grad_guard();
+    let x = crate::clips_to_tensor(clips, n, f, s).to_device(vqvae.vs.device());
+    let z = vqvae.model.encode(&x)?.flatten(0, -1).to_device(tch::Device::Cpu);
+    Ok(Vec::<i64>::try_from(&z)?.into_iter().map(|v| v as u16).collect())
+}
