@@ -31,7 +31,8 @@ impl IngestBench {
         ensure!(self.repeats >= 1 && self.jobs.iter().all(|&j| j >= 1), "--repeats and --jobs must be at least 1");
         let dir = match &self.dir {
             Some(d) => d.clone(),
-            None => vpdd_data::locate::in_project_venv("share/vpdd/videos").context("no sample videos in .venv/share/vpdd/videos: run scripts/setup.sh, or give DIR")?,
+            None => vpdd_data::locate::in_project_venv("share/vpdd/videos")
+                .context("no sample videos in .venv/share/vpdd/videos: run scripts/setup.sh, or give DIR")?,
         };
         let config = vpdd_config::Config::preset(vpdd_config::DEFAULT_PRESET)?;
         println!("ingest of {} at {}×{} (median of {} runs)", dir.display(), self.size, self.size, self.repeats);

@@ -21,7 +21,8 @@ pub struct EncoderArgs {
 
 impl EncoderArgs {
     pub fn load(&self) -> Result<TextEncoder> {
-        let choice = EncoderChoice { clip_weights: self.clip.clone(), clip_tokenizer: self.clip_tokenizer.clone(), minilm_dir: self.minilm.clone() };
+        let choice =
+            EncoderChoice { clip_weights: self.clip.clone(), clip_tokenizer: self.clip_tokenizer.clone(), minilm_dir: self.minilm.clone() };
         Ok(TextEncoder::from_config_or_default(&choice)?)
     }
 }

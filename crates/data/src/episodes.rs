@@ -355,11 +355,7 @@ impl EpisodeDataset {
         let a0 = record.offset as usize * dims * 4;
         let a1 = a0 + record.length as usize * dims * 4;
         let bytes = actions.data().get(a0..a1).ok_or_else(|| invalid(&path, "is shorter than meta.json says"))?;
-        Ok(EpisodeView {
-            record,
-            frames,
-            actions: bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
-        })
+        Ok(EpisodeView { record, frames, actions: bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect() })
     }
 
     fn record(&self, index: usize) -> Result<&EpisodeRecord, DatasetError> {

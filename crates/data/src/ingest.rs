@@ -316,7 +316,8 @@ fn ffmpeg_args(path: &Path, size: u32, fps: Option<f64>, threads: usize) -> Vec<
         "{}scale={size}:{size}:force_original_aspect_ratio=increase:flags=area,crop={size}:{size}",
         fps.map(|f| format!("fps={f},")).unwrap_or_default()
     );
-    let mut args: Vec<std::ffi::OsString> = ["-nostdin", "-hide_banner", "-v", "error", "-threads", &threads.to_string(), "-i"].map(Into::into).into();
+    let mut args: Vec<std::ffi::OsString> =
+        ["-nostdin", "-hide_banner", "-v", "error", "-threads", &threads.to_string(), "-i"].map(Into::into).into();
     args.push(path.into());
     args.extend(["-map", "0:v:0", "-an", "-sn", "-dn", "-vf", &filter].map(Into::into));
     if fps.is_none() {
@@ -394,7 +395,8 @@ fn decode_video(job: &Job, out: &SyncSender<Event>) {
         text.lines().map(str::trim).filter(|l| !l.is_empty()).last().unwrap_or("").to_string()
     });
     let mut stdout = child.0.stdout.take().expect("piped");
-    let mut cutter = ClipCutter::new(frame_bytes, opts.clip_frames, opts.clip_stride, opts.static_threshold, opts.max_episode_clips, job.first_frame);
+    let mut cutter =
+        ClipCutter::new(frame_bytes, opts.clip_frames, opts.clip_stride, opts.static_threshold, opts.max_episode_clips, job.first_frame);
     let mut frame = vec![0u8; frame_bytes];
     let mut frames = 0u64;
     let episode = |(start, frames): (usize, Vec<u8>)| {
@@ -473,10 +475,8 @@ fn sha256_hex(bytes: &[u8]) -> String {
 /// resumed run with other settings, other captions or another set of videos
 /// is refused.
 fn dataset_spec(opts: &IngestOptions, root: &Path, videos: &[PathBuf], captions_sha: Option<String>) -> DatasetSpec {
-    let listing: String = videos
-        .iter()
-        .map(|v| format!("{}\t{}\n", caption_keys(root, v)[0], std::fs::metadata(v).map(|m| m.len()).unwrap_or(0)))
-        .collect();
+    let listing: String =
+        videos.iter().map(|v| format!("{}\t{}\n", caption_keys(root, v)[0], std::fs::metadata(v).map(|m| m.len()).unwrap_or(0))).collect();
     DatasetSpec {
         producer: PRODUCER.into(),
         frame_size: opts.frame_size,
@@ -516,14 +516,20 @@ pub fn ingest_videos(opts: &IngestOptions) -> Result<IngestSummary, IngestError>
     if opts.clip_frames < 2 || opts.clip_stride < opts.clip_frames {
         return Err(IngestError::Videos {
             path: opts.videos.display().to_string(),
-            reason: format!("clips of {} frames every {} frames: need 2 or more frames and a stride no shorter than a clip", opts.clip_frames, opts.clip_stride),
+            reason: format!(
+                "clips of {} frames every {} frames: need 2 or more frames and a stride no shorter than a clip",
+                opts.clip_frames, opts.clip_stride
+            ),
         });
     }
     check_ffmpeg(&opts.ffmpeg)?;
     let root = opts.videos.as_path();
     let (videos, other_files) = find_videos(root)?;
     if videos.is_empty() {
-        return Err(IngestError::Videos { path: root.display().to_string(), reason: format!("holds no video files ({})", VIDEO_EXTENSIONS.join(", ")) });
+        return Err(IngestError::Videos {
+            path: root.display().to_string(),
+            reason: format!("holds no video files ({})", VIDEO_EXTENSIONS.join(", ")),
+        });
     }
     let (captions, captions_sha) = match &opts.captions {
         Some(p) => read_captions(p).map(|(map, sha)| (map, Some(sha)))?,
@@ -533,7 +539,8 @@ pub fn ingest_videos(opts: &IngestOptions) -> Result<IngestSummary, IngestError>
         .iter()
         .map(|v| caption_keys(root, v).iter().find_map(|k| captions.get(k)).map_or(opts.default_instruction.as_str(), String::as_str))
         .collect();
-    let used: std::collections::HashSet<&String> = videos.iter().flat_map(|v| caption_keys(root, v)).filter_map(|k| captions.get_key_value(&k).map(|(k, _)| k)).collect();
+    let used: std::collections::HashSet<&String> =
+        videos.iter().flat_map(|v| caption_keys(root, v)).filter_map(|k| captions.get_key_value(&k).map(|(k, _)| k)).collect();
 
     let spec = dataset_spec(opts, root, &videos, captions_sha);
     let mut writer = EpisodeWriter::create_or_resume(&opts.out, spec)?;
@@ -630,7 +637,12 @@ pub fn ingest_videos(opts: &IngestOptions) -> Result<IngestSummary, IngestError>
                 window.lock().unwrap().1 = k + 1;
                 moved.notify_all();
                 bar.inc(1);
-                bar.set_message(format!("{} clips kept, {} dropped, {} problems", summary.clips_kept, summary.clips_dropped, summary.problems.len()));
+                bar.set_message(format!(
+                    "{} clips kept, {} dropped, {} problems",
+                    summary.clips_kept,
+                    summary.clips_dropped,
+                    summary.problems.len()
+                ));
             }
             Ok(())
         })();

@@ -28,7 +28,8 @@ fn options(videos: &Path, out: &Path) -> IngestOptions {
 }
 
 fn sample_videos() -> PathBuf {
-    vpdd_data::locate::in_project_venv("share/vpdd/videos").expect("sample videos: run scripts/setup.sh (it unpacks them into .venv/share/vpdd/videos)")
+    vpdd_data::locate::in_project_venv("share/vpdd/videos")
+        .expect("sample videos: run scripts/setup.sh (it unpacks them into .venv/share/vpdd/videos)")
 }
 
 /// Background level of frame `f` of the synthetic video: frames 16..24 are

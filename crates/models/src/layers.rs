@@ -22,13 +22,179 @@ impl SelfAttention {
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.forward_masked(x, false)
+    }
+
+    /// With `causal`, position i attends to positions ≤ i only.
+    pub fn forward_masked(&self, x: &Tensor, causal: bool) -> Tensor {
         let (n, l, c) = x.size3().expect("[N, L, C]");
+        let qkv = self.qkv.forward(x).view([n, l, 3, self.heads, c / self.heads]).permute([2, 0, 3, 1, 4]);
+        self.out.forward(&attend(&qkv.get(0), &qkv.get(1), &qkv.get(2), causal))
+    }
+}
+
+/// Scaled dot-product attention of heads `[N, heads, Lq, dh]` over `[N, heads, Lk, dh]`,
+/// returned with the heads merged: `[N, Lq, heads·dh]`.
+pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Tensor {
+    let (n, heads, lq, dh) = q.size4().expect("[N, heads, L, dh]");
+    let y = Tensor::scaled_dot_product_attention(q, k, v, None::<&Tensor>, 0.0, causal, None, false);
+    y.transpose(1, 2).contiguous().view([n, lq, heads * dh])
+}
+
+/// Multi-head attention of queries `[N, Lq, C]` over a context `[N, Lk, C]`.
+#[derive(Debug)]
+pub struct CrossAttention {
+    q: nn::Linear,
+    kv: nn::Linear,
+    out: nn::Linear,
+    heads: i64,
+}
+
+impl CrossAttention {
+    pub fn new(vs: nn::Path, dim: i64, heads: i64) -> Self {
+        assert_eq!(dim % heads, 0, "attention width {dim} must be a multiple of its {heads} heads");
+        Self {
+            q: nn::linear(&vs / "q", dim, dim, Default::default()),
+            kv: nn::linear(&vs / "kv", dim, 2 * dim, Default::default()),
+            out: nn::linear(&vs / "out", dim, dim, Default::default()),
+            heads,
+        }
+    }
+
+    pub fn forward(&self, x: &Tensor, context: &Tensor) -> Tensor {
+        let (n, lq, c) = x.size3().expect("[N, Lq, C]");
+        let lk = context.size()[1];
         let dh = c / self.heads;
-        let qkv = self.qkv.forward(x).view([n, l, 3, self.heads, dh]).permute([2, 0, 3, 1, 4]);
-        let (q, k, v) = (qkv.get(0), qkv.get(1), qkv.get(2));
-        let att = (q.matmul(&k.transpose(-2, -1)) / (dh as f64).sqrt()).softmax(-1, Kind::Float);
-        let y = att.matmul(&v).transpose(1, 2).contiguous().view([n, l, c]);
-        self.out.forward(&y)
+        let q = self.q.forward(x).view([n, lq, self.heads, dh]).transpose(1, 2);
+        let kv = self.kv.forward(context).view([n, lk, 2, self.heads, dh]).permute([2, 0, 3, 1, 4]);
+        self.out.forward(&attend(&q, &kv.get(0), &kv.get(1), false))
+    }
+}
+
+/// Linear → activation → Linear.
+#[derive(Debug)]
+pub struct Mlp {
+    a: nn::Linear,
+    b: nn::Linear,
+    act: Activation,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    Gelu,
+    Mish,
+}
+
+impl Activation {
+    pub fn apply(self, x: &Tensor) -> Tensor {
+        match self {
+            Activation::Gelu => x.gelu("tanh"),
+            Activation::Mish => x.mish(),
+        }
+    }
+}
+
+impl Mlp {
+    pub fn new(vs: nn::Path, input: i64, hidden: i64, output: i64, act: Activation) -> Self {
+        Self { a: nn::linear(&vs / "a", input, hidden, Default::default()), b: nn::linear(&vs / "b", hidden, output, Default::default()), act }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        self.b.forward(&self.act.apply(&self.a.forward(x)))
+    }
+}
+
+/// A pre-LayerNorm transformer block: x + attn(LN x), then x + mlp(LN x).
+#[derive(Debug)]
+pub struct Block {
+    ln1: nn::LayerNorm,
+    attn: SelfAttention,
+    ln2: nn::LayerNorm,
+    mlp: Mlp,
+}
+
+impl Block {
+    pub fn new(vs: nn::Path, dim: i64, heads: i64, inner: i64) -> Self {
+        Self {
+            ln1: nn::layer_norm(&vs / "ln1", vec![dim], Default::default()),
+            attn: SelfAttention::new(&vs / "attn", dim, heads),
+            ln2: nn::layer_norm(&vs / "ln2", vec![dim], Default::default()),
+            mlp: Mlp::new(&vs / "mlp", dim, inner, dim, Activation::Gelu),
+        }
+    }
+
+    pub fn forward(&self, x: &Tensor, causal: bool) -> Tensor {
+        let x = x + self.attn.forward_masked(&self.ln1.forward(x), causal);
+        &x + self.mlp.forward(&self.ln2.forward(&x))
+    }
+}
+
+/// A pre-LayerNorm cross-attention block: queries attend to a context, then an MLP.
+#[derive(Debug)]
+pub struct CrossBlock {
+    ln_q: nn::LayerNorm,
+    ln_kv: nn::LayerNorm,
+    attn: CrossAttention,
+    ln2: nn::LayerNorm,
+    mlp: Mlp,
+}
+
+impl CrossBlock {
+    pub fn new(vs: nn::Path, dim: i64, heads: i64, inner: i64) -> Self {
+        Self {
+            ln_q: nn::layer_norm(&vs / "ln_q", vec![dim], Default::default()),
+            ln_kv: nn::layer_norm(&vs / "ln_kv", vec![dim], Default::default()),
+            attn: CrossAttention::new(&vs / "attn", dim, heads),
+            ln2: nn::layer_norm(&vs / "ln2", vec![dim], Default::default()),
+            mlp: Mlp::new(&vs / "mlp", dim, inner, dim, Activation::Gelu),
+        }
+    }
+
+    pub fn forward(&self, x: &Tensor, context: &Tensor) -> Tensor {
+        let x = x + self.attn.forward(&self.ln_q.forward(x), &self.ln_kv.forward(context));
+        &x + self.mlp.forward(&self.ln2.forward(&x))
+    }
+}
+
+/// The diffusion step k `[B]` as sinusoids (DDPM's), then a 2-layer Mish MLP.
+#[derive(Debug)]
+pub struct TimeEmbedding {
+    mlp: Mlp,
+    dim: i64,
+}
+
+impl TimeEmbedding {
+    pub fn new(vs: nn::Path, dim: i64) -> Self {
+        Self { mlp: Mlp::new(vs, dim, 4 * dim, dim, Activation::Mish), dim }
+    }
+
+    pub fn forward(&self, k: &Tensor) -> Tensor {
+        self.mlp.forward(&sinusoidal(k, self.dim))
+    }
+}
+
+/// `[B, dim]`: sin/cos of k at geometrically spaced frequencies 1 … 1/10000.
+pub fn sinusoidal(k: &Tensor, dim: i64) -> Tensor {
+    let half = dim / 2;
+    let freqs = (Tensor::arange(half, (Kind::Float, k.device())) * (-(10000f64.ln()) / (half - 1).max(1) as f64)).exp();
+    let args = k.to_kind(Kind::Float).unsqueeze(-1) * freqs.unsqueeze(0);
+    Tensor::cat(&[args.sin(), args.cos()], -1)
+}
+
+/// The instruction's sentence embedding: LayerNorm → Linear → Mish → Linear.
+#[derive(Debug)]
+pub struct LanguageEmbedding {
+    ln: nn::LayerNorm,
+    mlp: Mlp,
+}
+
+impl LanguageEmbedding {
+    pub fn new(vs: nn::Path, input: i64, dim: i64) -> Self {
+        Self { ln: nn::layer_norm(&vs / "ln", vec![input], Default::default()), mlp: Mlp::new(&vs / "mlp", input, dim, dim, Activation::Mish) }
+    }
+
+    pub fn forward(&self, l: &Tensor) -> Tensor {
+        self.mlp.forward(&self.ln.forward(l))
     }
 }
 

@@ -2,11 +2,18 @@
 //!
 //! - [`vqvae`]: the VideoGPT-style video VQ-VAE that maps 4-frame clips to a
 //!   grid of codebook indices and back;
-//! - [`layers`]: pieces several models share (multi-head and axial attention).
+//! - [`perceiver`]: p_θ1, the Perceiver video denoiser;
+//! - [`gpt2`]: p_θ2, the GPT2 action denoiser fed p_θ1's hidden states;
+//! - [`layers`]: pieces several models share (attention, blocks, embeddings).
 
+pub mod checkpoint;
+pub mod gpt2;
 pub mod layers;
+pub mod perceiver;
 pub mod vqvae;
 
+pub use gpt2::ActionDenoiser;
+pub use perceiver::{VideoDenoiser, VideoPrediction};
 pub use vqvae::{VqVae, VqVaeError};
 
 /// Small configs that tests of this and later crates share.
@@ -25,6 +32,31 @@ pub mod testing {
         c.vqvae.res_blocks = 1;
         c.vqvae.codebook_size = 32;
         c.vqvae.code_dim = 16;
+        c
+    }
+
+    /// [`small_vqvae_config`] with small denoisers: a 2×8×8 grid of 32 codes,
+    /// 2 action dims of 8 bins over a horizon of 2, 16 latents of width 32.
+    pub fn small_diffusion_config() -> Config {
+        let mut c = small_vqvae_config();
+        c.actions.dims = 2;
+        c.actions.bins = 8;
+        c.actions.horizon = 2;
+        c.video_model.latents = 16;
+        c.video_model.width = 32;
+        c.video_model.blocks = 1;
+        c.video_model.heads = 2;
+        c.action_model.layers = 2;
+        c.action_model.width = 32;
+        c.action_model.heads = 2;
+        c.action_model.inner = 64;
+        c.data.future_gap = 3;
+        for t in [&mut c.pretrain, &mut c.finetune] {
+            t.batch_size = 4;
+            t.lr = 1e-3;
+            t.steps = 6;
+            t.checkpoint_every = 3;
+        }
         c
     }
 }

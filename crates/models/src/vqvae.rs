@@ -6,7 +6,6 @@
 //! Clips are `[B, 3, T, H, W]` floats in [-0.5, 0.5]; codes are `[B, t, h, w]`
 //! indices into the J × d codebook.
 
-use std::path::Path;
 use tch::nn::{self, ModuleT};
 use tch::{Device, Kind, Tensor};
 use thiserror::Error;
@@ -18,8 +17,8 @@ pub enum VqVaeError {
     Shape { got: Vec<i64>, frames: i64, size: i64 },
     #[error("codes have shape {got:?}, the VQ-VAE decodes [batch, {t}, {h}, {w}] in 0..{codes}")]
     Codes { got: Vec<i64>, t: i64, h: i64, w: i64, codes: i64 },
-    #[error("VQ-VAE checkpoint {path}: {reason}")]
-    Checkpoint { path: String, reason: String },
+    #[error(transparent)]
+    Checkpoint(#[from] crate::checkpoint::CheckpointError),
 }
 
 /// VideoGPT scales the reconstruction MSE by the data variance of its clips.
@@ -360,30 +359,7 @@ impl VqVae {
     }
 }
 
-/// Saves `vs` as safetensors, atomically (temp file + rename).
-pub fn save_checkpoint(vs: &nn::VarStore, path: &Path) -> Result<(), VqVaeError> {
-    let err = |reason: String| VqVaeError::Checkpoint { path: path.display().to_string(), reason };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    // tch picks the format from the extension, so the temp name keeps it.
-    let tmp = path.with_file_name(format!(".{}.{}.tmp.safetensors", name, std::process::id()));
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
-    }
-    vs.save(&tmp).map_err(|e| err(e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        err(e.to_string())
-    })
-}
-
-/// Loads a checkpoint written by [`save_checkpoint`] into `vs`.
-pub fn load_checkpoint(vs: &mut nn::VarStore, path: &Path) -> Result<(), VqVaeError> {
-    let err = |reason: String| VqVaeError::Checkpoint { path: path.display().to_string(), reason };
-    if !path.is_file() {
-        return Err(err("no such file".into()));
-    }
-    vs.load(path).map_err(|e| err(format!("unreadable or from another model ({})", e.to_string().lines().next().unwrap_or(""))))
-}
+pub use crate::checkpoint::{load as load_checkpoint, save as save_checkpoint};
 
 /// The device a config asks for.
 pub fn device(config: &Config) -> Device {

@@ -34,7 +34,10 @@ pub fn embed_instructions(dataset_dir: &Path, encoder: &TextEncoder) -> Result<B
     Ok(embed_instructions_with_status(dataset_dir, encoder)?.0)
 }
 
-pub fn embed_instructions_with_status(dataset_dir: &Path, encoder: &TextEncoder) -> Result<(BTreeMap<String, Vec<f32>>, CacheUse), TextError> {
+pub fn embed_instructions_with_status(
+    dataset_dir: &Path,
+    encoder: &TextEncoder,
+) -> Result<(BTreeMap<String, Vec<f32>>, CacheUse), TextError> {
     let ds = EpisodeDataset::open(dataset_dir).map_err(|e| TextError::Encoder(e.to_string()))?;
     let instructions: Vec<String> = ds.meta.episodes.iter().map(|e| e.instruction.clone()).collect::<BTreeSet<_>>().into_iter().collect();
     let path = dataset_dir.join(CACHE_FILE);
@@ -69,8 +72,8 @@ fn read_cache(path: &Path, encoder: &str) -> Result<Option<(Vec<String>, Vec<Vec
     if made_by != encoder {
         return Err(format!("it was made by {made_by}, not {encoder}"));
     }
-    let instructions: Vec<String> =
-        serde_json::from_str(meta.get("instructions").map(String::as_str).unwrap_or("")).map_err(|e| format!("its instruction list is unreadable ({e})"))?;
+    let instructions: Vec<String> = serde_json::from_str(meta.get("instructions").map(String::as_str).unwrap_or(""))
+        .map_err(|e| format!("its instruction list is unreadable ({e})"))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| format!("unreadable ({e:?})"))?;
     let t = st.tensor("embeddings").map_err(|e| format!("no embeddings ({e:?})"))?;
     let &[n, dim] = t.shape() else { return Err("embeddings are not a matrix".into()) };

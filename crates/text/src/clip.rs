@@ -65,7 +65,10 @@ impl ClipText {
                 let p = format!("transformer.resblocks.{i}");
                 Ok(Block {
                     norm1: w.layer_norm(&format!("{p}.ln_1"), width, EPS)?,
-                    in_proj: Linear { weight: w.get(&format!("{p}.attn.in_proj_weight"), &[3 * width, width])?, bias: w.get(&format!("{p}.attn.in_proj_bias"), &[3 * width])? },
+                    in_proj: Linear {
+                        weight: w.get(&format!("{p}.attn.in_proj_weight"), &[3 * width, width])?,
+                        bias: w.get(&format!("{p}.attn.in_proj_bias"), &[3 * width])?,
+                    },
                     out_proj: w.linear(&format!("{p}.attn.out_proj"), width, width)?,
                     norm2: w.layer_norm(&format!("{p}.ln_2"), width, EPS)?,
                     fc: w.linear(&format!("{p}.mlp.c_fc"), 4 * width, width)?,

@@ -219,7 +219,9 @@ impl Weights {
     }
 
     fn any(&self, name: &str) -> Result<&Tensor, TextError> {
-        self.tensors.get(name).ok_or_else(|| file_error(&self.path, format!("has no tensor `{name}`: not the weights this encoder expects")))
+        self.tensors
+            .get(name)
+            .ok_or_else(|| file_error(&self.path, format!("has no tensor `{name}`: not the weights this encoder expects")))
     }
 
     /// Tensor `name`, which must have `shape`.
@@ -232,11 +234,18 @@ impl Weights {
     }
 
     pub fn linear(&self, prefix: &str, outputs: i64, inputs: i64) -> Result<Linear, TextError> {
-        Ok(Linear { weight: self.get(&format!("{prefix}.weight"), &[outputs, inputs])?, bias: self.get(&format!("{prefix}.bias"), &[outputs])? })
+        Ok(Linear {
+            weight: self.get(&format!("{prefix}.weight"), &[outputs, inputs])?,
+            bias: self.get(&format!("{prefix}.bias"), &[outputs])?,
+        })
     }
 
     pub fn layer_norm(&self, prefix: &str, width: i64, eps: f64) -> Result<LayerNorm, TextError> {
-        Ok(LayerNorm { weight: self.get(&format!("{prefix}.weight"), &[width])?, bias: self.get(&format!("{prefix}.bias"), &[width])?, eps })
+        Ok(LayerNorm {
+            weight: self.get(&format!("{prefix}.weight"), &[width])?,
+            bias: self.get(&format!("{prefix}.bias"), &[width])?,
+            eps,
+        })
     }
 }
 

@@ -49,10 +49,14 @@ struct BertConfig {
 impl MiniLm {
     pub fn load(dir: &Path) -> Result<Self, TextError> {
         let config_path = dir.join("config.json");
-        let text = std::fs::read_to_string(&config_path).map_err(|e| file_error(&config_path, format!("cannot read the MiniLM config: {e}")))?;
+        let text =
+            std::fs::read_to_string(&config_path).map_err(|e| file_error(&config_path, format!("cannot read the MiniLM config: {e}")))?;
         let c: BertConfig = serde_json::from_str(&text).map_err(|e| file_error(&config_path, format!("not a BERT config.json: {e}")))?;
         if c.hidden_act != "gelu" || c.hidden_size % c.num_attention_heads != 0 {
-            return Err(file_error(&config_path, format!("unsupported BERT ({} activation, {} wide, {} heads)", c.hidden_act, c.hidden_size, c.num_attention_heads)));
+            return Err(file_error(
+                &config_path,
+                format!("unsupported BERT ({} activation, {} wide, {} heads)", c.hidden_act, c.hidden_size, c.num_attention_heads),
+            ));
         }
         let mut hash = Sha256::new();
         let w = Weights::load(&dir.join("model.safetensors"), &mut hash)?;
@@ -108,7 +112,8 @@ impl MiniLm {
             x = l.out_norm.forward(&(&x + l.output.forward(&h)));
         }
         let mask = t.mask.unsqueeze(-1);
-        let pooled = (x * &mask).sum_dim_intlist([1i64].as_slice(), false, Kind::Float) / mask.sum_dim_intlist([1i64].as_slice(), false, Kind::Float).clamp_min(1e-9);
+        let pooled = (x * &mask).sum_dim_intlist([1i64].as_slice(), false, Kind::Float)
+            / mask.sum_dim_intlist([1i64].as_slice(), false, Kind::Float).clamp_min(1e-9);
         &pooled / pooled.norm_scalaropt_dim(2, [1], true).clamp_min(1e-12)
     }
 }

@@ -16,7 +16,14 @@ fn clip(dir: &std::path::Path, seed: i64) -> TextEncoder {
 fn embeddings_are_cached_per_encoder_and_recomputed_for_another() {
     let root = tmp("cache");
     let ds = root.join("ds");
-    let spec = DatasetSpec { producer: "t".into(), frame_size: 2, camera: "c".into(), tasks: vec!["a".into()], action_dims: 0, settings: serde_json::json!({}) };
+    let spec = DatasetSpec {
+        producer: "t".into(),
+        frame_size: 2,
+        camera: "c".into(),
+        tasks: vec!["a".into()],
+        action_dims: 0,
+        settings: serde_json::json!({}),
+    };
     let mut w = EpisodeWriter::create_or_resume(&ds, spec).unwrap();
     for instruction in ["open the door", "close the drawer", "open the door"] {
         w.push(Episode { task: "a".into(), instruction: instruction.into(), frames: vec![0; 12 * 2], ..Default::default() }).unwrap();

@@ -98,7 +98,11 @@ fn missing_or_wrong_weights_are_clear_errors_naming_the_file() {
     let e = load_error(minilm(&dir));
     assert!(e.contains("model.safetensors") && e.contains("embeddings.word_embeddings.weight"), "{e}");
 
-    let clip = |w: &Path, t: Option<&Path>| EncoderChoice { clip_weights: Some(w.to_path_buf()), clip_tokenizer: t.map(Path::to_path_buf), ..Default::default() };
+    let clip = |w: &Path, t: Option<&Path>| EncoderChoice {
+        clip_weights: Some(w.to_path_buf()),
+        clip_tokenizer: t.map(Path::to_path_buf),
+        ..Default::default()
+    };
     let e = load_error(clip(&default_minilm_dir().unwrap().join("model.safetensors"), None));
     assert!(e.contains("model.safetensors") && e.contains("token_embedding.weight"), "{e}");
     let weights = write_tiny_clip(&dir, 1);

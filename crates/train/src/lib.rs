@@ -1,8 +1,12 @@
 //! The training loops, one per stage: each streams its data, logs JSONL
 //! metrics, writes atomic checkpoints and resumes from the last one.
 
+pub mod batches;
 pub mod curves;
 pub mod encode;
+pub mod finetune;
+pub mod pretrain;
+pub mod stage;
 pub mod vqvae;
 
 /// Clips `frames × size × size × 3` u8, several back to back, as the

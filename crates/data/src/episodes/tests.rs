@@ -127,7 +127,7 @@ fn actionless_episodes_round_trip_and_read_frame_ranges() {
     let mut w = EpisodeWriter::create_or_resume(&dir, s).unwrap();
     w.shard_episodes = usize::MAX;
     w.shard_bytes = 2 * 6 * 48; // two 6-frame episodes per shard
-    // frame f of episode e is filled with 10·e + f
+                                // frame f of episode e is filled with 10·e + f
     let eps: Vec<Episode> = (0..5u32)
         .map(|e| Episode {
             task: "human".into(),

@@ -6,8 +6,23 @@ use std::path::{Path, PathBuf};
 use tch::{Kind, Tensor};
 
 /// Words of the tiny CLIP's vocabulary; end-of-text is the highest id, as in CLIP's BPE.
-pub const WORDS: &[&str] =
-    &["<unk>", "open", "the", "door", "pull", "close", "drawer", "pick", "up", "red", "cup", ",", "please", "<|startoftext|>", "<|endoftext|>"];
+pub const WORDS: &[&str] = &[
+    "<unk>",
+    "open",
+    "the",
+    "door",
+    "pull",
+    "close",
+    "drawer",
+    "pick",
+    "up",
+    "red",
+    "cup",
+    ",",
+    "please",
+    "<|startoftext|>",
+    "<|endoftext|>",
+];
 pub const WIDTH: i64 = 128;
 pub const LAYERS: i64 = 2;
 pub const CONTEXT: i64 = 16;

@@ -1,0 +1,111 @@
+//! p_θ1, the video denoiser (the paper's §3.2 and Appendix A.2/A.3): a
+//! Perceiver that reads [language, timestep, history clip, noisy future clip]
+//! and gives x̃0's logits over the J video codes at the future positions.
+//!
+//! Tokens are embedded through the frozen VQ-VAE codebook vectors, so codes
+//! that look alike start alike; action and [MASK] ids embed to zero (the
+//! official code). The four parts are conditioned multiplicatively on the
+//! timestep, h = LN(h_t ⊙ [h_l, h_t, h_x, h_y] + E_pos), read into N latents by
+//! one cross-attention, refined by self-attention blocks, and read back out to
+//! the input positions by a second cross-attention. The hidden states at the
+//! future positions are z, what p_θ2 is fed.
+
+use crate::layers::{Activation, Block, CrossBlock, LanguageEmbedding, Mlp, TimeEmbedding};
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+use vpdd_config::Config;
+
+#[derive(Debug)]
+pub struct VideoDenoiser {
+    /// `[J, d]`, the VQ-VAE's code vectors (a buffer, never trained).
+    codebook: Tensor,
+    time: TimeEmbedding,
+    language: LanguageEmbedding,
+    history: Mlp,
+    future: Mlp,
+    position: Tensor,
+    ln_in: nn::LayerNorm,
+    latents: Tensor,
+    read_in: CrossBlock,
+    blocks: Vec<Block>,
+    read_out: CrossBlock,
+    ln_out: nn::LayerNorm,
+    head: nn::Linear,
+    tokens: i64,
+    width: i64,
+}
+
+/// What p_θ1 gives for a batch.
+pub struct VideoPrediction {
+    /// `[B, L, J]`: x̃0's logits at the future clip's positions.
+    pub logits: Tensor,
+    /// `[B, L, W]`: z, the hidden states there.
+    pub hidden: Tensor,
+}
+
+impl VideoDenoiser {
+    /// p_θ1 of `config.video_model` for clips of `config.token_grid()`, over
+    /// the VQ-VAE codebook `codebook` `[J, d]` and sentence embeddings of `language_dim`.
+    pub fn new(vs: &nn::Path, config: &Config, codebook: &Tensor, language_dim: i64) -> Self {
+        let m = &config.video_model;
+        let (w, heads) = (m.width as i64, m.heads as i64);
+        let (j, d) = codebook.size2().expect("codebook [J, d]");
+        assert_eq!(j, config.vqvae.codebook_size as i64, "codebook rows vs vqvae.codebook_size");
+        let tokens = config.tokens_per_clip() as i64;
+        let mut buffer = vs.zeros_no_train("codebook", &[j, d]);
+        tch::no_grad(|| buffer.copy_(codebook));
+        let init = nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        Self {
+            codebook: buffer,
+            time: TimeEmbedding::new(vs / "time", w),
+            language: LanguageEmbedding::new(vs / "language", language_dim, w),
+            history: Mlp::new(vs / "history", d, w, w, Activation::Mish),
+            future: Mlp::new(vs / "future", d, w, w, Activation::Mish),
+            position: vs.var("position", &[2 + 2 * tokens, w], init),
+            ln_in: nn::layer_norm(vs / "ln_in", vec![w], Default::default()),
+            latents: vs.var("latents", &[m.latents as i64, w], init),
+            read_in: CrossBlock::new(vs / "read_in", w, heads, 4 * w),
+            blocks: (0..m.blocks).map(|i| Block::new(vs / "blocks" / i, w, heads, 4 * w)).collect(),
+            read_out: CrossBlock::new(vs / "read_out", w, heads, 4 * w),
+            ln_out: nn::layer_norm(vs / "ln_out", vec![w], Default::default()),
+            head: nn::linear(vs / "head", w, j, Default::default()),
+            tokens,
+            width: w,
+        }
+    }
+
+    pub fn width(&self) -> i64 {
+        self.width
+    }
+
+    /// Code vectors of ids `[B, L]`; ids ≥ J (action bins, [MASK]) give zeros.
+    fn code_vectors(&self, ids: &Tensor) -> Tensor {
+        let j = self.codebook.size()[0];
+        let is_code = ids.lt(j);
+        let safe = ids.where_self(&is_code, &ids.zeros_like());
+        let v = self.codebook.index_select(0, &safe.flatten(0, -1)).view([ids.size()[0], ids.size()[1], -1]);
+        v * is_code.unsqueeze(-1).to_kind(Kind::Float)
+    }
+
+    /// x̃0's logits and z for the noisy future clip `x_k` `[B, L]` (unified
+    /// ids) at steps `k` `[B]`, given the history clip's codes `[B, L]` and the
+    /// instruction embeddings `[B, D_l]`.
+    pub fn forward(&self, history: &Tensor, x_k: &Tensor, k: &Tensor, language: &Tensor) -> VideoPrediction {
+        let b = x_k.size()[0];
+        assert_eq!(x_k.size(), [b, self.tokens], "noisy future tokens [B, L]");
+        assert_eq!(history.size(), [b, self.tokens], "history tokens [B, L]");
+        let h_t = self.time.forward(k).unsqueeze(1);
+        let h_l = self.language.forward(language).unsqueeze(1);
+        let h_x = self.history.forward(&self.code_vectors(history));
+        let h_y = self.future.forward(&self.code_vectors(x_k));
+        let parts = Tensor::cat(&[h_l, h_t.shallow_clone(), h_x, h_y], 1);
+        let h = self.ln_in.forward(&(parts * &h_t + &self.position));
+        let mut latents = self.read_in.forward(&self.latents.unsqueeze(0).expand([b, -1, -1], false), &h);
+        for block in &self.blocks {
+            latents = block.forward(&latents, false);
+        }
+        let out = self.ln_out.forward(&self.read_out.forward(&h, &latents));
+        let hidden = out.narrow(1, 2 + self.tokens, self.tokens);
+        VideoPrediction { logits: self.head.forward(&hidden), hidden }
+    }
+}

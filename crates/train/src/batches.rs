@@ -1,0 +1,149 @@
+//! Training batches drawn from token datasets: (history clip, future clip,
+//! instruction, and for robot data the next H actions), read through the
+//! memory-mapped shards one episode at a time.
+
+use anyhow::{bail, Context, Result};
+use std::collections::BTreeMap;
+use tch::{Device, Kind, Tensor};
+use vpdd_data::tokens::TokenDataset;
+use vpdd_data::ActionTokenizer;
+
+/// Sentence embeddings of every instruction the stage meets.
+#[derive(Debug, Clone)]
+pub struct Instructions {
+    /// The encoder that made them (a checkpoint records it; the policy must use the same).
+    pub encoder: String,
+    pub dim: i64,
+    pub table: BTreeMap<String, Vec<f32>>,
+}
+
+impl Instructions {
+    /// `[B, dim]` embeddings of `texts`.
+    pub fn batch(&self, texts: &[&str], device: Device) -> Result<Tensor> {
+        let mut flat: Vec<f32> = Vec::with_capacity(texts.len() * self.dim as usize);
+        for t in texts {
+            flat.extend(self.table.get(*t).with_context(|| format!("no embedding for the instruction \"{t}\""))?);
+        }
+        Ok(Tensor::from_slice(&flat).view([texts.len() as i64, self.dim]).to_device(device))
+    }
+}
+
+/// One training example: clip `clip` of episode `episode` of dataset `dataset`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Item {
+    pub dataset: usize,
+    pub episode: usize,
+    pub clip: usize,
+}
+
+/// A batch on `device`: history and future codes `[B, L]`, instruction
+/// embeddings `[B, D_l]`, and (robot data) action bins `[B, H·D]`.
+pub struct Batch {
+    pub history: Tensor,
+    pub future: Tensor,
+    pub language: Tensor,
+    pub actions: Option<Tensor>,
+}
+
+/// Every clip of every episode (pre-training: robot and actionless alike).
+pub fn all_clips(datasets: &[TokenDataset]) -> Vec<Item> {
+    let mut items = Vec::new();
+    for (d, ds) in datasets.iter().enumerate() {
+        for (e, rec) in ds.meta.episodes.iter().enumerate() {
+            items.extend((0..rec.clips as usize).map(|clip| Item { dataset: d, episode: e, clip }));
+        }
+    }
+    items
+}
+
+/// The clips at which the robot acts (fine-tuning): clip c must end at frame
+/// c (stride 1, zero-filled start) so that action c is the one taken there.
+pub fn acting_clips(datasets: &[TokenDataset]) -> Result<Vec<Item>> {
+    let mut items = Vec::new();
+    for (d, ds) in datasets.iter().enumerate() {
+        let l = ds.meta.layout;
+        if ds.meta.action_dims == 0 {
+            bail!("token dataset {} has no actions: fine-tuning needs robot demos", ds.dir.display());
+        }
+        if l.stride != 1 || !l.pad_start {
+            bail!("token dataset {}: fine-tuning needs a clip at every step; re-encode it with --stride 1 (and without --no-pad-start)", ds.dir.display());
+        }
+        for (e, rec) in ds.meta.episodes.iter().enumerate() {
+            items.extend((0..(rec.steps as usize).min(rec.clips as usize)).map(|clip| Item { dataset: d, episode: e, clip }));
+        }
+    }
+    Ok(items)
+}
+
+/// `batch` items drawn uniformly with torch's generator.
+pub fn draw(items: &[Item], batch: usize) -> Vec<Item> {
+    let idx = Vec::<i64>::try_from(Tensor::randint(items.len() as i64, [batch as i64], (Kind::Int64, Device::Cpu))).expect("indices");
+    idx.into_iter().map(|i| items[i as usize]).collect()
+}
+
+/// The batch of `items`; the target is the clip `gap` frames after the
+/// history, and actions (when `horizon` > 0) the next `horizon` steps padded
+/// at the episode's end with `pad` (the bins of a zero action).
+pub fn make_batch(
+    datasets: &[TokenDataset],
+    items: &[Item],
+    instructions: &Instructions,
+    gap: usize,
+    horizon: usize,
+    pad: &[u16],
+    device: Device,
+) -> Result<Batch> {
+    let l = datasets[0].meta.tokens_per_clip();
+    let (mut history, mut future, mut actions) = (Vec::new(), Vec::new(), Vec::new());
+    let mut texts = Vec::new();
+    for it in items {
+        let ds = &datasets[it.dataset];
+        let ep = ds.episode(it.episode)?;
+        let clips = ep.record.clips as usize;
+        let target = ds.meta.layout.clip_after(it.clip, gap, clips);
+        history.extend(ep.video[it.clip * l..(it.clip + 1) * l].iter().map(|&c| c as i64));
+        future.extend(ep.video[target * l..(target + 1) * l].iter().map(|&c| c as i64));
+        if horizon > 0 {
+            let d = ds.meta.action_dims as usize;
+            for s in it.clip..it.clip + horizon {
+                let row = if s < ep.record.steps as usize { &ep.actions[s * d..(s + 1) * d] } else { pad };
+                actions.extend(row.iter().map(|&b| b as i64));
+            }
+        }
+        texts.push(ep.record.instruction.clone());
+    }
+    let b = items.len() as i64;
+    let texts: Vec<&str> = texts.iter().map(String::as_str).collect();
+    Ok(Batch {
+        history: Tensor::from_slice(&history).view([b, l as i64]).to_device(device),
+        future: Tensor::from_slice(&future).view([b, l as i64]).to_device(device),
+        language: instructions.batch(&texts, device)?,
+        actions: (horizon > 0).then(|| Tensor::from_slice(&actions).view([b, -1]).to_device(device)),
+    })
+}
+
+/// The bins of the all-zero action, which pads the action window at an episode's end.
+pub fn zero_action_bins(tokenizer: &ActionTokenizer) -> Result<Vec<u16>> {
+    Ok(tokenizer.encode(&vec![0.0; tokenizer.dims.len()])?)
+}
+
+/// Opens token datasets, all made by the VQ-VAE `vqvae_hash` with the same grid.
+pub fn open_tokens(dirs: &[std::path::PathBuf], vqvae_hash: Option<(&str, &std::path::Path)>) -> Result<Vec<TokenDataset>> {
+    let sets: Vec<TokenDataset> = dirs.iter().map(|d| TokenDataset::open(d)).collect::<Result<_, _>>()?;
+    let Some(first) = sets.first() else { bail!("no token dataset given") };
+    for s in &sets {
+        if let Some((hash, path)) = vqvae_hash {
+            s.require_vqvae(hash, path)?;
+        }
+        if s.meta.vqvae_hash != first.meta.vqvae_hash {
+            bail!(
+                "token datasets {} and {} were made by different VQ-VAE checkpoints ({} vs {}); encode both with the same one",
+                first.dir.display(),
+                s.dir.display(),
+                first.meta.vqvae_hash,
+                s.meta.vqvae_hash
+            );
+        }
+    }
+    Ok(sets)
+}

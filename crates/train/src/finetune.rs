@@ -1,0 +1,152 @@
+//! `vpdd finetune` (the paper's Algorithm 2): p_θ2 learns to denoise the
+//! next H actions of robot demos, fed at every diffusion step the hidden
+//! states z that the frozen p_θ1 computes on the same noisy sequence.
+
+use crate::batches::{acting_clips, draw, make_batch, open_tokens, zero_action_bins, Instructions};
+use crate::pretrain::{diffusion_of, load_video_model, token_hashes};
+use crate::stage::{read_state, StageTrainer, EMA_FILE, MODEL_FILE};
+use anyhow::{bail, Context, Result};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use tch::nn;
+use tch::{Device, Kind, Tensor};
+use vpdd_config::Config;
+use vpdd_data::ActionTokenizer;
+use vpdd_diffusion::{Diffusion, SeqLayout};
+use vpdd_models::{ActionDenoiser, VideoDenoiser};
+
+pub struct FinetuneOptions {
+    /// Robot demo token datasets (with actions, stride 1).
+    pub tokens: Vec<PathBuf>,
+    /// The pre-training stage folder (p_θ1).
+    pub video_model: PathBuf,
+    pub out: PathBuf,
+    pub config: Config,
+    pub instructions: Instructions,
+    pub resume: bool,
+    pub progress: bool,
+}
+
+/// The action tokenizer shared by the token datasets (`actions.json` of each, all equal).
+pub fn shared_action_tokenizer(dirs: &[PathBuf]) -> Result<ActionTokenizer> {
+    let mut found: Option<(ActionTokenizer, &Path)> = None;
+    for d in dirs {
+        let t = ActionTokenizer::load(&d.join("actions.json"))?;
+        if let Some((first, where_)) = &found {
+            if first.dims != t.dims {
+                bail!("{} and {} bin actions differently; encode them with the same --action-tokenizer", where_.display(), d.display());
+            }
+        } else {
+            found = Some((t, d));
+        }
+    }
+    found.map(|f| f.0).context("no token dataset given")
+}
+
+/// One loss evaluation of p_θ2: (per-sequence VLB over the action positions `[B]`, bin accuracy).
+#[allow(clippy::too_many_arguments)]
+pub fn action_loss(
+    video: &VideoDenoiser,
+    action: &ActionDenoiser,
+    d: &Diffusion,
+    history: &Tensor,
+    future: &Tensor,
+    bins: &Tensor,
+    language: &Tensor,
+    k: &[usize],
+) -> (Tensor, f64) {
+    let (l, a) = (future.size()[1], bins.size()[1]);
+    let x0 = Tensor::cat(&[future.shallow_clone(), bins + d.vocab.video as i64], 1);
+    let x_k = d.q_sample(&x0, k);
+    let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(future.device());
+    let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language).hidden);
+    let logits = action.forward(&z, &x_k.narrow(1, l, a), &kt, language);
+    let layout = SeqLayout::new(0, a as usize);
+    let log_x0 = d.log_x0_from_logits(&layout, None, Some(&logits));
+    let x0_a = x0.narrow(1, l, a);
+    let per_sequence = d.vlb_loss(&log_x0, &x0_a, &x_k.narrow(1, l, a), k, &layout.positions(false, true, future.device()));
+    let accuracy = logits.argmax(-1, false).eq_tensor(bins).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    (per_sequence, accuracy)
+}
+
+pub fn finetune_inputs(config: &Config, video_inputs: &serde_json::Value, token_hashes: &[String], tokenizer: &ActionTokenizer) -> serde_json::Value {
+    let f = &config.finetune;
+    json!({
+        "action_model": config.action_model, "actions": config.actions, "video_model_inputs": video_inputs,
+        "tokens": token_hashes, "action_tokenizer": tokenizer,
+        "train": { "batch_size": f.batch_size, "lr": f.lr, "ema": f.ema, "grad_clip": f.grad_clip }, "seed": config.seed,
+    })
+}
+
+pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
+    let c = &opts.config;
+    let dev = vpdd_models::vqvae::device(c);
+    let (_video_vs, video, video_inputs) = load_video_model(&opts.video_model, c, dev, true)?;
+    let vqvae_hash = video_inputs["vqvae"].as_str().unwrap_or_default().to_string();
+    let datasets = open_tokens(&opts.tokens, Some((&vqvae_hash, &opts.video_model.join("state.json"))))?;
+    if video_inputs["language"]["encoder"] != json!(opts.instructions.encoder) {
+        bail!(
+            "p_θ1 in {} was trained on instructions embedded by {}, not by {}",
+            opts.video_model.display(),
+            video_inputs["language"]["encoder"],
+            opts.instructions.encoder
+        );
+    }
+    let tokenizer = shared_action_tokenizer(&opts.tokens)?;
+    let items = acting_clips(&datasets)?;
+    if items.is_empty() {
+        bail!("the token datasets hold no action step");
+    }
+    let pad = zero_action_bins(&tokenizer)?;
+    let mut vs = nn::VarStore::new(dev);
+    let model = ActionDenoiser::new(&vs.root(), c, video.width(), opts.instructions.dim);
+    let inputs = finetune_inputs(c, &video_inputs, &token_hashes(&opts.tokens)?, &tokenizer);
+    let mut t = StageTrainer::start(
+        "finetune",
+        &mut vs,
+        &opts.out,
+        &c.finetune,
+        inputs,
+        c.diffusion.timesteps as usize,
+        c.diffusion.importance_warmup as u64,
+        opts.resume,
+        opts.progress,
+    )?;
+    tokenizer.save(&opts.out.join("actions.json"))?;
+    let d = diffusion_of(c);
+    let b = c.finetune.batch_size as usize;
+    let horizon = c.actions.horizon as usize;
+    while !t.done() {
+        t.seed_step(c.seed);
+        let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, horizon, &pad, dev)?;
+        let bins = batch.actions.as_ref().expect("robot batches hold actions");
+        let (k, pk) = t.sampler.sample(b);
+        let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch.history, &batch.future, bins, &batch.language, &k);
+        let vlb = per_sequence.mean(Kind::Float).double_value(&[]);
+        let loss = t.sampler.weighted_loss(&per_sequence, &k, &pk);
+        let mut m = serde_json::Map::new();
+        m.insert("vlb".into(), vlb.into());
+        m.insert("accuracy".into(), accuracy.into());
+        t.update(&loss, m)?;
+    }
+    t.finish();
+    Ok(())
+}
+
+/// p_θ2 as trained in `dir`, frozen, with the action tokenizer it was trained with.
+pub fn load_action_model(dir: &Path, config: &Config, video_width: i64, device: Device, ema: bool) -> Result<(nn::VarStore, ActionDenoiser, ActionTokenizer, serde_json::Value)> {
+    let state = read_state(dir)?;
+    if state.stage != "finetune" {
+        bail!("{} holds a {} checkpoint, not p_θ2's (finetune)", dir.display(), state.stage);
+    }
+    if state.inputs["action_model"] != json!(config.action_model) || state.inputs["actions"] != json!(config.actions) {
+        bail!("p_θ2 in {} was trained with another [action_model] or [actions] than this config's", dir.display());
+    }
+    let dim = state.inputs["video_model_inputs"]["language"]["dim"].as_i64().context("state.json: language dim")?;
+    let mut vs = nn::VarStore::new(device);
+    let model = ActionDenoiser::new(&vs.root(), config, video_width, dim);
+    vpdd_models::checkpoint::load(&mut vs, &dir.join(if ema { EMA_FILE } else { MODEL_FILE }))?;
+    vs.freeze();
+    let tokenizer = ActionTokenizer::load(&dir.join("actions.json"))?;
+    Ok((vs, model, tokenizer, state.inputs))
+}

@@ -1,0 +1,146 @@
+//! `vpdd pretrain` (the paper's Algorithm 1): p_θ1 learns to denoise the
+//! future clip h steps after a history clip, from robot and actionless clips
+//! alike. Only video positions exist in this stage's sequences, which is the
+//! same as masking the action positions out of the loss.
+
+use crate::batches::{all_clips, draw, make_batch, open_tokens, Instructions};
+use crate::stage::{read_state, StageTrainer, EMA_FILE};
+use crate::vqvae::TrainedVqVae;
+use anyhow::{bail, Context, Result};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use tch::nn;
+use tch::{Device, Kind, Tensor};
+use vpdd_config::Config;
+use vpdd_diffusion::{Diffusion, SeqLayout};
+use vpdd_models::VideoDenoiser;
+
+pub struct PretrainOptions {
+    /// Token datasets: robot demos and (optionally) actionless videos.
+    pub tokens: Vec<PathBuf>,
+    pub out: PathBuf,
+    pub config: Config,
+    pub instructions: Instructions,
+    pub resume: bool,
+    pub progress: bool,
+}
+
+/// What p_θ1's weights depend on; a resume, and p_θ2 built on it, must match.
+pub fn pretrain_inputs(config: &Config, vqvae_hash: &str, token_hashes: &[String], instructions: &Instructions) -> serde_json::Value {
+    let p = &config.pretrain;
+    json!({
+        "video_model": config.video_model, "grid": config.token_grid(), "diffusion": config.diffusion,
+        "vocab": config.vocab(), "future_gap": config.data.future_gap, "vqvae": vqvae_hash, "tokens": token_hashes,
+        "language": { "encoder": instructions.encoder, "dim": instructions.dim },
+        "train": { "batch_size": p.batch_size, "lr": p.lr, "ema": p.ema, "grad_clip": p.grad_clip }, "seed": config.seed,
+    })
+}
+
+pub fn token_hashes(dirs: &[PathBuf]) -> Result<Vec<String>> {
+    dirs.iter()
+        .map(|d| {
+            let p = d.join("tokens.json");
+            Ok(vpdd_config::hash_bytes(&std::fs::read(&p).with_context(|| format!("{}: cannot read", p.display()))?))
+        })
+        .collect()
+}
+
+pub fn diffusion_of(config: &Config) -> Diffusion {
+    Diffusion::from_config(config.vocab(), &config.diffusion)
+}
+
+/// One loss evaluation of p_θ1 on a batch: (per-sequence VLB `[B]`, x̃0 argmax accuracy).
+pub fn video_loss(
+    model: &VideoDenoiser,
+    d: &Diffusion,
+    history: &Tensor,
+    future: &Tensor,
+    language: &Tensor,
+    k: &[usize],
+) -> (Tensor, f64) {
+    let layout = SeqLayout::new(future.size()[1] as usize, 0);
+    let x_k = d.q_sample(future, k);
+    let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(future.device());
+    let pred = model.forward(history, &x_k, &kt, language);
+    let log_x0 = d.log_x0_from_logits(&layout, Some(&pred.logits), None);
+    let mask = layout.positions(true, false, future.device());
+    let per_sequence = d.vlb_loss(&log_x0, future, &x_k, k, &mask);
+    let accuracy = pred.logits.argmax(-1, false).eq_tensor(future).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    (per_sequence, accuracy)
+}
+
+/// Pre-trains p_θ1 over the VQ-VAE's codebook vectors, in `vqvae`'s device.
+pub fn pretrain(opts: &PretrainOptions, vqvae: &TrainedVqVae) -> Result<()> {
+    let codebook = vqvae.model.codebook.embeddings.detach();
+    pretrain_on(opts, &codebook, &vqvae.hash, &vqvae.weights)
+}
+
+/// [`pretrain`] given the codebook `[J, d]` and the hash of the checkpoint it comes from.
+pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, vqvae_weights: &Path) -> Result<()> {
+    let c = &opts.config;
+    let datasets = open_tokens(&opts.tokens, Some((vqvae_hash, vqvae_weights)))?;
+    let grid = datasets[0].meta.grid;
+    if grid != c.token_grid() || codebook.size()[0] != c.vqvae.codebook_size as i64 {
+        bail!(
+            "the tokens have a {grid:?} grid of {} codes; the config expects {:?} of {}",
+            codebook.size()[0],
+            c.token_grid(),
+            c.vqvae.codebook_size
+        );
+    }
+    let items = all_clips(&datasets);
+    if items.is_empty() {
+        bail!("the token datasets hold no clip");
+    }
+    let dev = codebook.device();
+    let mut vs = nn::VarStore::new(dev);
+    let model = VideoDenoiser::new(&vs.root(), c, codebook, opts.instructions.dim);
+    let inputs = pretrain_inputs(c, vqvae_hash, &token_hashes(&opts.tokens)?, &opts.instructions);
+    let mut t = StageTrainer::start(
+        "pretrain",
+        &mut vs,
+        &opts.out,
+        &c.pretrain,
+        inputs,
+        c.diffusion.timesteps as usize,
+        c.diffusion.importance_warmup as u64,
+        opts.resume,
+        opts.progress,
+    )?;
+    let d = diffusion_of(c);
+    let b = c.pretrain.batch_size as usize;
+    while !t.done() {
+        t.seed_step(c.seed);
+        let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, 0, &[], dev)?;
+        let (k, pk) = t.sampler.sample(b);
+        let (per_sequence, accuracy) = video_loss(&model, &d, &batch.history, &batch.future, &batch.language, &k);
+        let vlb = per_sequence.mean(Kind::Float).double_value(&[]);
+        let loss = t.sampler.weighted_loss(&per_sequence, &k, &pk);
+        let mut m = serde_json::Map::new();
+        m.insert("vlb".into(), vlb.into());
+        m.insert("accuracy".into(), accuracy.into());
+        t.update(&loss, m)?;
+    }
+    t.finish();
+    Ok(())
+}
+
+/// p_θ1 as trained in `dir` (its EMA weights, or the raw ones with `ema = false`), frozen.
+pub fn load_video_model(dir: &Path, config: &Config, device: Device, ema: bool) -> Result<(nn::VarStore, VideoDenoiser, serde_json::Value)> {
+    let state = read_state(dir)?;
+    if state.stage != "pretrain" {
+        bail!("{} holds a {} checkpoint, not p_θ1's (pretrain)", dir.display(), state.stage);
+    }
+    if state.inputs["video_model"] != json!(config.video_model) || state.inputs["grid"] != json!(config.token_grid()) {
+        bail!("p_θ1 in {} was trained with another [video_model] or token grid than this config's", dir.display());
+    }
+    let dim = state.inputs["language"]["dim"].as_i64().context("state.json: language.dim")?;
+    let mut vs = nn::VarStore::new(device);
+    let j = config.vqvae.codebook_size as i64;
+    let zeros = Tensor::zeros([j, config.vqvae.code_dim as i64], (Kind::Float, device));
+    let model = VideoDenoiser::new(&vs.root(), config, &zeros, dim);
+    let file = if ema { dir.join(EMA_FILE) } else { dir.join(crate::stage::MODEL_FILE) };
+    vpdd_models::checkpoint::load(&mut vs, &file)?;
+    vs.freeze();
+    Ok((vs, model, state.inputs))
+}

@@ -1,0 +1,209 @@
+//! What the two diffusion stages (pre-training p_θ1, fine-tuning p_θ2) share:
+//! Adam, an EMA of the weights, gradient clipping, importance-sampled k,
+//! JSONL metrics with a PNG curve, atomic checkpoints and an exact resume.
+//!
+//! A stage folder holds `model.safetensors` (the trained weights),
+//! `ema.safetensors` (their EMA, what the policy uses), `state.json` (step,
+//! the k-sampler's statistics, the inputs the stage was started with),
+//! `metrics.jsonl` and `curves.png`. Each step draws its batch from a
+//! generator seeded with (seed, step), so a resumed run sees the data a
+//! straight run would have seen.
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tch::nn::{self, OptimizerConfig};
+use tch::Tensor;
+use vpdd_config::TrainConfig;
+use vpdd_diffusion::TimestepSampler;
+use vpdd_models::checkpoint::{self, named_variables};
+
+pub const MODEL_FILE: &str = "model.safetensors";
+pub const EMA_FILE: &str = "ema.safetensors";
+pub const STATE_FILE: &str = "state.json";
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StageState {
+    pub stage: String,
+    pub step: u64,
+    pub total_steps: u64,
+    /// What the weights depend on (config sections, hashes of the token sets,
+    /// the VQ-VAE and p_θ1 checkpoints, the text encoder): a resume must match.
+    pub inputs: serde_json::Value,
+    pub sampler_loss_sq: Vec<f64>,
+    pub sampler_counts: Vec<u64>,
+}
+
+pub fn read_state(dir: &Path) -> Result<StageState> {
+    let path = dir.join(STATE_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no checkpoint of a training stage there", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a stage state", path.display()))
+}
+
+/// A stage's output is done when its state says it reached its total with these inputs.
+pub fn is_complete(dir: &Path, inputs: &serde_json::Value, total_steps: u64) -> bool {
+    read_state(dir).map(|s| &s.inputs == inputs && s.step >= s.total_steps && s.total_steps == total_steps).unwrap_or(false)
+}
+
+pub struct StageTrainer {
+    pub out: PathBuf,
+    pub step: u64,
+    pub total: u64,
+    pub sampler: TimestepSampler,
+    opt: nn::Optimizer,
+    ema: Vec<(String, Tensor)>,
+    params: Vec<(String, Tensor)>,
+    settings: TrainConfig,
+    inputs: serde_json::Value,
+    name: String,
+    log: std::fs::File,
+    bar: ProgressBar,
+}
+
+impl StageTrainer {
+    /// Starts stage `name` in `out` over the model in `vs`, or continues the
+    /// checkpoint there with `resume` (refused when its inputs differ).
+    #[allow(clippy::too_many_arguments)]
+    pub fn start(
+        name: &str,
+        vs: &mut nn::VarStore,
+        out: &Path,
+        settings: &TrainConfig,
+        inputs: serde_json::Value,
+        timesteps: usize,
+        warmup: u64,
+        resume: bool,
+        progress: bool,
+    ) -> Result<Self> {
+        let mut sampler = TimestepSampler::new(timesteps, warmup);
+        let mut step = 0;
+        let state_path = out.join(STATE_FILE);
+        let mut ema_file = None;
+        if state_path.exists() {
+            if !resume {
+                bail!("{} already holds a {name} checkpoint; pass --resume to continue it or choose another --out", out.display());
+            }
+            let state = read_state(out)?;
+            if state.stage != name || state.inputs != inputs {
+                bail!(
+                    "the {} checkpoint in {} was made from other inputs ({}); it cannot be resumed with these ({})",
+                    state.stage,
+                    out.display(),
+                    state.inputs,
+                    inputs
+                );
+            }
+            checkpoint::load(vs, &out.join(MODEL_FILE))?;
+            if state.sampler_counts.len() == timesteps {
+                sampler.loss_sq = state.sampler_loss_sq;
+                sampler.counts = state.sampler_counts;
+            }
+            step = state.step;
+            ema_file = Some(out.join(EMA_FILE));
+        }
+        std::fs::create_dir_all(out)?;
+        let params = named_variables(vs);
+        let ema: Vec<(String, Tensor)> = match ema_file {
+            Some(path) => {
+                let loaded: std::collections::HashMap<String, Tensor> =
+                    Tensor::read_safetensors(&path).with_context(|| format!("{}: unreadable EMA weights", path.display()))?.into_iter().collect();
+                params
+                    .iter()
+                    .map(|(n, p)| {
+                        let e = loaded.get(n).with_context(|| format!("{}: lacks {n}", path.display()))?;
+                        anyhow::ensure!(e.size() == p.size(), "{}: {n} has another shape", path.display());
+                        Ok((n.clone(), e.to_device(p.device())))
+                    })
+                    .collect::<Result<_>>()?
+            }
+            None => params.iter().map(|(n, p)| (n.clone(), p.detach().copy())).collect(),
+        };
+        let mut opt = nn::Adam::default().build(vs, settings.lr)?;
+        // Adam's moments are not saved (tch does not expose them): a resumed run restarts them.
+        opt.set_lr(settings.lr);
+        let log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("metrics.jsonl"))?;
+        let total = settings.steps;
+        let bar = if progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
+        bar.set_style(ProgressStyle::with_template(&format!("{name} [{{bar:30}}] {{pos}}/{{len}} {{msg}} ({{elapsed}}, eta {{eta}})"))?.progress_chars("=> "));
+        bar.set_position(step);
+        Ok(Self { out: out.to_path_buf(), step, total, sampler, opt, ema, params, settings: settings.clone(), inputs, name: name.into(), log, bar })
+    }
+
+    pub fn done(&self) -> bool {
+        self.step >= self.total
+    }
+
+    /// Seeds torch's generator for this step's draws (batch, k, noise).
+    pub fn seed_step(&self, seed: u64) {
+        tch::manual_seed((seed.wrapping_mul(1_000_003) ^ self.step) as i64);
+    }
+
+    /// One optimiser step on `loss`: backward, clip, Adam, EMA; logs
+    /// `metrics` (plus step, loss, grad norm) and checkpoints when due.
+    pub fn update(&mut self, loss: &Tensor, mut metrics: serde_json::Map<String, serde_json::Value>) -> Result<f64> {
+        self.opt.zero_grad();
+        loss.backward();
+        let norm = self.clip_gradients();
+        self.opt.step();
+        tch::no_grad(|| {
+            let d = self.settings.ema;
+            for ((_, e), (_, p)) in self.ema.iter_mut().zip(&self.params) {
+                let _ = e.g_mul_scalar_(d).g_add_(&(p * (1.0 - d)));
+            }
+        });
+        self.step += 1;
+        let value = loss.double_value(&[]);
+        metrics.insert("step".into(), self.step.into());
+        metrics.insert("loss".into(), value.into());
+        metrics.insert("grad_norm".into(), norm.into());
+        writeln!(self.log, "{}", serde_json::Value::Object(metrics))?;
+        self.bar.set_message(format!("loss {value:.4}"));
+        self.bar.set_position(self.step);
+        if self.step % self.settings.checkpoint_every.max(1) == 0 || self.done() {
+            self.checkpoint()?;
+        }
+        Ok(value)
+    }
+
+    /// Scales the gradients to a total norm ≤ grad_clip; returns the norm before.
+    fn clip_gradients(&self) -> f64 {
+        tch::no_grad(|| {
+            let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
+            let total: f64 = grads.iter().map(|g| g.pow_tensor_scalar(2).sum(tch::Kind::Double).double_value(&[])).sum::<f64>().sqrt();
+            let clip = self.settings.grad_clip;
+            if clip > 0.0 && total > clip {
+                for g in &grads {
+                    let _ = g.shallow_clone().g_mul_scalar_(clip / (total + 1e-6));
+                }
+            }
+            total
+        })
+    }
+
+    fn checkpoint(&self) -> Result<()> {
+        checkpoint::save_tensors(&self.params, &self.out.join(MODEL_FILE))?;
+        checkpoint::save_tensors(&self.ema, &self.out.join(EMA_FILE))?;
+        let state = StageState {
+            stage: self.name.clone(),
+            step: self.step,
+            total_steps: self.total,
+            inputs: self.inputs.clone(),
+            sampler_loss_sq: self.sampler.loss_sq.clone(),
+            sampler_counts: self.sampler.counts.clone(),
+        };
+        vpdd_data::atomic::write(&self.out.join(STATE_FILE), serde_json::to_string_pretty(&state)?.as_bytes())?;
+        crate::curves::plot_metrics(
+            &self.out.join("metrics.jsonl"),
+            &self.out.join("curves.png"),
+            &self.name,
+            &["loss", "vlb", "accuracy"],
+            &["loss", "vlb"],
+        )
+    }
+
+    pub fn finish(self) {
+        self.bar.finish_and_clear();
+    }
+}
