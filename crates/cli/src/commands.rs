@@ -1,7 +1,7 @@
 //! The subcommands. Each parses its arguments and calls one part of the pipeline.
 
-use anyhow::{bail, Result};
-use clap::{Args, Parser, Subcommand};
+use anyhow::Result;
+use clap::{Parser, Subcommand};
 use vpdd_config::{Config, DEFAULT_PRESET};
 
 #[derive(Parser, Debug)]
@@ -12,14 +12,6 @@ pub struct Cli {
     pub threads: Option<usize>,
     #[command(subcommand)]
     pub command: Command,
-}
-
-/// What a command that is not built yet accepts: everything, so its `--help`
-/// still works and any call says plainly that it does not exist yet.
-#[derive(Args, Debug)]
-pub struct Pending {
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    args: Vec<String>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -64,14 +56,17 @@ pub enum Command {
         #[command(subcommand)]
         what: VqvaeCommand,
     },
-    /// [not built yet] Pre-train the video denoiser p_θ1 on robot and actionless clip tokens.
-    Pretrain(Pending),
-    /// [not built yet] Fine-tune the action denoiser p_θ2 on robot demos, p_θ1 frozen.
-    Finetune(Pending),
-    /// [not built yet] Closed-loop evaluation in the simulator (`eval metaworld`).
-    Eval(Pending),
-    /// [not built yet] Predict the future clip from a history clip and an instruction, as a GIF.
-    Predict(Pending),
+    /// Pre-train the video denoiser p_θ1 on robot and actionless clip tokens.
+    Pretrain(crate::stages::PretrainArgs),
+    /// Fine-tune the action denoiser p_θ2 on robot demos, p_θ1 frozen.
+    Finetune(crate::stages::FinetuneArgs),
+    /// Closed-loop evaluation in the simulator.
+    Eval {
+        #[command(subcommand)]
+        what: EvalCommand,
+    },
+    /// Predict the future clip from a history clip and an instruction, as a GIF beside the real one.
+    Predict(crate::stages::PredictArgs),
     /// Embed instructions with the language encoder (MiniLM, or CLIP given its weights): vectors and cosine similarities.
     Embed(crate::embed::EmbedArgs),
 }
@@ -98,6 +93,12 @@ pub enum VqvaeCommand {
     Encode(crate::vqvae::EncodeArgs),
     /// Decode token shards (or an episode's clips) to a PNG strip and a GIF, beside the original frames.
     Decode(crate::vqvae::DecodeArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum EvalCommand {
+    /// Success rates per task in Meta-World, with rollout GIFs beside the imagined futures.
+    Metaworld(crate::stages::EvalArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -171,17 +172,14 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Vqvae { what: VqvaeCommand::Train(args) } => args.run(),
         Command::Vqvae { what: VqvaeCommand::Encode(args) } => args.run(),
         Command::Vqvae { what: VqvaeCommand::Decode(args) } => args.run(),
-        Command::Pretrain(_) => pending("pretrain", 6),
-        Command::Finetune(_) => pending("finetune", 6),
-        Command::Eval(_) => pending("eval", 6),
-        Command::Predict(_) => pending("predict", 6),
+        Command::Pretrain(args) => args.run(),
+        Command::Finetune(args) => args.run(),
+        Command::Eval { what: EvalCommand::Metaworld(args) } => args.run(),
+        Command::Predict(args) => args.run(),
         Command::Embed(args) => args.run(),
     }
 }
 
-fn pending(name: &str, issue: u32) -> Result<()> {
-    bail!("`vpdd {name}` is not built yet (issue #{issue})")
-}
 
 /// Runs the stages that exist and names the ones that do not yet. A stage
 /// whose output is complete is skipped; an interrupted one resumes.

@@ -7,6 +7,7 @@ mod collect;
 mod commands;
 mod embed;
 mod ingest;
+mod stages;
 mod vqvae;
 
 use clap::Parser;

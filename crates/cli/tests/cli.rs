@@ -8,14 +8,17 @@ fn vpdd(args: &[&str]) -> (i32, String, String) {
 }
 
 #[test]
-fn commands_not_built_yet_say_so_and_fail() {
-    for cmd in ["pretrain", "finetune", "eval", "predict"] {
-        let (code, _, err) = vpdd(&[cmd, "anything"]);
-        assert_ne!(code, 0, "{cmd}");
-        assert!(err.contains("not built yet"), "{cmd}: {err}");
-        let (code, out, _) = vpdd(&[cmd, "--help"]);
-        assert_eq!(code, 0, "{cmd} --help");
-        assert!(out.contains("not built yet"), "{cmd} --help: {out}");
+fn stage_commands_on_missing_inputs_name_them_and_fail_cleanly() {
+    let calls: [&[&str]; 4] = [
+        &["pretrain", "--tokens", "/no/tokens", "--vqvae", "/no/vqvae", "--out", "/tmp/x"],
+        &["finetune", "--tokens", "/no/tokens", "--pretrained", "/no/pre", "--out", "/tmp/x"],
+        &["eval", "metaworld", "--vqvae", "/no/vqvae", "--pretrained", "/no/pre", "--finetuned", "/no/fine", "--out", "/tmp/x"],
+        &["predict", "--data", "/no/demos", "--vqvae", "/no/vqvae", "--pretrained", "/no/pre", "--finetuned", "/no/fine", "--out", "/tmp/x"],
+    ];
+    for args in calls {
+        let (code, _, err) = vpdd(args);
+        assert_ne!(code, 0, "{args:?}");
+        assert!(err.contains("/no/") && !err.contains("panicked"), "{args:?}: {err}");
     }
 }
 

@@ -1,0 +1,271 @@
+//! `vpdd pretrain`, `vpdd finetune`, `vpdd eval metaworld`, `vpdd predict`.
+
+use crate::embed::EncoderArgs;
+use anyhow::{Context, Result};
+use clap::Args;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use vpdd_config::Config;
+use vpdd_data::tokens::TokenDataset;
+use vpdd_data::EpisodeDataset;
+use vpdd_policy::{evaluate, EvalOptions, Policy};
+use vpdd_text::TextEncoder;
+use vpdd_train::batches::Instructions;
+use vpdd_train::vqvae::load_vqvae;
+
+/// Embeddings of every instruction of the token datasets (through their
+/// source datasets' caches when those are still there) and of `extra`.
+pub fn instructions_of(encoder: &TextEncoder, token_dirs: &[PathBuf], extra: &[&str]) -> Result<Instructions> {
+    let mut table = BTreeMap::new();
+    let mut wanted: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+    for dir in token_dirs {
+        let ds = TokenDataset::open(dir)?;
+        let source = Path::new(&ds.meta.source);
+        if EpisodeDataset::open(source).is_ok() {
+            table.extend(vpdd_text::embed_instructions(source, encoder)?);
+        }
+        wanted.extend(ds.meta.episodes.iter().map(|e| e.instruction.clone()));
+    }
+    wanted.sort();
+    wanted.dedup();
+    let missing: Vec<&str> = wanted.iter().filter(|w| !table.contains_key(*w)).map(String::as_str).collect();
+    if !missing.is_empty() {
+        let rows = Vec::<f32>::try_from(encoder.embed(&missing)?.flatten(0, -1))?;
+        for (text, row) in missing.iter().zip(rows.chunks(encoder.dim())) {
+            table.insert(text.to_string(), row.to_vec());
+        }
+    }
+    Ok(Instructions { encoder: encoder.id().to_string(), dim: encoder.dim() as i64, table })
+}
+
+#[derive(Args, Debug)]
+pub struct PretrainArgs {
+    /// Robot demo token datasets (`vqvae encode` of `collect` output).
+    #[arg(long = "tokens", required = true)]
+    tokens: Vec<PathBuf>,
+    /// Actionless video token datasets (`vqvae encode` of `ingest` output).
+    #[arg(long = "actionless")]
+    actionless: Vec<PathBuf>,
+    /// Leave the actionless videos out: the paper's "w/o human" ablation.
+    #[arg(long)]
+    no_actionless: bool,
+    /// The VQ-VAE checkpoint folder that made the tokens.
+    #[arg(long)]
+    vqvae: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
+    config: String,
+    /// Training steps (default: pretrain.steps of the config).
+    #[arg(long)]
+    steps: Option<u64>,
+    #[arg(long)]
+    resume: bool,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+}
+
+impl PretrainArgs {
+    pub fn run(self) -> Result<()> {
+        let mut config = Config::load(&self.config)?;
+        if let Some(s) = self.steps {
+            config.pretrain.steps = s;
+        }
+        let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
+        let mut tokens = self.tokens;
+        if !self.no_actionless {
+            tokens.extend(self.actionless);
+        }
+        let instructions = instructions_of(&self.encoder.load()?, &tokens, &[])?;
+        let opts = vpdd_train::pretrain::PretrainOptions { tokens, out: self.out, config, instructions, resume: self.resume, progress: true };
+        let start = std::time::Instant::now();
+        vpdd_train::pretrain::pretrain(&opts, &vqvae)?;
+        println!("p_θ1 trained to step {} in {:.0} s → {}", opts.config.pretrain.steps, start.elapsed().as_secs_f64(), opts.out.display());
+        Ok(())
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct FinetuneArgs {
+    /// Robot demo token datasets (with actions).
+    #[arg(long = "tokens", required = true)]
+    tokens: Vec<PathBuf>,
+    /// The pre-training folder (p_θ1), kept frozen.
+    #[arg(long)]
+    pretrained: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
+    config: String,
+    #[arg(long)]
+    steps: Option<u64>,
+    #[arg(long)]
+    resume: bool,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+}
+
+impl FinetuneArgs {
+    pub fn run(self) -> Result<()> {
+        let mut config = Config::load(&self.config)?;
+        if let Some(s) = self.steps {
+            config.finetune.steps = s;
+        }
+        let instructions = instructions_of(&self.encoder.load()?, &self.tokens, &[])?;
+        let opts = vpdd_train::finetune::FinetuneOptions {
+            tokens: self.tokens,
+            video_model: self.pretrained,
+            out: self.out,
+            config,
+            instructions,
+            resume: self.resume,
+            progress: true,
+        };
+        let start = std::time::Instant::now();
+        vpdd_train::finetune::finetune(&opts)?;
+        println!("p_θ2 trained to step {} in {:.0} s → {}", opts.config.finetune.steps, start.elapsed().as_secs_f64(), opts.out.display());
+        Ok(())
+    }
+}
+
+/// Where the trained parts of a policy are.
+#[derive(Args, Debug, Clone)]
+pub struct PolicyArgs {
+    #[arg(long)]
+    vqvae: PathBuf,
+    /// The pre-training folder (p_θ1).
+    #[arg(long)]
+    pretrained: PathBuf,
+    /// The fine-tuning folder (p_θ2).
+    #[arg(long)]
+    finetuned: PathBuf,
+    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
+    config: String,
+    /// Reverse diffusion steps per action (default: eval.sample_steps; K for the full sampler).
+    #[arg(long)]
+    steps: Option<usize>,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+}
+
+impl PolicyArgs {
+    pub fn load(&self, instructions: &[&str]) -> Result<Policy> {
+        let config = Config::load(&self.config)?;
+        let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
+        let instructions = instructions_of(&self.encoder.load()?, &[], instructions)?;
+        let mut p = Policy::load(&config, vqvae, &self.pretrained, &self.finetuned, instructions)?;
+        if let Some(s) = self.steps {
+            anyhow::ensure!((1..=config.diffusion.timesteps as usize).contains(&s), "--steps must be in 1..={}", config.diffusion.timesteps);
+            p.steps = s;
+        }
+        Ok(p)
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    policy: PolicyArgs,
+    /// Tasks, comma-separated, or mt10 / mt50 (default: the config's).
+    #[arg(long)]
+    tasks: Option<String>,
+    /// Episodes per task (default: eval.episodes_per_task).
+    #[arg(long)]
+    episodes: Option<u32>,
+    #[arg(long)]
+    max_steps: Option<u32>,
+    /// Episodes run side by side, one simulator process each.
+    #[arg(long, default_value_t = 10)]
+    parallel: usize,
+    /// Rollout GIFs per task.
+    #[arg(long, default_value_t = 1)]
+    gifs: usize,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 120)]
+    timeout: u64,
+}
+
+/// Goals of evaluation episodes are drawn from seeds offset from the demos'.
+pub const EVAL_SEED_OFFSET: u64 = 1_000_003;
+
+impl EvalArgs {
+    pub fn run(self) -> Result<()> {
+        let config = Config::load(&self.policy.config)?;
+        let tasks = match &self.tasks {
+            Some(t) => vpdd_sim::tasks::expand(&t.split(',').map(str::to_string).collect::<Vec<_>>()).map_err(anyhow::Error::msg)?,
+            None => vpdd_sim::tasks::expand(&config.data.tasks).map_err(anyhow::Error::msg)?,
+        };
+        let texts: Vec<&str> =
+            tasks.iter().map(|t| vpdd_sim::tasks::instruction(t).with_context(|| format!("no instruction for {t}"))).collect::<Result<_>>()?;
+        let policy = self.policy.load(&texts)?;
+        let opts = EvalOptions {
+            tasks,
+            episodes: self.episodes.unwrap_or(config.eval.episodes_per_task),
+            max_steps: self.max_steps.unwrap_or(config.eval.max_steps),
+            parallel: self.parallel,
+            seed: config.seed + EVAL_SEED_OFFSET,
+            out: self.out,
+            gifs: self.gifs,
+            python: vpdd_sim::find_python(),
+            timeout: Duration::from_secs(self.timeout),
+            progress: true,
+        };
+        let report = evaluate(&policy, &opts)?;
+        print!("{}", vpdd_policy::eval::markdown(&report));
+        println!("wrote {}/eval.json, eval.md and {} GIFs", opts.out.display(), report.gifs.len());
+        Ok(())
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct PredictArgs {
+    #[command(flatten)]
+    policy: PolicyArgs,
+    /// An episode dataset to take the history clip (and the real future) from.
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    episode: usize,
+    /// The history clip ends at this step.
+    #[arg(long, default_value_t = 0)]
+    step: usize,
+    /// The instruction (default: the episode's).
+    #[arg(long)]
+    instruction: Option<String>,
+    /// Writes PREFIX.gif: history, then predicted | real future.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl PredictArgs {
+    pub fn run(self) -> Result<()> {
+        let ds = EpisodeDataset::open(&self.data)?;
+        let ep = ds.episode(self.episode)?;
+        let instruction = self.instruction.clone().unwrap_or_else(|| ep.record.instruction.clone());
+        let policy = self.policy.load(&[&instruction])?;
+        let c = &policy.config;
+        let size = c.data.frame_size;
+        let (fb, f) = ((size * size * 3) as usize, c.data.clip_frames as usize);
+        let n = ep.frames.len() / fb;
+        anyhow::ensure!(self.step < n, "--step {} is past the episode's {n} frames", self.step);
+        let history = vpdd_data::tokens::clip_ending_at(&ep.frames, fb, self.step, f);
+        let real = vpdd_data::tokens::clip_ending_at(&ep.frames, fb, (self.step + c.data.future_gap as usize).min(n - 1), f);
+        let dev = policy.vqvae.vs.device();
+        let codes = vpdd_train::encode::encode_clips(&policy.vqvae, &history)?;
+        let codes = tch::Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).unsqueeze(0).to_device(dev);
+        let language = policy.instructions.batch(&[&instruction], dev)?;
+        let future = tch::no_grad(|| vpdd_policy::predict_future(&policy.video, c, &codes, &language, policy.steps));
+        let future: Vec<u16> = Vec::<i64>::try_from(future.flatten(0, -1).to_device(tch::Device::Cpu))?.into_iter().map(|c| c as u16).collect();
+        let predicted = vpdd_train::encode::decode_codes(&policy.vqvae, &future)?;
+        use vpdd_data::visual::{frames_to_images, grid, save_gif, upscale};
+        let (h, p, r) = (frames_to_images(&history, size), frames_to_images(&predicted, size), frames_to_images(&real, size));
+        let mut images: Vec<_> = h.iter().map(|x| upscale(&grid(&[x.clone(), x.clone()], 2), 3)).collect();
+        images.extend(p.iter().zip(&r).map(|(p, r)| upscale(&grid(&[p.clone(), r.clone()], 2), 3)));
+        let path = self.out.with_extension("gif");
+        save_gif(&images, 4, &path)?;
+        println!("\"{instruction}\": history ending at step {}, future {} steps later; wrote {} (predicted | real)", self.step, c.data.future_gap, path.display());
+        Ok(())
+    }
+}

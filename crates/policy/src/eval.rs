@@ -1,0 +1,256 @@
+//! `vpdd eval metaworld`: the policy in closed loop. The episodes of a task
+//! run in lockstep, one simulator process each, so that every environment
+//! step is one batched reverse process for all of them; success is Meta-World's
+//! `info.success` at any step.
+
+use crate::policy::Policy;
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use vpdd_data::tokens::clip_ending_at;
+use vpdd_data::visual::{frames_to_images, grid, save_gif, upscale};
+use vpdd_sim::{EnvSpec, MetaWorld};
+
+pub struct EvalOptions {
+    pub tasks: Vec<String>,
+    pub episodes: u32,
+    pub max_steps: u32,
+    /// Episodes run side by side (simulator processes).
+    pub parallel: usize,
+    /// Goals come from seeds disjoint from the demos' (`collect` uses the config seed).
+    pub seed: u64,
+    pub out: PathBuf,
+    /// Rollouts per task saved as GIFs beside the imagined futures.
+    pub gifs: usize,
+    pub python: PathBuf,
+    pub timeout: Duration,
+    pub progress: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    pub task: String,
+    pub seed: u64,
+    pub success: bool,
+    /// Steps until success (or the step limit).
+    pub steps: u32,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TaskResult {
+    pub task: String,
+    pub episodes: u32,
+    pub successes: u32,
+    pub rate: f64,
+    /// Wilson score interval at 95 %.
+    pub ci95: [f64; 2],
+    pub mean_steps: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub tasks: Vec<TaskResult>,
+    pub mean: TaskResult,
+    pub sample_steps: usize,
+    /// Mean wall time of one batched decision, and per action (÷ episodes in the batch).
+    pub ms_per_decision: f64,
+    pub ms_per_action: f64,
+    pub episodes: Vec<EpisodeResult>,
+    pub gifs: Vec<String>,
+}
+
+/// The Wilson score interval of `k` successes in `n` trials at 95 %.
+pub fn wilson95(k: u32, n: u32) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let (z, n, p) = (1.96f64, n as f64, k as f64 / n as f64);
+    let centre = (p + z * z / (2.0 * n)) / (1.0 + z * z / n);
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / (1.0 + z * z / n);
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+fn summarise(task: &str, eps: &[&EpisodeResult]) -> TaskResult {
+    let n = eps.len() as u32;
+    let k = eps.iter().filter(|e| e.success).count() as u32;
+    TaskResult {
+        task: task.into(),
+        episodes: n,
+        successes: k,
+        rate: if n == 0 { 0.0 } else { k as f64 / n as f64 },
+        ci95: wilson95(k, n),
+        mean_steps: eps.iter().map(|e| e.steps as f64).sum::<f64>() / n.max(1) as f64,
+    }
+}
+
+/// One running episode: its simulator, the frames so far, and what to record.
+struct Running {
+    env: MetaWorld,
+    seed: u64,
+    frames: Vec<u8>,
+    done: Option<EpisodeResult>,
+    record: bool,
+    imagined: Vec<Vec<u16>>,
+}
+
+pub fn evaluate(policy: &Policy, opts: &EvalOptions) -> Result<EvalReport> {
+    let c = &policy.config;
+    let size = c.data.frame_size;
+    let frame_bytes = (size * size * 3) as usize;
+    let f = c.data.clip_frames as usize;
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("{}: cannot create", opts.out.display()))?;
+    let total = opts.tasks.len() as u64 * opts.episodes as u64;
+    let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {msg} ({elapsed}, eta {eta})")?.progress_chars("=> "));
+    let mut envs: Vec<MetaWorld> = Vec::new();
+    let (mut results, mut gifs) = (Vec::new(), Vec::new());
+    let (mut decisions, mut decision_ms, mut actions) = (0usize, 0.0, 0usize);
+    for task in &opts.tasks {
+        let instruction = vpdd_sim::tasks::instruction(task).with_context(|| format!("no instruction for task {task}"))?;
+        let spec = EnvSpec { task: task.clone(), camera: c.data.camera.clone(), size, max_steps: opts.max_steps };
+        let mut slot = 0u32;
+        while slot < opts.episodes {
+            let n = (opts.episodes - slot).min(opts.parallel.max(1) as u32) as usize;
+            while envs.len() < n {
+                envs.push(MetaWorld::new(spec.clone(), &opts.python, opts.timeout)?);
+            }
+            let mut running: Vec<Running> = envs
+                .drain(..n)
+                .enumerate()
+                .map(|(i, env)| {
+                    let seed = vpdd_sim::collect::episode_seed(opts.seed, task, slot + i as u32, 0);
+                    Running { env, seed, frames: Vec::new(), done: None, record: (slot as usize + i) < opts.gifs, imagined: Vec::new() }
+                })
+                .collect();
+            in_parallel(&mut running, |r| {
+                r.env.set_spec(spec.clone())?;
+                r.frames = r.env.reset(r.seed)?.frame;
+                Ok(())
+            })?;
+            for t in 0..opts.max_steps {
+                let active: Vec<usize> = (0..n).filter(|&i| running[i].done.is_none()).collect();
+                if active.is_empty() {
+                    break;
+                }
+                let histories: Vec<Vec<u8>> =
+                    active.iter().map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f)).collect();
+                let start = Instant::now();
+                let plan = policy.act(&histories, &vec![instruction; active.len()])?;
+                decision_ms += start.elapsed().as_secs_f64() * 1e3;
+                decisions += 1;
+                actions += active.len();
+                for (&i, d) in active.iter().zip(&plan) {
+                    if running[i].record {
+                        running[i].imagined.push(d.imagined.clone());
+                    }
+                }
+                let chosen: Vec<(usize, Vec<f32>)> = active.iter().zip(plan).map(|(&i, d)| (i, d.action)).collect();
+                let steps = step_all(&mut running, &chosen)?;
+                for (i, success) in steps {
+                    let r = &mut running[i];
+                    if success || t + 1 == opts.max_steps {
+                        r.done = Some(EpisodeResult { task: task.clone(), seed: r.seed, success, steps: t + 1 });
+                        bar.inc(1);
+                    }
+                }
+            }
+            for (i, r) in running.iter().enumerate() {
+                if r.record {
+                    let path = opts.out.join(format!("rollout-{task}-{}.gif", slot as usize + i));
+                    write_rollout_gif(policy, &r.frames, &r.imagined, &path)?;
+                    gifs.push(path.file_name().unwrap().to_string_lossy().into_owned());
+                }
+            }
+            let successes = running.iter().filter(|r| r.done.as_ref().is_some_and(|d| d.success)).count();
+            bar.set_message(format!("{task}: {successes}/{n} in this batch"));
+            results.extend(running.iter_mut().map(|r| r.done.take().expect("every episode ends")));
+            envs.extend(running.into_iter().map(|r| r.env));
+            slot += n as u32;
+        }
+    }
+    bar.finish_and_clear();
+    let per_task: Vec<TaskResult> =
+        opts.tasks.iter().map(|t| summarise(t, &results.iter().filter(|e| &e.task == t).collect::<Vec<_>>())).collect();
+    let report = EvalReport {
+        mean: summarise("mean", &results.iter().collect::<Vec<_>>()),
+        tasks: per_task,
+        sample_steps: policy.steps,
+        ms_per_decision: decision_ms / decisions.max(1) as f64,
+        ms_per_action: decision_ms / actions.max(1) as f64,
+        episodes: results,
+        gifs,
+    };
+    vpdd_data::atomic::write(&opts.out.join("eval.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    vpdd_data::atomic::write(&opts.out.join("eval.md"), markdown(&report).as_bytes())?;
+    Ok(report)
+}
+
+/// Runs `f` on every episode at once (the simulators are separate processes).
+fn in_parallel(running: &mut [Running], f: impl Fn(&mut Running) -> Result<()> + Sync) -> Result<()> {
+    std::thread::scope(|s| {
+        let handles: Vec<_> = running.iter_mut().map(|r| s.spawn(|| f(r))).collect();
+        handles.into_iter().map(|h| h.join().expect("simulator thread")).collect::<Result<Vec<()>>>()
+    })?;
+    Ok(())
+}
+
+/// Steps the chosen episodes, appending their frames; returns (episode, success).
+fn step_all(running: &mut [Running], chosen: &[(usize, Vec<f32>)]) -> Result<Vec<(usize, bool)>> {
+    std::thread::scope(|s| {
+        let mut handles = Vec::new();
+        for (i, r) in running.iter_mut().enumerate() {
+            if let Some((_, a)) = chosen.iter().find(|(j, _)| *j == i) {
+                handles.push(s.spawn(move || -> Result<(usize, bool)> {
+                    let step = r.env.step(a)?;
+                    r.frames.extend_from_slice(&step.frame);
+                    Ok((i, step.success))
+                }));
+            }
+        }
+        handles.into_iter().map(|h| h.join().expect("simulator thread")).collect()
+    })
+}
+
+/// A GIF of the rollout: at each step the frame the robot saw beside the last
+/// frame of the future clip the policy imagined there.
+fn write_rollout_gif(policy: &Policy, frames: &[u8], imagined: &[Vec<u16>], path: &Path) -> Result<()> {
+    let c = &policy.config;
+    let size = c.data.frame_size;
+    let clip_bytes = (size * size * 3) as usize * c.data.clip_frames as usize;
+    let real = frames_to_images(frames, size);
+    let mut dreams = Vec::new();
+    for chunk in imagined.chunks(32) {
+        let decoded = vpdd_train::encode::decode_codes(&policy.vqvae, &chunk.concat())?;
+        dreams.extend(decoded.chunks(clip_bytes).map(|clip| frames_to_images(clip, size).pop().expect("a frame")));
+    }
+    let images: Vec<_> = real.iter().zip(&dreams).map(|(r, d)| upscale(&grid(&[r.clone(), d.clone()], 2), 3)).collect();
+    save_gif(&images, 10, path)?;
+    Ok(())
+}
+
+pub fn markdown(r: &EvalReport) -> String {
+    let row = |t: &TaskResult| {
+        format!(
+            "| {} | {}/{} | {:.0} % | [{:.0}, {:.0}] % | {:.1} |\n",
+            t.task,
+            t.successes,
+            t.episodes,
+            100.0 * t.rate,
+            100.0 * t.ci95[0],
+            100.0 * t.ci95[1],
+            t.mean_steps
+        )
+    };
+    let mut s = String::from("| task | successes | rate | 95 % CI (Wilson) | mean steps |\n|---|---:|---:|---:|---:|\n");
+    for t in &r.tasks {
+        s += &row(t);
+    }
+    s += &row(&r.mean);
+    s += &format!(
+        "\n{} reverse steps per decision; {:.0} ms per batched decision, {:.0} ms per action\n",
+        r.sample_steps, r.ms_per_decision, r.ms_per_action
+    );
+    s
+}

@@ -1,0 +1,8 @@
+//! The policy side of the pipeline: the closed-loop VPDD policy
+//! ([`policy`]), its evaluation in Meta-World ([`eval`]) and video prediction.
+
+pub mod eval;
+pub mod policy;
+
+pub use eval::{evaluate, EvalOptions, EvalReport};
+pub use policy::{predict_future, Decision, Policy};

@@ -1,0 +1,147 @@
+//! The VPDD policy: the last 4 frames (zero-filled at an episode's start)
+//! are encoded by the VQ-VAE; video and action tokens are denoised jointly
+//! from all-[MASK] (p_θ1 gives x̃0 for the future clip and z, p_θ2 gives x̃0
+//! for the actions from z, at every reverse step); the first of the H
+//! decoded actions is executed and the policy replans at the next step.
+
+use anyhow::{ensure, Context, Result};
+use std::path::Path;
+use tch::nn;
+use tch::{Device, Kind, Tensor};
+use vpdd_config::Config;
+use vpdd_data::ActionTokenizer;
+use vpdd_diffusion::{Diffusion, SeqLayout};
+use vpdd_models::{ActionDenoiser, VideoDenoiser};
+use vpdd_train::batches::Instructions;
+use vpdd_train::encode::encode_clips;
+use vpdd_train::vqvae::TrainedVqVae;
+
+pub struct Policy {
+    pub config: Config,
+    pub vqvae: TrainedVqVae,
+    pub video: VideoDenoiser,
+    pub action: ActionDenoiser,
+    pub tokenizer: ActionTokenizer,
+    pub instructions: Instructions,
+    /// Reverse steps per decision (≤ K; fewer skip steps).
+    pub steps: usize,
+    diffusion: Diffusion,
+    _weights: Vec<nn::VarStore>,
+}
+
+/// What the policy decided for one history.
+#[derive(Debug, Clone)]
+pub struct Decision {
+    /// The action to execute now.
+    pub action: Vec<f32>,
+    /// All H planned actions.
+    pub plan: Vec<Vec<f32>>,
+    /// The imagined future clip's codes (t·h·w).
+    pub imagined: Vec<u16>,
+}
+
+impl Policy {
+    /// The trained policy: VQ-VAE, p_θ1 (pre-training folder) and p_θ2
+    /// (fine-tuning folder), EMA weights, checked to belong together.
+    pub fn load(config: &Config, vqvae: TrainedVqVae, pretrain: &Path, finetune: &Path, instructions: Instructions) -> Result<Self> {
+        let dev = vqvae.vs.device();
+        let (video_vs, video, video_inputs) = vpdd_train::pretrain::load_video_model(pretrain, config, dev, true)?;
+        ensure!(
+            video_inputs["vqvae"] == serde_json::json!(vqvae.hash),
+            "p_θ1 in {} was trained on tokens of VQ-VAE {}, not of {} ({})",
+            pretrain.display(),
+            video_inputs["vqvae"],
+            vqvae.hash,
+            vqvae.weights.display()
+        );
+        ensure!(
+            video_inputs["language"]["encoder"] == serde_json::json!(instructions.encoder),
+            "p_θ1 in {} was trained with instructions embedded by {}, not by {}",
+            pretrain.display(),
+            video_inputs["language"]["encoder"],
+            instructions.encoder
+        );
+        let (action_vs, action, tokenizer, action_inputs) = vpdd_train::finetune::load_action_model(finetune, config, video.width(), dev, true)?;
+        ensure!(
+            action_inputs["video_model_inputs"] == video_inputs,
+            "p_θ2 in {} was fine-tuned on another p_θ1 than the one in {}",
+            finetune.display(),
+            pretrain.display()
+        );
+        Ok(Self::from_parts(config, vqvae, video, action, tokenizer, instructions, vec![video_vs, action_vs]))
+    }
+
+    /// A policy from networks in memory (tests, benchmarks); `weights` keeps their stores alive.
+    pub fn from_parts(
+        config: &Config,
+        vqvae: TrainedVqVae,
+        video: VideoDenoiser,
+        action: ActionDenoiser,
+        tokenizer: ActionTokenizer,
+        instructions: Instructions,
+        weights: Vec<nn::VarStore>,
+    ) -> Self {
+        Self {
+            config: config.clone(),
+            diffusion: Diffusion::from_config(config.vocab(), &config.diffusion),
+            steps: config.eval.sample_steps as usize,
+            vqvae,
+            video,
+            action,
+            tokenizer,
+            instructions,
+            _weights: weights,
+        }
+    }
+
+    fn device(&self) -> Device {
+        self.vqvae.vs.device()
+    }
+
+    pub fn layout(&self) -> SeqLayout {
+        SeqLayout::new(self.config.tokens_per_clip() as usize, self.config.action_tokens() as usize)
+    }
+
+    /// One decision per history clip (`F × S × S × 3` u8 each), in one batched reverse process.
+    pub fn act(&self, histories: &[Vec<u8>], instructions: &[&str]) -> Result<Vec<Decision>> {
+        ensure!(histories.len() == instructions.len() && !histories.is_empty(), "one instruction per history, at least one");
+        let _guard = tch::no_grad_guard();
+        let dev = self.device();
+        let b = histories.len();
+        let layout = self.layout();
+        let (l, a) = (layout.video as i64, layout.action as i64);
+        let codes = encode_clips(&self.vqvae, &histories.concat())?;
+        let history = Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).view([b as i64, l]).to_device(dev);
+        let language = self.instructions.batch(instructions, dev)?;
+        let d = &self.diffusion;
+        let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
+            let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
+            let video = self.video.forward(&history, &x_k.narrow(1, 0, l), &kt, &language);
+            let action = self.action.forward(&video.hidden, &x_k.narrow(1, l, a), &kt, &language);
+            d.log_x0_from_logits(&layout, Some(&video.logits), Some(&action))
+        });
+        let x = Vec::<i64>::try_from(x.to_device(Device::Cpu).to_kind(Kind::Int64).flatten(0, -1))?;
+        let j = self.config.vocab().video as i64;
+        let dims = self.tokenizer.dims.len();
+        x.chunks(layout.len())
+            .map(|row| {
+                let (video, actions) = row.split_at(layout.video);
+                let bins: Vec<u16> = actions.iter().map(|&id| u16::try_from(id - j).context("a sampled action id outside the action bins")).collect::<Result<_>>()?;
+                let plan = bins.chunks(dims).map(|step| self.tokenizer.decode(step)).collect::<Result<Vec<_>, _>>()?;
+                Ok(Decision { action: plan[0].clone(), plan, imagined: video.iter().map(|&c| c as u16).collect() })
+            })
+            .collect()
+    }
+}
+
+/// The future clip's codes that p_θ1 alone predicts from history codes `[B, L]`
+/// (the paper's video prediction): a reverse process over video positions only.
+pub fn predict_future(video: &VideoDenoiser, config: &Config, history: &Tensor, language: &Tensor, steps: usize) -> Tensor {
+    let d = Diffusion::from_config(config.vocab(), &config.diffusion);
+    let layout = SeqLayout::new(config.tokens_per_clip() as usize, 0);
+    let dev = history.device();
+    d.sample(&layout, history.size()[0] as usize, steps, config.diffusion.truncation, dev, |x_k, k| {
+        let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
+        d.log_x0_from_logits(&layout, Some(&video.forward(history, x_k, &kt, language).logits), None)
+    })
+}
