@@ -1,0 +1,107 @@
+//! The policy with small random networks: decisions hold valid tokens and
+//! actions inside the tokenizer's bounds, and an evaluation runs through the
+//! real simulator and writes its report.
+
+use std::collections::BTreeMap;
+use tch::nn;
+use tch::Device;
+use vpdd_config::Config;
+use vpdd_data::{ActionTokenizer, EpisodeActions};
+use vpdd_models::{ActionDenoiser, VideoDenoiser, VqVae};
+use vpdd_policy::{evaluate, EvalOptions, Policy};
+use vpdd_train::batches::Instructions;
+use vpdd_train::vqvae::{TrainedVqVae, VqVaeCheckpoint};
+
+const TASK: &str = "reach-v3";
+
+fn random_policy() -> Policy {
+    tch::manual_seed(0);
+    let mut c: Config = vpdd_models::testing::small_diffusion_config();
+    c.actions.dims = 4; // Meta-World's action
+    c.eval.sample_steps = 4;
+    let vq_vs = nn::VarStore::new(Device::Cpu);
+    let model = VqVae::new(&vq_vs.root(), &c);
+    let vqvae = TrainedVqVae {
+        model,
+        vs: vq_vs,
+        meta: VqVaeCheckpoint { step: 0, data: c.data.clone(), vqvae: c.vqvae.clone() },
+        config: c.clone(),
+        hash: "random".into(),
+        weights: "none".into(),
+    };
+    let codebook = vqvae.model.codebook.embeddings.detach();
+    let video_vs = nn::VarStore::new(Device::Cpu);
+    let video = VideoDenoiser::new(&video_vs.root(), &c, &codebook, 6);
+    let action_vs = nn::VarStore::new(Device::Cpu);
+    let action = ActionDenoiser::new(&action_vs.root(), &c, video.width(), 6);
+    let demo: Vec<f32> = (0..40).map(|i| ((i * 37 % 17) as f32 / 8.0 - 1.0) * 0.8).collect();
+    let tokenizer = ActionTokenizer::fit(c.actions.binning, c.actions.bins as usize, 4, &[EpisodeActions { name: "d", actions: &demo }]).unwrap();
+    let instruction = vpdd_sim::tasks::instruction(TASK).unwrap().to_string();
+    let table = BTreeMap::from([(instruction, vec![0.1, -0.2, 0.3, 0.0, 0.5, -0.1])]);
+    let instructions = Instructions { encoder: "test".into(), dim: 6, table };
+    Policy::from_parts(&c, vqvae, video, action, tokenizer, instructions, vec![video_vs, action_vs])
+}
+
+#[test]
+fn decisions_hold_valid_tokens_and_actions_within_bounds() {
+    let policy = random_policy();
+    let c = &policy.config;
+    let clip = (c.data.clip_frames * c.data.frame_size * c.data.frame_size * 3) as usize;
+    let histories: Vec<Vec<u8>> = (0..3).map(|i| (0..clip).map(|p| ((p * (i + 3)) % 251) as u8).collect()).collect();
+    let instruction = vpdd_sim::tasks::instruction(TASK).unwrap();
+    let decisions = policy.act(&histories, &[instruction; 3]).unwrap();
+    assert_eq!(decisions.len(), 3);
+    let bounds = policy.tokenizer.bounds();
+    for d in &decisions {
+        assert_eq!(d.imagined.len(), c.tokens_per_clip() as usize);
+        assert!(d.imagined.iter().all(|&v| (v as u32) < c.vqvae.codebook_size), "imagined ids are video codes");
+        assert_eq!(d.plan.len(), c.actions.horizon as usize);
+        assert_eq!(d.action, d.plan[0]);
+        for a in &d.plan {
+            assert_eq!(a.len(), 4);
+            for (x, [lo, hi]) in a.iter().zip(&bounds) {
+                assert!(x >= lo && x <= hi, "action {x} outside [{lo}, {hi}]");
+            }
+        }
+    }
+    let e = policy.act(&histories, &["an instruction never embedded"; 3]).unwrap_err().to_string();
+    assert!(e.contains("no embedding"), "{e}");
+}
+
+#[test]
+fn an_evaluation_runs_in_the_simulator_and_writes_its_report() {
+    let policy = random_policy();
+    let out = std::env::temp_dir().join(format!("vpdd-eval-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let opts = EvalOptions {
+        tasks: vec![TASK.into()],
+        episodes: 1,
+        max_steps: 3,
+        parallel: 1,
+        seed: 5,
+        out: out.clone(),
+        gifs: 1,
+        python: vpdd_sim::find_python(),
+        timeout: std::time::Duration::from_secs(120),
+        progress: false,
+    };
+    let report = evaluate(&policy, &opts).unwrap();
+    assert_eq!(report.episodes.len(), 1);
+    assert!(report.episodes[0].steps <= 3);
+    assert_eq!(report.tasks[0].episodes, 1);
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(json["tasks"][0]["task"], TASK);
+    let md = std::fs::read_to_string(out.join("eval.md")).unwrap();
+    assert!(md.contains(TASK) && md.contains("| mean |"), "{md}");
+    let gif = image::open(out.join(&report.gifs[0])).unwrap();
+    assert_eq!(gif.width(), 3 * (2 * 16 + 6), "real | imagined, upscaled 3×");
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+#[test]
+fn the_wilson_interval_matches_its_formula() {
+    let [lo, hi] = vpdd_policy::eval::wilson95(10, 20);
+    assert!((lo - 0.2993).abs() < 1e-3 && (hi - 0.7007).abs() < 1e-3, "[{lo}, {hi}]");
+    let [lo, hi] = vpdd_policy::eval::wilson95(0, 20);
+    assert!(lo == 0.0 && (hi - 0.1611).abs() < 1e-3, "[{lo}, {hi}]");
+}
