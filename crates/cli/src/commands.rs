@@ -24,6 +24,14 @@ pub enum Command {
         /// The run's folder (default: runs/<config name>).
         #[arg(long)]
         out: Option<std::path::PathBuf>,
+        /// A folder of actionless (human) videos to ingest and pre-train on.
+        #[arg(long)]
+        videos: Option<std::path::PathBuf>,
+        /// Evaluation episodes run side by side (simulator processes).
+        #[arg(long, default_value_t = 10)]
+        parallel: usize,
+        #[command(flatten)]
+        encoder: crate::embed::EncoderArgs,
     },
     /// Check a config and print it with every default filled in.
     Config {
@@ -131,10 +139,12 @@ pub fn run(cli: Cli) -> Result<()> {
     let threads = cli.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     tch::set_num_threads(threads as i32);
     match cli.command {
-        Command::Run { config, out } => {
-            let config = Config::load(&config)?;
+        Command::Run { config: config_arg, out, videos, parallel, encoder } => {
+            let config = Config::load(&config_arg)?;
             let out = out.unwrap_or_else(|| std::path::Path::new("runs").join(&config.name));
-            run_pipeline(&config, &out)
+            crate::bench::diffusion_self_check(&config)?;
+            let opts = vpdd_pipeline::RunOptions { config, config_arg, out, videos, encoder: encoder.choice(), parallel, progress: true };
+            vpdd_pipeline::run(&opts)
         }
         Command::Config { config } => {
             let c = Config::load(&config)?;
@@ -178,31 +188,4 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Predict(args) => args.run(),
         Command::Embed(args) => args.run(),
     }
-}
-
-
-/// Runs the stages that exist and names the ones that do not yet. A stage
-/// whose output is complete is skipped; an interrupted one resumes.
-fn run_pipeline(config: &Config, out: &std::path::Path) -> Result<()> {
-    eprintln!("vpdd run: config `{}` (hash {}) in {}", config.name, Config::hash_of(config), out.display());
-    crate::bench::diffusion_self_check(config)?;
-    let demos = out.join("demos");
-    let opts = vpdd_sim::CollectOptions::from_config(config, demos.clone());
-    match vpdd_data::EpisodeDataset::open(&demos) {
-        Ok(ds) if ds.meta.spec == opts.dataset_spec()? => {
-            eprintln!("  stage collect                skipped: {} holds {} demos", demos.display(), ds.len())
-        }
-        _ => {
-            let start = std::time::Instant::now();
-            let summary = vpdd_sim::collect_demos(&opts)?;
-            println!("{}", vpdd_sim::collect::summary_table(&summary));
-            eprintln!("  stage collect                ok: {} ({:.0} s)", demos.display(), start.elapsed().as_secs_f64());
-        }
-    }
-    // The configs name no folder of human videos: those come in through `vpdd ingest videos`.
-    eprintln!("  stage ingest                 skipped: no video folder in the config (use `vpdd ingest videos DIR`)");
-    for (stage, issue) in [("vqvae train/encode", 4), ("pretrain", 6), ("finetune", 6), ("eval", 6)] {
-        eprintln!("  stage {stage:<22} not built yet (issue #{issue}): skipped");
-    }
-    Ok(())
 }

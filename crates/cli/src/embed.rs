@@ -20,10 +20,12 @@ pub struct EncoderArgs {
 }
 
 impl EncoderArgs {
+    pub fn choice(&self) -> EncoderChoice {
+        EncoderChoice { clip_weights: self.clip.clone(), clip_tokenizer: self.clip_tokenizer.clone(), minilm_dir: self.minilm.clone() }
+    }
+
     pub fn load(&self) -> Result<TextEncoder> {
-        let choice =
-            EncoderChoice { clip_weights: self.clip.clone(), clip_tokenizer: self.clip_tokenizer.clone(), minilm_dir: self.minilm.clone() };
-        Ok(TextEncoder::from_config_or_default(&choice)?)
+        Ok(TextEncoder::from_config_or_default(&self.choice())?)
     }
 }
 

@@ -3,41 +3,13 @@
 use crate::embed::EncoderArgs;
 use anyhow::{Context, Result};
 use clap::Args;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 use vpdd_config::Config;
-use vpdd_data::tokens::TokenDataset;
 use vpdd_data::EpisodeDataset;
 use vpdd_policy::{evaluate, EvalOptions, Policy};
-use vpdd_text::TextEncoder;
-use vpdd_train::batches::Instructions;
+use vpdd_pipeline::{instructions_of, EVAL_SEED_OFFSET};
 use vpdd_train::vqvae::load_vqvae;
-
-/// Embeddings of every instruction of the token datasets (through their
-/// source datasets' caches when those are still there) and of `extra`.
-pub fn instructions_of(encoder: &TextEncoder, token_dirs: &[PathBuf], extra: &[&str]) -> Result<Instructions> {
-    let mut table = BTreeMap::new();
-    let mut wanted: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
-    for dir in token_dirs {
-        let ds = TokenDataset::open(dir)?;
-        let source = Path::new(&ds.meta.source);
-        if EpisodeDataset::open(source).is_ok() {
-            table.extend(vpdd_text::embed_instructions(source, encoder)?);
-        }
-        wanted.extend(ds.meta.episodes.iter().map(|e| e.instruction.clone()));
-    }
-    wanted.sort();
-    wanted.dedup();
-    let missing: Vec<&str> = wanted.iter().filter(|w| !table.contains_key(*w)).map(String::as_str).collect();
-    if !missing.is_empty() {
-        let rows = Vec::<f32>::try_from(encoder.embed(&missing)?.flatten(0, -1))?;
-        for (text, row) in missing.iter().zip(rows.chunks(encoder.dim())) {
-            table.insert(text.to_string(), row.to_vec());
-        }
-    }
-    Ok(Instructions { encoder: encoder.id().to_string(), dim: encoder.dim() as i64, table })
-}
 
 #[derive(Args, Debug)]
 pub struct PretrainArgs {
@@ -187,8 +159,6 @@ pub struct EvalArgs {
     timeout: u64,
 }
 
-/// Goals of evaluation episodes are drawn from seeds offset from the demos'.
-pub const EVAL_SEED_OFFSET: u64 = 1_000_003;
 
 impl EvalArgs {
     pub fn run(self) -> Result<()> {

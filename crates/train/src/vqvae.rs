@@ -237,3 +237,14 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     bar.finish_and_clear();
     last.ok_or_else(|| anyhow::anyhow!("the checkpoint in {} is already at step {step} of {total}", opts.out.display()))
 }
+
+/// Whether `dir` holds a VQ-VAE trained to `config.vqvae.steps` with this config's model and clips.
+pub fn is_complete(dir: &Path, config: &Config) -> bool {
+    let Ok(text) = std::fs::read_to_string(meta_path(dir)) else { return false };
+    let Ok(meta) = serde_json::from_str::<VqVaeCheckpoint>(&text) else { return false };
+    meta.step >= config.vqvae.steps
+        && same_architecture(&meta.vqvae, &config.vqvae)
+        && meta.data.frame_size == config.data.frame_size
+        && meta.data.clip_frames == config.data.clip_frames
+        && weights_path(dir).is_file()
+}
