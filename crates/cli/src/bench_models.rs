@@ -111,3 +111,139 @@ impl VqVaeBench {
         Ok(())
     }
 }
+
+/// Train-step times (ms) of p_θ1 and p_θ2, and per-action latency (ms) of the
+/// policy at `latency_steps` reverse steps each, at `config`'s sizes.
+pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_steps: &[usize], threads: usize) -> Result<Vec<Figure>> {
+    use vpdd_train::finetune::action_loss;
+    use vpdd_train::pretrain::{diffusion_of, video_loss};
+    ensure!(repeats >= 1 && batch >= 1, "repeats and batch must be at least 1");
+    let dev = vpdd_models::vqvae::device(config);
+    let (j, l) = (config.vqvae.codebook_size as i64, config.tokens_per_clip() as i64);
+    let a = config.action_tokens() as i64;
+    let codebook = Tensor::randn([j, config.vqvae.code_dim as i64], (Kind::Float, dev));
+    let d = diffusion_of(config);
+    let ids = |n: i64, hi: i64| Tensor::randint(hi, [batch, n], (Kind::Int64, dev));
+    let (history, future, bins) = (ids(l, j), ids(l, j), ids(a, config.actions.bins as i64));
+    let lang = Tensor::randn([batch, 8], (Kind::Float, dev));
+    let mut video_vs = nn::VarStore::new(dev);
+    let video = vpdd_models::VideoDenoiser::new(&video_vs.root(), config, &codebook, 8);
+    let action_vs = nn::VarStore::new(dev);
+    let action = vpdd_models::ActionDenoiser::new(&action_vs.root(), config, video.width(), 8);
+    let k: Vec<usize> = (0..batch as usize).map(|i| 1 + (i * 37) % d.timesteps()).collect();
+    let timed = |vs: &nn::VarStore, loss: &dyn Fn() -> Tensor| -> Result<f64> {
+        let mut opt = nn::Adam::default().build(vs, 1e-4)?;
+        let mut t = Vec::new();
+        for rep in 0..=repeats {
+            let ms = time_ms(|| {
+                let l = loss().mean(Kind::Float);
+                opt.backward_step(&l);
+                let _ = l.double_value(&[]);
+            });
+            if rep > 0 {
+                t.push(ms);
+            }
+        }
+        Ok(median(t))
+    };
+    let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0)?;
+    video_vs.freeze();
+    let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &history, &future, &bins, &lang, &k).0)?;
+    let fig = |what: String, batch: i64, median: f64, unit, repeats| Figure { preset: config.name.clone(), what, batch, median, unit, threads, repeats };
+    let mut figures = vec![fig("p_θ1 train step".into(), batch, p1, "ms", repeats), fig("p_θ2 train step".into(), batch, p2, "ms", repeats)];
+    let mut policy = vpdd_policy::Policy::random(config, &["bench"])?;
+    let clip = (config.data.clip_frames * config.data.frame_size * config.data.frame_size * 3) as usize;
+    let history = vec![vec![128u8; clip]];
+    for &steps in latency_steps {
+        policy.steps = steps.min(config.diffusion.timesteps as usize);
+        // The full sampler at the paper's sizes takes a minute per action: fewer repeats there.
+        let reps = if steps >= 50 { repeats.min(2) } else { repeats };
+        let mut t = Vec::new();
+        for rep in 0..=reps {
+            let ms = time_ms(|| {
+                policy.act(&history, &["bench"]).expect("a decision");
+            });
+            if rep > 0 {
+                t.push(ms);
+            }
+        }
+        figures.push(fig(format!("per-action latency, {} reverse steps", policy.steps), 1, median(t), "ms", reps));
+    }
+    Ok(figures)
+}
+
+#[derive(Args, Debug)]
+pub struct DenoiserBench {
+    /// Presets (or config files) to measure.
+    #[arg(long, value_delimiter = ',', default_value = "tiny,paper")]
+    presets: Vec<String>,
+    /// Training batch of the paper preset (tiny uses its config's pre-training batch).
+    #[arg(long, default_value_t = 1)]
+    paper_batch: i64,
+    /// Reverse steps at which the per-action latency is measured (K is capped at the config's).
+    #[arg(long, value_delimiter = ',', default_value = "100,10")]
+    latency_steps: Vec<usize>,
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    #[arg(long)]
+    json: Option<std::path::PathBuf>,
+}
+
+impl DenoiserBench {
+    pub fn run(&self, threads: usize) -> Result<()> {
+        let mut figures = Vec::new();
+        for p in &self.presets {
+            let config = Config::load(p)?;
+            let batch = if config.name == "paper" { self.paper_batch } else { config.pretrain.batch_size as i64 };
+            figures.extend(bench_denoisers(&config, batch, self.repeats, &self.latency_steps, threads)?);
+        }
+        print_figures("p_θ1 / p_θ2 and the policy (random weights)", &figures);
+        if let Some(path) = &self.json {
+            write_json(path, &figures)?;
+        }
+        Ok(())
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct SuiteBench {
+    /// Presets (or config files) to measure.
+    #[arg(long, value_delimiter = ',', default_value = "tiny,paper")]
+    presets: Vec<String>,
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Where the figures go as JSON.
+    #[arg(long, default_value = "bench.json")]
+    json: std::path::PathBuf,
+}
+
+impl SuiteBench {
+    pub fn run(&self, threads: usize) -> Result<()> {
+        let mut figures = Vec::new();
+        for p in &self.presets {
+            let config = Config::load(p)?;
+            let paper = config.name == "paper";
+            let vq_batch = if paper { 1 } else { config.vqvae.batch_size as i64 };
+            figures.extend(bench_vqvae(&config, vq_batch, 16, self.repeats, threads)?);
+            let batch = if paper { 1 } else { config.pretrain.batch_size as i64 };
+            figures.extend(bench_denoisers(&config, batch, self.repeats, &[config.diffusion.timesteps as usize, 10], threads)?);
+            eprintln!("bench: {} done", config.name);
+        }
+        let size = Config::load(&self.presets[0])?.data.frame_size;
+        for r in vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), size, 200, 1)? {
+            figures.push(Figure {
+                preset: format!("{size}×{size}"),
+                what: format!("simulator frames/s, {} process (expert collection)", r.processes),
+                batch: 1,
+                median: r.collect_fps,
+                unit: "frames/s",
+                threads,
+                repeats: 1,
+            });
+        }
+        print_figures("vpdd bench suite", &figures);
+        write_json(&self.json, &figures)?;
+        println!("wrote {}", self.json.display());
+        Ok(())
+    }
+}

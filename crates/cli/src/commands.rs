@@ -87,6 +87,10 @@ pub enum BenchCommand {
     Collect(crate::bench::CollectBenchArgs),
     /// VQ-VAE train-step time and encode throughput, for the tiny and paper presets.
     Vqvae(crate::bench_models::VqVaeBench),
+    /// p_θ1 and p_θ2 train-step times and the policy's per-action latency (K and 10 reverse steps).
+    Denoisers(crate::bench_models::DenoiserBench),
+    /// Everything at once (VQ-VAE, p_θ1, p_θ2, latency, simulator), as a table and JSON.
+    All(crate::bench_models::SuiteBench),
     /// Frames per second of video ingestion (decode, cut, filter, write), by number of decoders.
     Ingest(crate::bench_text::IngestBench),
     /// Sentences per second through the language encoder.
@@ -162,6 +166,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::Diffusion(b) } => b.run(threads),
         Command::Bench { what: BenchCommand::Collect(b) } => b.run(),
         Command::Bench { what: BenchCommand::Vqvae(b) } => b.run(threads),
+        Command::Bench { what: BenchCommand::Denoisers(b) } => b.run(threads),
+        Command::Bench { what: BenchCommand::All(b) } => b.run(threads),
         Command::Bench { what: BenchCommand::Ingest(b) } => b.run(),
         Command::Bench { what: BenchCommand::Embed(b) } => b.run(threads),
         Command::Collect { what: CollectCommand::Metaworld(args) } => args.run(),

@@ -19,6 +19,9 @@ pub fn truncate_top_r(log_p: &Tensor, r: f64) -> Tensor {
     if r >= 1.0 {
         return log_p.shallow_clone();
     }
+    if log_p.device() == Device::Cpu {
+        return truncate_top_r_rows(log_p, r);
+    }
     let (sorted, order) = log_p.sort(-1, true);
     let p = sorted.exp();
     let before = p.cumsum(-1, p.kind()) - &p;
@@ -26,6 +29,42 @@ pub fn truncate_top_r(log_p: &Tensor, r: f64) -> Tensor {
     let keep = keep_sorted.zeros_like().scatter(-1, &order, &keep_sorted);
     let kept = log_p.where_self(&keep, &log_p.full_like(LOG_ZERO));
     &kept - kept.logsumexp([-1], true)
+}
+
+/// [`truncate_top_r`] row by row in plain Rust: libtorch's CPU sort over the
+/// classes costs ~20 ms per call here (×100 reverse steps per action), a
+/// per-row `sort_unstable` a few.
+fn truncate_top_r_rows(log_p: &Tensor, r: f64) -> Tensor {
+    let shape = log_p.size();
+    let n = *shape.last().expect("classes") as usize;
+    let values = Vec::<f64>::try_from(log_p.to_kind(Kind::Double).contiguous().view([-1])).expect("f64 values");
+    let mut out = vec![LOG_ZERO; values.len()];
+    let mut order: Vec<usize> = Vec::with_capacity(n);
+    for (row, o) in values.chunks(n).zip(out.chunks_mut(n)) {
+        // A confident row (the usual case late in sampling) keeps its top class alone.
+        let top = (0..n).max_by(|&a, &b| row[a].total_cmp(&row[b])).expect("classes");
+        if row[top].exp() >= r {
+            o[top] = 0.0;
+            continue;
+        }
+        order.clear();
+        order.extend(0..n);
+        order.sort_unstable_by(|&a, &b| row[b].total_cmp(&row[a]));
+        let mut mass = 0.0;
+        let mut kept = 0;
+        for &i in &order {
+            if mass >= r {
+                break;
+            }
+            mass += row[i].exp();
+            kept += 1;
+        }
+        let log_mass = mass.ln();
+        for &i in &order[..kept] {
+            o[i] = row[i] - log_mass;
+        }
+    }
+    Tensor::from_slice(&out).view(shape.as_slice()).to_kind(log_p.kind())
 }
 
 impl Diffusion {

@@ -128,6 +128,33 @@ fn truncation_keeps_the_top_r_mass() {
 }
 
 #[test]
+fn truncation_keeps_the_same_set_as_sorting_by_probability() {
+    tch::manual_seed(3);
+    let logits = Tensor::randn([2, 25, 40], (tch::Kind::Double, tch::Device::Cpu)) * 3.0;
+    let log_p = logits.log_softmax(-1, tch::Kind::Double);
+    let kept: Vec<f64> = vpdd_diffusion::truncate_top_r(&log_p, 0.88).exp().view([-1]).try_into().unwrap();
+    let p: Vec<f64> = log_p.exp().view([-1]).try_into().unwrap();
+    for (row, (p, kept)) in p.chunks(40).zip(kept.chunks(40)).enumerate() {
+        let mut order: Vec<usize> = (0..40).collect();
+        order.sort_by(|&a, &b| p[b].total_cmp(&p[a]));
+        let (mut before, mut want) = (0.0, vec![false; 40]);
+        for &i in &order {
+            if before < 0.88 {
+                want[i] = true;
+            }
+            before += p[i];
+        }
+        let mass: f64 = (0..40).filter(|&i| want[i]).map(|i| p[i]).sum();
+        for i in 0..40 {
+            assert_eq!(kept[i] > 0.0, want[i], "row {row} class {i}");
+            if want[i] {
+                assert!((kept[i] - p[i] / mass).abs() < 1e-9, "row {row}: renormalised");
+            }
+        }
+    }
+}
+
+#[test]
 fn importance_sampling_is_uniform_until_warm_then_follows_sqrt_mean_square() {
     tch::manual_seed(0);
     let mut s = TimestepSampler::new(4, 10);

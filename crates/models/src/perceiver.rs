@@ -6,8 +6,8 @@
 //! that look alike start alike; action and [MASK] ids embed to zero (the
 //! official code). The four parts are conditioned multiplicatively on the
 //! timestep, h = LN(h_t ⊙ [h_l, h_t, h_x, h_y] + E_pos), read into N latents by
-//! one cross-attention, refined by self-attention blocks, and read back out to
-//! the input positions by a second cross-attention. The hidden states at the
+//! one cross-attention, refined by self-attention blocks, and read back out at
+//! the future clip's positions by a second cross-attention. The hidden states at the
 //! future positions are z, what p_θ2 is fed.
 
 use crate::layers::{Activation, Block, CrossBlock, LanguageEmbedding, Mlp, TimeEmbedding};
@@ -104,8 +104,9 @@ impl VideoDenoiser {
         for block in &self.blocks {
             latents = block.forward(&latents, false);
         }
-        let out = self.ln_out.forward(&self.read_out.forward(&h, &latents));
-        let hidden = out.narrow(1, 2 + self.tokens, self.tokens);
+        // Only the future positions are read back out: nothing downstream uses the others.
+        let queries = h.narrow(1, 2 + self.tokens, self.tokens);
+        let hidden = self.ln_out.forward(&self.read_out.forward(&queries, &latents));
         VideoPrediction { logits: self.head.forward(&hidden), hidden }
     }
 }

@@ -23,7 +23,11 @@ pub fn write_report(opts: &RunOptions, at: &RunLayout, stages: &BTreeMap<String,
     let mut md = format!("# vpdd run `{}`\n\nConfig hash `{}`; folder `{}`.\n\n", c.name, vpdd_config::Config::hash_of(c), out.display());
     md += "## Stages\n\n| stage | status | wall time | note |\n|---|---|---:|---|\n";
     let mut total = 0.0;
-    for (name, r) in stages {
+    let order = ["collect", "ingest", "vqvae", "encode demos", "encode human", "pretrain", "finetune", "eval"];
+    let mut names: Vec<&String> = stages.keys().collect();
+    names.sort_by_key(|n| order.iter().position(|o| o == n).unwrap_or(order.len()));
+    for name in names {
+        let r = &stages[name];
         total += r.seconds;
         md += &format!("| {name} | {} | {:.0} s | {} |\n", r.status, r.seconds, r.note.replace('|', "/"));
     }

@@ -145,3 +145,39 @@ pub fn predict_future(video: &VideoDenoiser, config: &Config, history: &Tensor, 
         d.log_x0_from_logits(&layout, Some(&video.forward(history, x_k, &kt, language).logits), None)
     })
 }
+
+impl Policy {
+    /// A policy of randomly initialised networks at `config`'s sizes, with
+    /// uniform action bins over [-1, 1] and a fixed embedding for each of
+    /// `instructions`: what benchmarks and smoke tests run.
+    pub fn random(config: &Config, instructions: &[&str]) -> Result<Self> {
+        let dev = vpdd_models::vqvae::device(config);
+        let vq_vs = nn::VarStore::new(dev);
+        let model = vpdd_models::VqVae::new(&vq_vs.root(), config);
+        let vqvae = TrainedVqVae {
+            model,
+            vs: vq_vs,
+            meta: vpdd_train::vqvae::VqVaeCheckpoint { step: 0, data: config.data.clone(), vqvae: config.vqvae.clone() },
+            config: config.clone(),
+            hash: "random".into(),
+            weights: "(random)".into(),
+        };
+        let dim = 8;
+        let codebook = vqvae.model.codebook.embeddings.detach();
+        let video_vs = nn::VarStore::new(dev);
+        let video = VideoDenoiser::new(&video_vs.root(), config, &codebook, dim);
+        let action_vs = nn::VarStore::new(dev);
+        let action = ActionDenoiser::new(&action_vs.root(), config, video.width(), dim);
+        let d = config.actions.dims as usize;
+        let range: Vec<f32> = [vec![-1.0f32; d], vec![1.0f32; d]].concat();
+        let tokenizer = ActionTokenizer::fit(
+            vpdd_config::Binning::Uniform,
+            config.actions.bins as usize,
+            d,
+            &[vpdd_data::EpisodeActions { name: "[-1, 1]", actions: &range }],
+        )?;
+        let table = instructions.iter().enumerate().map(|(i, s)| (s.to_string(), (0..dim).map(|j| ((i as i64 * 7 + j) as f32).sin()).collect())).collect();
+        let instructions = Instructions { encoder: "random".into(), dim, table };
+        Ok(Self::from_parts(config, vqvae, video, action, tokenizer, instructions, vec![video_vs, action_vs]))
+    }
+}

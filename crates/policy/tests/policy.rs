@@ -2,15 +2,8 @@
 //! actions inside the tokenizer's bounds, and an evaluation runs through the
 //! real simulator and writes its report.
 
-use std::collections::BTreeMap;
-use tch::nn;
-use tch::Device;
 use vpdd_config::Config;
-use vpdd_data::{ActionTokenizer, EpisodeActions};
-use vpdd_models::{ActionDenoiser, VideoDenoiser, VqVae};
 use vpdd_policy::{evaluate, EvalOptions, Policy};
-use vpdd_train::batches::Instructions;
-use vpdd_train::vqvae::{TrainedVqVae, VqVaeCheckpoint};
 
 const TASK: &str = "reach-v3";
 
@@ -19,27 +12,7 @@ fn random_policy() -> Policy {
     let mut c: Config = vpdd_models::testing::small_diffusion_config();
     c.actions.dims = 4; // Meta-World's action
     c.eval.sample_steps = 4;
-    let vq_vs = nn::VarStore::new(Device::Cpu);
-    let model = VqVae::new(&vq_vs.root(), &c);
-    let vqvae = TrainedVqVae {
-        model,
-        vs: vq_vs,
-        meta: VqVaeCheckpoint { step: 0, data: c.data.clone(), vqvae: c.vqvae.clone() },
-        config: c.clone(),
-        hash: "random".into(),
-        weights: "none".into(),
-    };
-    let codebook = vqvae.model.codebook.embeddings.detach();
-    let video_vs = nn::VarStore::new(Device::Cpu);
-    let video = VideoDenoiser::new(&video_vs.root(), &c, &codebook, 6);
-    let action_vs = nn::VarStore::new(Device::Cpu);
-    let action = ActionDenoiser::new(&action_vs.root(), &c, video.width(), 6);
-    let demo: Vec<f32> = (0..40).map(|i| ((i * 37 % 17) as f32 / 8.0 - 1.0) * 0.8).collect();
-    let tokenizer = ActionTokenizer::fit(c.actions.binning, c.actions.bins as usize, 4, &[EpisodeActions { name: "d", actions: &demo }]).unwrap();
-    let instruction = vpdd_sim::tasks::instruction(TASK).unwrap().to_string();
-    let table = BTreeMap::from([(instruction, vec![0.1, -0.2, 0.3, 0.0, 0.5, -0.1])]);
-    let instructions = Instructions { encoder: "test".into(), dim: 6, table };
-    Policy::from_parts(&c, vqvae, video, action, tokenizer, instructions, vec![video_vs, action_vs])
+    Policy::random(&c, &[vpdd_sim::tasks::instruction(TASK).unwrap()]).unwrap()
 }
 
 #[test]
