@@ -49,6 +49,19 @@ pub enum Command {
         #[command(subcommand)]
         what: CollectCommand,
     },
+    /// Draw a metrics.jsonl (any training stage's) as a PNG, one panel per field.
+    Plot {
+        /// The metrics file.
+        metrics: std::path::PathBuf,
+        /// Fields to plot, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "loss")]
+        fields: Vec<String>,
+        /// Fields drawn on a log scale.
+        #[arg(long, value_delimiter = ',')]
+        log: Vec<String>,
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
     /// Inspect a dataset.
     Dataset {
         #[command(subcommand)]
@@ -171,6 +184,13 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::Ingest(b) } => b.run(),
         Command::Bench { what: BenchCommand::Embed(b) } => b.run(threads),
         Command::Collect { what: CollectCommand::Metaworld(args) } => args.run(),
+        Command::Plot { metrics, fields, log, out } => {
+            let fields: Vec<&str> = fields.iter().map(String::as_str).collect();
+            let log: Vec<&str> = log.iter().map(String::as_str).collect();
+            vpdd_train::curves::plot_metrics(&metrics, &out, &metrics.display().to_string(), &fields, &log)?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
         Command::Dataset { what: DatasetCommand::Info { dir } } => {
             print!("{}", vpdd_data::EpisodeDataset::open(&dir)?.report());
             Ok(())
