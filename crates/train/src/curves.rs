@@ -65,6 +65,15 @@ pub fn plot_metrics(jsonl: &Path, png: &Path, title: &str, fields: &[&str], log_
     vpdd_data::visual::save_png(&img, png).with_context(|| format!("{}: cannot write", png.display()))
 }
 
+/// Axis numbers in at most 4 significant digits.
+fn short(v: f64) -> String {
+    if v != 0.0 && (v.abs() < 1e-3 || v.abs() >= 1e5) {
+        format!("{v:.1e}")
+    } else {
+        format!("{}", (v * 1e4).round() / 1e4)
+    }
+}
+
 type Panel<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
 
 fn draw_panel(panel: &Panel, points: &[(f64, f64)], field: &str, log: bool, text: bool) -> Result<()> {
@@ -83,14 +92,14 @@ fn draw_panel(panel: &Panel, points: &[(f64, f64)], field: &str, log: bool, text
     if log && lo > 0.0 {
         let mut c = chart.build_cartesian_2d(x0..x1, (lo * 0.9..hi * 1.1).log_scale())?;
         if text {
-            c.configure_mesh().x_desc("step").draw()?;
+            c.configure_mesh().x_desc("step").max_light_lines(1).x_label_formatter(&|x| format!("{x:.0}")).y_label_formatter(&|y| short(*y)).draw()?;
         }
         c.draw_series(line)?;
     } else {
         let pad = ((hi - lo) * 0.05).max(1e-9);
         let mut c = chart.build_cartesian_2d(x0..x1, lo - pad..hi + pad)?;
         if text {
-            c.configure_mesh().x_desc("step").draw()?;
+            c.configure_mesh().x_desc("step").max_light_lines(1).x_label_formatter(&|x| format!("{x:.0}")).y_label_formatter(&|y| short(*y)).draw()?;
         }
         c.draw_series(line)?;
     }
