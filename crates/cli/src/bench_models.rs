@@ -149,8 +149,17 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0)?;
     video_vs.freeze();
     let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &history, &future, &bins, &lang, &k).0)?;
-    let fig = |what: String, batch: i64, median: f64, unit, repeats| Figure { preset: config.name.clone(), what, batch, median, unit, threads, repeats };
-    let mut figures = vec![fig("p_θ1 train step".into(), batch, p1, "ms", repeats), fig("p_θ2 train step".into(), batch, p2, "ms", repeats)];
+    let fig = |what: String, batch: i64, median: f64, unit, repeats| Figure {
+        preset: config.name.clone(),
+        what,
+        batch,
+        median,
+        unit,
+        threads,
+        repeats,
+    };
+    let mut figures =
+        vec![fig("p_θ1 train step".into(), batch, p1, "ms", repeats), fig("p_θ2 train step".into(), batch, p2, "ms", repeats)];
     let mut policy = vpdd_policy::Policy::random(config, &["bench"])?;
     let clip = (config.data.clip_frames * config.data.frame_size * config.data.frame_size * 3) as usize;
     let history = vec![vec![128u8; clip]];

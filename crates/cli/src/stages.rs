@@ -7,8 +7,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 use vpdd_config::Config;
 use vpdd_data::EpisodeDataset;
-use vpdd_policy::{evaluate, EvalOptions, Policy};
 use vpdd_pipeline::{instructions_of, EVAL_SEED_OFFSET};
+use vpdd_policy::{evaluate, EvalOptions, Policy};
 use vpdd_train::vqvae::load_vqvae;
 
 #[derive(Args, Debug)]
@@ -50,7 +50,8 @@ impl PretrainArgs {
             tokens.extend(self.actionless);
         }
         let instructions = instructions_of(&self.encoder.load()?, &tokens, &[])?;
-        let opts = vpdd_train::pretrain::PretrainOptions { tokens, out: self.out, config, instructions, resume: self.resume, progress: true };
+        let opts =
+            vpdd_train::pretrain::PretrainOptions { tokens, out: self.out, config, instructions, resume: self.resume, progress: true };
         let start = std::time::Instant::now();
         vpdd_train::pretrain::pretrain(&opts, &vqvae)?;
         println!("p_θ1 trained to step {} in {:.0} s → {}", opts.config.pretrain.steps, start.elapsed().as_secs_f64(), opts.out.display());
@@ -128,7 +129,11 @@ impl PolicyArgs {
         let instructions = instructions_of(&self.encoder.load()?, &[], instructions)?;
         let mut p = Policy::load(&config, vqvae, &self.pretrained, &self.finetuned, instructions)?;
         if let Some(s) = self.steps {
-            anyhow::ensure!((1..=config.diffusion.timesteps as usize).contains(&s), "--steps must be in 1..={}", config.diffusion.timesteps);
+            anyhow::ensure!(
+                (1..=config.diffusion.timesteps as usize).contains(&s),
+                "--steps must be in 1..={}",
+                config.diffusion.timesteps
+            );
             p.steps = s;
         }
         Ok(p)
@@ -159,7 +164,6 @@ pub struct EvalArgs {
     timeout: u64,
 }
 
-
 impl EvalArgs {
     pub fn run(self) -> Result<()> {
         let config = Config::load(&self.policy.config)?;
@@ -167,8 +171,10 @@ impl EvalArgs {
             Some(t) => vpdd_sim::tasks::expand(&t.split(',').map(str::to_string).collect::<Vec<_>>()).map_err(anyhow::Error::msg)?,
             None => vpdd_sim::tasks::expand(&config.data.tasks).map_err(anyhow::Error::msg)?,
         };
-        let texts: Vec<&str> =
-            tasks.iter().map(|t| vpdd_sim::tasks::instruction(t).with_context(|| format!("no instruction for {t}"))).collect::<Result<_>>()?;
+        let texts: Vec<&str> = tasks
+            .iter()
+            .map(|t| vpdd_sim::tasks::instruction(t).with_context(|| format!("no instruction for {t}")))
+            .collect::<Result<_>>()?;
         let policy = self.policy.load(&texts)?;
         let opts = EvalOptions {
             tasks,
@@ -227,7 +233,8 @@ impl PredictArgs {
         let codes = tch::Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).unsqueeze(0).to_device(dev);
         let language = policy.instructions.batch(&[&instruction], dev)?;
         let future = tch::no_grad(|| vpdd_policy::predict_future(&policy.video, c, &codes, &language, policy.steps));
-        let future: Vec<u16> = Vec::<i64>::try_from(future.flatten(0, -1).to_device(tch::Device::Cpu))?.into_iter().map(|c| c as u16).collect();
+        let future: Vec<u16> =
+            Vec::<i64>::try_from(future.flatten(0, -1).to_device(tch::Device::Cpu))?.into_iter().map(|c| c as u16).collect();
         let predicted = vpdd_train::encode::decode_codes(&policy.vqvae, &future)?;
         use vpdd_data::visual::{frames_to_images, grid, save_gif, upscale};
         let (h, p, r) = (frames_to_images(&history, size), frames_to_images(&predicted, size), frames_to_images(&real, size));
@@ -235,7 +242,12 @@ impl PredictArgs {
         images.extend(p.iter().zip(&r).map(|(p, r)| upscale(&grid(&[p.clone(), r.clone()], 2), 3)));
         let path = self.out.with_extension("gif");
         save_gif(&images, 4, &path)?;
-        println!("\"{instruction}\": history ending at step {}, future {} steps later; wrote {} (predicted | real)", self.step, c.data.future_gap, path.display());
+        println!(
+            "\"{instruction}\": history ending at step {}, future {} steps later; wrote {} (predicted | real)",
+            self.step,
+            c.data.future_gap,
+            path.display()
+        );
         Ok(())
     }
 }

@@ -5,7 +5,7 @@ use clap::Args;
 use std::path::PathBuf;
 use vpdd_config::Config;
 use vpdd_data::tokens::{clip_ending_at, TokenDataset};
-use vpdd_data::visual::{frames_to_images, grid, save_png, save_gif, upscale};
+use vpdd_data::visual::{frames_to_images, grid, save_gif, save_png, upscale};
 use vpdd_data::EpisodeDataset;
 use vpdd_models::vqvae::device;
 use vpdd_train::encode::{decode_codes, encode_clips, encode_dataset, EncodeOptions};
@@ -226,7 +226,12 @@ impl DecodeArgs {
         } else {
             println!("episode {} {what}: {n} clips (no original frames to compare with)", self.episode);
         }
-        println!("wrote {} (rows: clips; {}) and {}", png.display(), if original.is_some() { "original | decoded" } else { "decoded" }, gif_path.display());
+        println!(
+            "wrote {} (rows: clips; {}) and {}",
+            png.display(),
+            if original.is_some() { "original | decoded" } else { "decoded" },
+            gif_path.display()
+        );
         Ok(())
     }
 }

@@ -13,7 +13,19 @@ fn stage_commands_on_missing_inputs_name_them_and_fail_cleanly() {
         &["pretrain", "--tokens", "/no/tokens", "--vqvae", "/no/vqvae", "--out", "/tmp/x"],
         &["finetune", "--tokens", "/no/tokens", "--pretrained", "/no/pre", "--out", "/tmp/x"],
         &["eval", "metaworld", "--vqvae", "/no/vqvae", "--pretrained", "/no/pre", "--finetuned", "/no/fine", "--out", "/tmp/x"],
-        &["predict", "--data", "/no/demos", "--vqvae", "/no/vqvae", "--pretrained", "/no/pre", "--finetuned", "/no/fine", "--out", "/tmp/x"],
+        &[
+            "predict",
+            "--data",
+            "/no/demos",
+            "--vqvae",
+            "/no/vqvae",
+            "--pretrained",
+            "/no/pre",
+            "--finetuned",
+            "/no/fine",
+            "--out",
+            "/tmp/x",
+        ],
     ];
     for args in calls {
         let (code, _, err) = vpdd(args);
@@ -36,19 +48,101 @@ fn a_bad_config_is_one_line_naming_the_key() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
+fn stage_lines(err: &str, status: &str) -> Vec<String> {
+    err.lines()
+        .filter(|l| l.contains(&format!(" {status}")))
+        .filter_map(|l| l.trim().strip_prefix("stage "))
+        .map(|l| l.split("  ").next().unwrap().trim().to_string())
+        .filter(|name| name != "diffusion core")
+        .collect()
+}
+
+fn logged_steps(path: &std::path::Path) -> Vec<u64> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap())
+        .collect()
+}
+
+/// The whole pipeline on `micro` through the real simulator; a second run
+/// skips every stage; a run killed inside pre-training resumes from its last
+/// checkpoint, not from step 0.
 #[test]
-fn run_checks_the_diffusion_core_collects_demos_and_skips_them_the_second_time() {
+fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stage() {
     let out = std::env::temp_dir().join(format!("vpdd-run-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let (code, _, err) = vpdd(&["run", "--config", "micro", "--out", out.to_str().unwrap()]);
+    let o = out.to_str().unwrap();
+    let (code, _, err) = vpdd(&["--threads", "1", "run", "--config", "micro", "--out", o, "--parallel", "2"]);
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("diffusion core") && err.contains("reproduced the data"), "{err}");
-    assert!(err.contains("stage collect                ok"), "{err}");
-    let ds = vpdd_data::EpisodeDataset::open(&out.join("demos")).unwrap();
-    assert_eq!(ds.len(), 4);
-    let (code, _, err) = vpdd(&["run", "--config", "micro", "--out", out.to_str().unwrap()]);
+    for f in [
+        "demos/meta.json",
+        "vqvae/vqvae.safetensors",
+        "vqvae/curves.png",
+        "tokens/tokens.json",
+        "tokens/actions.json",
+        "pretrain/ema.safetensors",
+        "pretrain/curves.png",
+        "finetune/ema.safetensors",
+        "eval/eval.json",
+        "eval/eval.md",
+        "report.md",
+        "report.html",
+        "stages.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing after the run");
+    }
+    let ran = stage_lines(&err, "ok:");
+    for s in ["collect", "vqvae", "encode demos", "pretrain", "finetune", "eval"] {
+        assert!(ran.contains(&s.to_string()), "stage {s} did not run: {err}");
+    }
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("| button-press-v3 |") && report.contains("curves.png") && report.contains(".gif"), "{report}");
+
+    let (code, _, err) = vpdd(&["--threads", "1", "run", "--config", "micro", "--out", o, "--parallel", "2"]);
     assert_eq!(code, 0, "{err}");
-    assert!(err.contains("stage collect                skipped"), "{err}");
+    assert!(stage_lines(&err, "ok:").is_empty(), "a stage ran again: {err}");
+    assert_eq!(stage_lines(&err, "skipped:").len(), 7, "{err}");
+
+    // Longer pre-training with frequent checkpoints; kill the run inside it.
+    let text = vpdd_config::PRESETS.iter().find(|(n, _)| *n == "micro").unwrap().1;
+    let text = text.replacen("steps = 4\nema", "steps = 120\nema", 1).replacen("checkpoint_every = 2", "checkpoint_every = 5", 1);
+    assert!(text.contains("steps = 120"), "the micro preset's [pretrain] changed shape");
+    let config = out.join("longer.toml");
+    std::fs::write(&config, text).unwrap();
+    let c = config.to_str().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_vpdd"))
+        .args(["--threads", "1", "run", "--config", c, "--out", o])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let state = out.join("pretrain/state.json");
+    let step_now = || -> u64 {
+        std::fs::read(&state)
+            .ok()
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .and_then(|v| v["step"].as_u64())
+            .unwrap_or(0)
+    };
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(600);
+    while step_now() < 20 {
+        assert!(std::time::Instant::now() < deadline, "pre-training never reached step 20");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let checkpointed = step_now();
+    assert!(checkpointed < 120, "the run finished before it was killed");
+    let before = logged_steps(&out.join("pretrain/metrics.jsonl"));
+    let (code, _, err) = vpdd(&["--threads", "1", "run", "--config", c, "--out", o]);
+    assert_eq!(code, 0, "{err}");
+    let after = logged_steps(&out.join("pretrain/metrics.jsonl"));
+    assert_eq!(after, (1..=120).collect::<Vec<_>>(), "each step logged once, in order");
+    assert!(before.len() as u64 >= checkpointed);
+    let state: serde_json::Value = serde_json::from_slice(&std::fs::read(&state).unwrap()).unwrap();
+    assert_eq!(state["step"], 120);
+    assert!(stage_lines(&err, "skipped:").contains(&"vqvae".to_string()), "{err}");
     std::fs::remove_dir_all(out).unwrap();
 }
 

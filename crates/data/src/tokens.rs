@@ -270,7 +270,8 @@ impl TokenDataset {
             return Err(invalid(dir, why));
         }
         let bytes = std::fs::read(&path).map_err(io(&path))?;
-        let meta: TokenMeta = serde_json::from_slice(&bytes).map_err(|e| invalid(&path, format!("not a token dataset description: {e}")))?;
+        let meta: TokenMeta =
+            serde_json::from_slice(&bytes).map_err(|e| invalid(&path, format!("not a token dataset description: {e}")))?;
         if meta.schema != TOKEN_SCHEMA {
             return Err(invalid(&path, format!("schema {} (this vpdd reads token schema {TOKEN_SCHEMA})", meta.schema)));
         }
@@ -315,7 +316,8 @@ impl TokenDataset {
     }
 
     pub fn episode(&self, index: usize) -> Result<TokenEpisodeView<'_>, DatasetError> {
-        let record = self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))?;
+        let record =
+            self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))?;
         let path = shard_path(&self.dir, record.shard);
         let map = self.shards.get(record.shard as usize).ok_or_else(|| invalid(&path, "missing shard"))?;
         let st = SafeTensors::deserialize(map).map_err(|e| invalid(&path, format!("{e:?}")))?;

@@ -96,7 +96,11 @@ impl Activation {
 
 impl Mlp {
     pub fn new(vs: nn::Path, input: i64, hidden: i64, output: i64, act: Activation) -> Self {
-        Self { a: nn::linear(&vs / "a", input, hidden, Default::default()), b: nn::linear(&vs / "b", hidden, output, Default::default()), act }
+        Self {
+            a: nn::linear(&vs / "a", input, hidden, Default::default()),
+            b: nn::linear(&vs / "b", hidden, output, Default::default()),
+            act,
+        }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
@@ -190,7 +194,10 @@ pub struct LanguageEmbedding {
 
 impl LanguageEmbedding {
     pub fn new(vs: nn::Path, input: i64, dim: i64) -> Self {
-        Self { ln: nn::layer_norm(&vs / "ln", vec![input], Default::default()), mlp: Mlp::new(&vs / "mlp", input, dim, dim, Activation::Mish) }
+        Self {
+            ln: nn::layer_norm(&vs / "ln", vec![input], Default::default()),
+            mlp: Mlp::new(&vs / "mlp", input, dim, dim, Activation::Mish),
+        }
     }
 
     pub fn forward(&self, l: &Tensor) -> Tensor {

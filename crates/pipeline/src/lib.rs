@@ -140,7 +140,9 @@ pub fn run(opts: &RunOptions) -> Result<()> {
 
     let collect = vpdd_sim::CollectOptions::from_config(c, at.demos.clone());
     match EpisodeDataset::open(&at.demos) {
-        Ok(ds) if ds.meta.spec == collect.dataset_spec()? => stages.skip("collect", format!("{} holds {} demos", at.demos.display(), ds.len()))?,
+        Ok(ds) if ds.meta.spec == collect.dataset_spec()? => {
+            stages.skip("collect", format!("{} holds {} demos", at.demos.display(), ds.len()))?
+        }
         _ => stages.run("collect", || {
             let summary = vpdd_sim::collect_demos(&collect)?;
             println!("{}", vpdd_sim::collect::summary_table(&summary));
@@ -266,7 +268,8 @@ pub fn run(opts: &RunOptions) -> Result<()> {
         "eval": c.eval, "tasks": tasks, "parallel": opts.parallel,
     });
     let eval_inputs_path = at.eval.join("inputs.json");
-    let done = std::fs::read(&eval_inputs_path).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok()) == Some(eval_inputs.clone())
+    let done = std::fs::read(&eval_inputs_path).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        == Some(eval_inputs.clone())
         && at.eval.join("eval.json").is_file();
     if done {
         stages.skip("eval", format!("{} holds the evaluation of these weights", at.eval.display()))?;

@@ -60,7 +60,13 @@ pub fn write_report(opts: &RunOptions, at: &RunLayout, stages: &BTreeMap<String,
     md += &eval_md;
     md += "\n## Rollouts (left: what the robot saw; right: the last frame of the future clip it imagined there)\n\n";
     let mut gifs: Vec<String> = std::fs::read_dir(&at.eval)
-        .map(|d| d.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "gif")).map(|p| relative(&p, out)).collect())
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == "gif"))
+                .map(|p| relative(&p, out))
+                .collect()
+        })
         .unwrap_or_default();
     gifs.sort();
     for g in &gifs {

@@ -134,8 +134,10 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions) -> Result<EvalReport> {
                 if active.is_empty() {
                     break;
                 }
-                let histories: Vec<Vec<u8>> =
-                    active.iter().map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f)).collect();
+                let histories: Vec<Vec<u8>> = active
+                    .iter()
+                    .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
+                    .collect();
                 let start = Instant::now();
                 let plan = policy.act(&histories, &vec![instruction; active.len()])?;
                 decision_ms += start.elapsed().as_secs_f64() * 1e3;

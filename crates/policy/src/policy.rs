@@ -61,7 +61,8 @@ impl Policy {
             video_inputs["language"]["encoder"],
             instructions.encoder
         );
-        let (action_vs, action, tokenizer, action_inputs) = vpdd_train::finetune::load_action_model(finetune, config, video.width(), dev, true)?;
+        let (action_vs, action, tokenizer, action_inputs) =
+            vpdd_train::finetune::load_action_model(finetune, config, video.width(), dev, true)?;
         ensure!(
             action_inputs["video_model_inputs"] == video_inputs,
             "p_θ2 in {} was fine-tuned on another p_θ1 than the one in {}",
@@ -126,7 +127,10 @@ impl Policy {
         x.chunks(layout.len())
             .map(|row| {
                 let (video, actions) = row.split_at(layout.video);
-                let bins: Vec<u16> = actions.iter().map(|&id| u16::try_from(id - j).context("a sampled action id outside the action bins")).collect::<Result<_>>()?;
+                let bins: Vec<u16> = actions
+                    .iter()
+                    .map(|&id| u16::try_from(id - j).context("a sampled action id outside the action bins"))
+                    .collect::<Result<_>>()?;
                 let plan = bins.chunks(dims).map(|step| self.tokenizer.decode(step)).collect::<Result<Vec<_>, _>>()?;
                 Ok(Decision { action: plan[0].clone(), plan, imagined: video.iter().map(|&c| c as u16).collect() })
             })
@@ -176,7 +180,11 @@ impl Policy {
             d,
             &[vpdd_data::EpisodeActions { name: "[-1, 1]", actions: &range }],
         )?;
-        let table = instructions.iter().enumerate().map(|(i, s)| (s.to_string(), (0..dim).map(|j| ((i as i64 * 7 + j) as f32).sin()).collect())).collect();
+        let table = instructions
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.to_string(), (0..dim).map(|j| ((i as i64 * 7 + j) as f32).sin()).collect()))
+            .collect();
         let instructions = Instructions { encoder: "random".into(), dim, table };
         Ok(Self::from_parts(config, vqvae, video, action, tokenizer, instructions, vec![video_vs, action_vs]))
     }

@@ -66,7 +66,10 @@ pub fn acting_clips(datasets: &[TokenDataset]) -> Result<Vec<Item>> {
             bail!("token dataset {} has no actions: fine-tuning needs robot demos", ds.dir.display());
         }
         if l.stride != 1 || !l.pad_start {
-            bail!("token dataset {}: fine-tuning needs a clip at every step; re-encode it with --stride 1 (and without --no-pad-start)", ds.dir.display());
+            bail!(
+                "token dataset {}: fine-tuning needs a clip at every step; re-encode it with --stride 1 (and without --no-pad-start)",
+                ds.dir.display()
+            );
         }
         for (e, rec) in ds.meta.episodes.iter().enumerate() {
             items.extend((0..(rec.steps as usize).min(rec.clips as usize)).map(|clip| Item { dataset: d, episode: e, clip }));

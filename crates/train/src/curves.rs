@@ -36,7 +36,8 @@ pub fn read_series(jsonl: &Path, fields: &[&str]) -> Result<Vec<Vec<(f64, f64)>>
     let text = std::fs::read_to_string(jsonl).with_context(|| format!("{}: cannot read metrics", jsonl.display()))?;
     let mut series = vec![Vec::new(); fields.len()];
     for (n, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let row: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{}: line {}: not JSON", jsonl.display(), n + 1))?;
+        let row: serde_json::Value =
+            serde_json::from_str(line).with_context(|| format!("{}: line {}: not JSON", jsonl.display(), n + 1))?;
         let Some(step) = row.get("step").and_then(|s| s.as_f64()) else { continue };
         for (s, f) in series.iter_mut().zip(fields) {
             if let Some(v) = row.get(*f).and_then(|v| v.as_f64()).filter(|v| v.is_finite()) {
@@ -92,14 +93,24 @@ fn draw_panel(panel: &Panel, points: &[(f64, f64)], field: &str, log: bool, text
     if log && lo > 0.0 {
         let mut c = chart.build_cartesian_2d(x0..x1, (lo * 0.9..hi * 1.1).log_scale())?;
         if text {
-            c.configure_mesh().x_desc("step").max_light_lines(1).x_label_formatter(&|x| format!("{x:.0}")).y_label_formatter(&|y| short(*y)).draw()?;
+            c.configure_mesh()
+                .x_desc("step")
+                .max_light_lines(1)
+                .x_label_formatter(&|x| format!("{x:.0}"))
+                .y_label_formatter(&|y| short(*y))
+                .draw()?;
         }
         c.draw_series(line)?;
     } else {
         let pad = ((hi - lo) * 0.05).max(1e-9);
         let mut c = chart.build_cartesian_2d(x0..x1, lo - pad..hi + pad)?;
         if text {
-            c.configure_mesh().x_desc("step").max_light_lines(1).x_label_formatter(&|x| format!("{x:.0}")).y_label_formatter(&|y| short(*y)).draw()?;
+            c.configure_mesh()
+                .x_desc("step")
+                .max_light_lines(1)
+                .x_label_formatter(&|x| format!("{x:.0}"))
+                .y_label_formatter(&|y| short(*y))
+                .draw()?;
         }
         c.draw_series(line)?;
     }

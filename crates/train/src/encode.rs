@@ -38,7 +38,8 @@ pub fn is_up_to_date(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> bool {
         (Ok(ds), Ok(h)) => {
             ds.meta.vqvae_hash == vqvae.hash
                 && ds.meta.source_hash == h
-                && ds.meta.layout == ClipLayout { clip_frames: vqvae.config.data.clip_frames, stride: opts.stride, pad_start: opts.pad_start }
+                && ds.meta.layout
+                    == ClipLayout { clip_frames: vqvae.config.data.clip_frames, stride: opts.stride, pad_start: opts.pad_start }
         }
         _ => false,
     }

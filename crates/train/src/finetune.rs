@@ -69,7 +69,12 @@ pub fn action_loss(
     (per_sequence, accuracy)
 }
 
-pub fn finetune_inputs(config: &Config, video_inputs: &serde_json::Value, token_hashes: &[String], tokenizer: &ActionTokenizer) -> serde_json::Value {
+pub fn finetune_inputs(
+    config: &Config,
+    video_inputs: &serde_json::Value,
+    token_hashes: &[String],
+    tokenizer: &ActionTokenizer,
+) -> serde_json::Value {
     let f = &config.finetune;
     json!({
         "action_model": config.action_model, "actions": config.actions, "video_model_inputs": video_inputs,
@@ -134,7 +139,13 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
 }
 
 /// p_θ2 as trained in `dir`, frozen, with the action tokenizer it was trained with.
-pub fn load_action_model(dir: &Path, config: &Config, video_width: i64, device: Device, ema: bool) -> Result<(nn::VarStore, ActionDenoiser, ActionTokenizer, serde_json::Value)> {
+pub fn load_action_model(
+    dir: &Path,
+    config: &Config,
+    video_width: i64,
+    device: Device,
+    ema: bool,
+) -> Result<(nn::VarStore, ActionDenoiser, ActionTokenizer, serde_json::Value)> {
     let state = read_state(dir)?;
     if state.stage != "finetune" {
         bail!("{} holds a {} checkpoint, not p_θ2's (finetune)", dir.display(), state.stage);

@@ -126,7 +126,12 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
 }
 
 /// p_θ1 as trained in `dir` (its EMA weights, or the raw ones with `ema = false`), frozen.
-pub fn load_video_model(dir: &Path, config: &Config, device: Device, ema: bool) -> Result<(nn::VarStore, VideoDenoiser, serde_json::Value)> {
+pub fn load_video_model(
+    dir: &Path,
+    config: &Config,
+    device: Device,
+    ema: bool,
+) -> Result<(nn::VarStore, VideoDenoiser, serde_json::Value)> {
     let state = read_state(dir)?;
     if state.stage != "pretrain" {
         bail!("{} holds a {} checkpoint, not p_θ1's (pretrain)", dir.display(), state.stage);

@@ -47,6 +47,18 @@ pub fn is_complete(dir: &Path, inputs: &serde_json::Value, total_steps: u64) -> 
     read_state(dir).map(|s| &s.inputs == inputs && s.step >= s.total_steps && s.total_steps == total_steps).unwrap_or(false)
 }
 
+/// Removes the metrics logged after `step` (by a run killed after its last
+/// checkpoint), so a resumed run's log has each step once.
+fn drop_rows_after(jsonl: &Path, step: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(jsonl) else { return Ok(()) };
+    let kept: String = text
+        .lines()
+        .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    Ok(vpdd_data::atomic::write(jsonl, kept.as_bytes())?)
+}
+
 pub struct StageTrainer {
     pub out: PathBuf,
     pub step: u64,
@@ -102,13 +114,16 @@ impl StageTrainer {
             }
             step = state.step;
             ema_file = Some(out.join(EMA_FILE));
+            drop_rows_after(&out.join("metrics.jsonl"), step)?;
         }
         std::fs::create_dir_all(out)?;
         let params = named_variables(vs);
         let ema: Vec<(String, Tensor)> = match ema_file {
             Some(path) => {
-                let loaded: std::collections::HashMap<String, Tensor> =
-                    Tensor::read_safetensors(&path).with_context(|| format!("{}: unreadable EMA weights", path.display()))?.into_iter().collect();
+                let loaded: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&path)
+                    .with_context(|| format!("{}: unreadable EMA weights", path.display()))?
+                    .into_iter()
+                    .collect();
                 params
                     .iter()
                     .map(|(n, p)| {
@@ -126,9 +141,25 @@ impl StageTrainer {
         let log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("metrics.jsonl"))?;
         let total = settings.steps;
         let bar = if progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
-        bar.set_style(ProgressStyle::with_template(&format!("{name} [{{bar:30}}] {{pos}}/{{len}} {{msg}} ({{elapsed}}, eta {{eta}})"))?.progress_chars("=> "));
+        bar.set_style(
+            ProgressStyle::with_template(&format!("{name} [{{bar:30}}] {{pos}}/{{len}} {{msg}} ({{elapsed}}, eta {{eta}})"))?
+                .progress_chars("=> "),
+        );
         bar.set_position(step);
-        Ok(Self { out: out.to_path_buf(), step, total, sampler, opt, ema, params, settings: settings.clone(), inputs, name: name.into(), log, bar })
+        Ok(Self {
+            out: out.to_path_buf(),
+            step,
+            total,
+            sampler,
+            opt,
+            ema,
+            params,
+            settings: settings.clone(),
+            inputs,
+            name: name.into(),
+            log,
+            bar,
+        })
     }
 
     pub fn done(&self) -> bool {

@@ -75,7 +75,8 @@ fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
     let mut video_vs = nn::VarStore::new(Device::Cpu);
     let video = VideoDenoiser::new(&video_vs.root(), &c, &codebook(&c), 8);
     video_vs.freeze();
-    let before: Vec<(String, Tensor)> = vpdd_models::checkpoint::named_variables(&video_vs).into_iter().map(|(n, t)| (n, t.copy())).collect();
+    let before: Vec<(String, Tensor)> =
+        vpdd_models::checkpoint::named_variables(&video_vs).into_iter().map(|(n, t)| (n, t.copy())).collect();
     let vs = nn::VarStore::new(Device::Cpu);
     let action = ActionDenoiser::new(&vs.root(), &c, video.width(), 8);
     let d = diffusion_of(&c);
@@ -160,8 +161,14 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     let cb = codebook(&c);
     let pre = tmp("pre");
     c.pretrain.steps = 3;
-    let mut opts =
-        PretrainOptions { tokens: vec![tokens.clone()], out: pre.clone(), config: c.clone(), instructions: instructions(8), resume: false, progress: false };
+    let mut opts = PretrainOptions {
+        tokens: vec![tokens.clone()],
+        out: pre.clone(),
+        config: c.clone(),
+        instructions: instructions(8),
+        resume: false,
+        progress: false,
+    };
     pretrain_on(&opts, &cb, "vq1", Path::new("vq")).unwrap();
     let e = pretrain_on(&opts, &cb, "vq1", Path::new("vq")).unwrap_err().to_string();
     assert!(e.contains("--resume"), "{e}");
