@@ -10,13 +10,19 @@ pub struct ClipRef {
     pub dataset: usize,
     pub episode: usize,
     pub start: usize,
+    /// Zero-filled frames before the episode's first one (then `start` is 0):
+    /// the policy's history at an episode's first steps.
+    pub padded: usize,
 }
 
 /// Every clip start of every episode, split by episode: an episode is
 /// held out when a hash of (dataset, episode) falls below `held_out`; at least
-/// one episode is held out whenever there are two or more.
+/// one episode is held out whenever there are two or more. With stride 1,
+/// robot episodes (datasets with actions) also give their zero-filled first
+/// clips, which the VQ-VAE must encode for the policy.
 pub fn split_clips(datasets: &[EpisodeDataset], frames: usize, stride: usize, held_out: f64) -> (Vec<ClipRef>, Vec<ClipRef>) {
     let mut episodes: Vec<(usize, usize, usize, f64)> = Vec::new();
+    let padded_starts = |d: usize| if stride == 1 && datasets[d].meta.spec.action_dims > 0 { frames - 1 } else { 0 };
     for (d, ds) in datasets.iter().enumerate() {
         for (e, rec) in ds.meta.episodes.iter().enumerate() {
             let mut h = (d as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (e as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9) ^ rec.seed;
@@ -34,7 +40,8 @@ pub fn split_clips(datasets: &[EpisodeDataset], frames: usize, stride: usize, he
     let (mut train, mut test) = (Vec::new(), Vec::new());
     for ((d, e, n, _), held) in episodes.into_iter().zip(hold) {
         let starts = (0..n.saturating_sub(frames - 1)).step_by(stride.max(1));
-        let refs = starts.map(|start| ClipRef { dataset: d, episode: e, start });
+        let padded = (1..=padded_starts(d).min(n)).map(|padded| ClipRef { dataset: d, episode: e, start: 0, padded });
+        let refs = starts.map(|start| ClipRef { dataset: d, episode: e, start, padded: 0 }).chain(padded);
         if held {
             test.extend(refs)
         } else {
@@ -46,7 +53,14 @@ pub fn split_clips(datasets: &[EpisodeDataset], frames: usize, stride: usize, he
 
 /// The frames of a clip, `frames × size × size × 3` u8.
 pub fn load_clip(datasets: &[EpisodeDataset], clip: ClipRef, frames: usize) -> Result<Vec<u8>, DatasetError> {
-    datasets[clip.dataset].frames(clip.episode, clip.start, frames)
+    let ds = &datasets[clip.dataset];
+    if clip.padded == 0 {
+        return ds.frames(clip.episode, clip.start, frames);
+    }
+    let frame_bytes = (ds.meta.spec.frame_size as usize).pow(2) * 3;
+    let mut out = vec![0u8; clip.padded * frame_bytes];
+    out.extend(ds.frames(clip.episode, 0, frames - clip.padded)?);
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -84,11 +98,15 @@ mod tests {
         w.finish().unwrap();
         let ds = vec![EpisodeDataset::open(&dir).unwrap()];
         let (train, test) = split_clips(&ds, 4, 1, 0.2);
-        assert_eq!(train.len() + test.len(), 10 * 4, "7 frames give 4 clips of 4");
+        assert_eq!(train.len() + test.len(), 10 * (4 + 3), "7 frames give 4 clips of 4, and 3 zero-filled ones");
         assert!(!test.is_empty() && !train.is_empty());
         for t in &test {
             assert!(train.iter().all(|c| c.episode != t.episode), "episode {} is in both parts", t.episode);
         }
+        let padded = *train.iter().find(|c| c.padded == 3).unwrap();
+        let clip = load_clip(&ds, padded, 4).unwrap();
+        assert!(clip[..3 * 12].iter().all(|&b| b == 0), "three zero frames first");
+        assert_eq!(clip[3 * 12] as usize, 10 * padded.episode, "then the episode's first frame");
         let c = train[1];
         let clip = load_clip(&ds, c, 4).unwrap();
         assert_eq!(clip.len(), 4 * 12);
