@@ -6,4 +6,6 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
 cargo build --release --locked -p vpdd-cli
-exec target/release/vpdd run "$@"
+# One libtorch thread: faster than two at the tiny sizes on 2 cores (BENCHMARKS.md),
+# and the other core runs the simulators.
+exec target/release/vpdd --threads 1 run "$@"
