@@ -134,8 +134,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
         m.insert("accuracy".into(), accuracy.into());
         t.update(&loss, m)?;
     }
-    t.finish();
-    Ok(())
+    t.finish()
 }
 
 /// p_θ2 as trained in `dir`, frozen, with the action tokenizer it was trained with.

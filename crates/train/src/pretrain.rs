@@ -121,8 +121,7 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
         m.insert("accuracy".into(), accuracy.into());
         t.update(&loss, m)?;
     }
-    t.finish();
-    Ok(())
+    t.finish()
 }
 
 /// p_θ1 as trained in `dir` (its EMA weights, or the raw ones with `ema = false`), frozen.

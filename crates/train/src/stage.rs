@@ -234,7 +234,13 @@ impl StageTrainer {
         )
     }
 
-    pub fn finish(self) {
+    /// Ends the stage; a stage of 0 steps still leaves its (initial) weights,
+    /// e.g. the randomly initialised p_θ1 of the "without pre-training" baseline.
+    pub fn finish(self) -> Result<()> {
         self.bar.finish_and_clear();
+        if !self.out.join(STATE_FILE).exists() {
+            self.checkpoint()?;
+        }
+        Ok(())
     }
 }

@@ -202,7 +202,18 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     other.out = tmp("fine2");
     let e = finetune(&other).unwrap_err().to_string();
     assert!(e.contains("embedded by \"test-encoder\", not by another"), "{e}");
-    for d in [tokens, pre, fine] {
+    // 0 steps: the randomly initialised p_θ1 of the "without pre-training" baseline.
+    let pre0 = tmp("pre0");
+    let zero = PretrainOptions {
+        out: pre0.clone(),
+        resume: false,
+        config: Config { pretrain: vpdd_config::TrainConfig { steps: 0, ..c.pretrain.clone() }, ..c.clone() },
+        ..opts
+    };
+    pretrain_on(&zero, &cb, "vq1", Path::new("vq")).unwrap();
+    assert_eq!(vpdd_train::stage::read_state(&pre0).unwrap().step, 0);
+    assert!(pre0.join("ema.safetensors").is_file());
+    for d in [tokens, pre, fine, pre0] {
         std::fs::remove_dir_all(d).unwrap();
     }
 }
