@@ -38,7 +38,8 @@ fn stage_commands_on_missing_inputs_name_them_and_fail_cleanly() {
 fn a_bad_config_is_one_line_naming_the_key() {
     let dir = std::env::temp_dir().join(format!("vpdd-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let text = vpdd_config::PRESETS[0].1.replace("heads = 2", "heads = 0");
+    assert!(vpdd_config::PRESETS[0].1.contains("heads = 2"));
+    let text = vpdd_config::PRESETS[0].1.replacen("heads = 2", "heads = 0", 1);
     let path = dir.join("bad.toml");
     std::fs::write(&path, text).unwrap();
     let (code, _, err) = vpdd(&["config", path.to_str().unwrap()]);

@@ -4,6 +4,13 @@ fn tiny_text() -> &'static str {
     PRESETS.iter().find(|(n, _)| *n == "tiny").unwrap().1
 }
 
+/// The tiny preset with one edit, which must apply (a preset that changed
+/// shape would otherwise turn these tests into checks of the unedited preset).
+fn tiny_with(from: &str, to: &str) -> String {
+    assert!(tiny_text().contains(from), "the tiny preset has no `{from}`");
+    tiny_text().replacen(from, to, 1)
+}
+
 fn err_of(text: &str) -> String {
     let e = Config::from_toml_str(text, "test.toml").unwrap_err().to_string();
     assert_eq!(e.lines().count(), 1, "error must be one line: {e:?}");
@@ -35,7 +42,7 @@ fn round_trips_through_toml() {
 
 #[test]
 fn unknown_key_is_named() {
-    let text = tiny_text().replace("code_dim = 64", "code_dim = 64\ncodebok = 3");
+    let text = tiny_with("code_dim = 64", "code_dim = 64\ncodebok = 3");
     let e = err_of(&text);
     assert!(e.contains("codebok"), "{e}");
     assert!(e.contains("vqvae"), "{e}");
@@ -44,7 +51,7 @@ fn unknown_key_is_named() {
 
 #[test]
 fn negative_size_is_named() {
-    let text = tiny_text().replace("hidden = 128", "hidden = -3");
+    let text = tiny_with("hidden = 64", "hidden = -3");
     let e = err_of(&text);
     assert!(e.contains("vqvae.hidden"), "{e}");
     assert!(e.contains("-3"), "{e}");
@@ -52,7 +59,7 @@ fn negative_size_is_named() {
 
 #[test]
 fn vocabulary_that_overflows_token_ids_is_refused() {
-    let text = tiny_text().replace("codebook_size = 512", "codebook_size = 65500");
+    let text = tiny_with("codebook_size = 512", "codebook_size = 65500");
     let e = err_of(&text);
     assert!(e.contains("vqvae.codebook_size"), "{e}");
     assert!(e.contains("65549"), "{e}");
@@ -60,21 +67,21 @@ fn vocabulary_that_overflows_token_ids_is_refused() {
 
 #[test]
 fn inconsistent_sizes_are_refused() {
-    let e = err_of(&tiny_text().replace("frame_size = 64", "frame_size = 66"));
+    let e = err_of(&tiny_with("frame_size = 64", "frame_size = 66"));
     assert!(e.contains("data.frame_size") && e.contains("vqvae.downsample"), "{e}");
-    let e = err_of(&tiny_text().replace("heads = 4", "heads = 3"));
+    let e = err_of(&tiny_with("heads = 4", "heads = 3"));
     assert!(e.contains("video_model.width"), "{e}");
-    let e = err_of(&tiny_text().replace("sample_steps = 10\n\n[video_model]", "sample_steps = 101\n\n[video_model]"));
+    let e = err_of(&tiny_with("sample_steps = 10\n\n[video_model]", "sample_steps = 101\n\n[video_model]"));
     assert!(e.contains("diffusion.sample_steps"), "{e}");
-    let e = err_of(&tiny_text().replace("truncation = 0.88", "truncation = 1.5"));
+    let e = err_of(&tiny_with("truncation = 0.88", "truncation = 1.5"));
     assert!(e.contains("diffusion.truncation"), "{e}");
 }
 
 #[test]
 fn missing_key_and_bad_syntax_are_one_line() {
-    let e = err_of(&tiny_text().replace("commitment = 0.25\n", ""));
+    let e = err_of(&tiny_with("commitment = 0.25\n", ""));
     assert!(e.contains("commitment"), "{e}");
-    let e = err_of(&tiny_text().replace("seed = 0", "seed = = 0"));
+    let e = err_of(&tiny_with("seed = 0", "seed = = 0"));
     assert!(e.contains("line 3"), "{e}");
 }
 
