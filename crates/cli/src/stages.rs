@@ -11,6 +11,35 @@ use vpdd_pipeline::{instructions_of, EVAL_SEED_OFFSET};
 use vpdd_policy::{evaluate, EvalOptions, Policy};
 use vpdd_train::vqvae::load_vqvae;
 
+/// What both training stages take besides their inputs.
+#[derive(Args, Debug)]
+pub struct StageArgs {
+    /// The stage's folder: weights, EMA weights, state.json, metrics.jsonl, curves.png.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
+    config: String,
+    /// Training steps (default: the stage's `steps` in the config).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Continue the checkpoint in --out.
+    #[arg(long)]
+    resume: bool,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+}
+
+impl StageArgs {
+    /// The config, with --steps applied to the stage `pick` selects.
+    fn config(&self, pick: fn(&mut Config) -> &mut vpdd_config::TrainConfig) -> Result<Config> {
+        let mut config = Config::load(&self.config)?;
+        if let Some(s) = self.steps {
+            pick(&mut config).steps = s;
+        }
+        Ok(config)
+    }
+}
+
 #[derive(Args, Debug)]
 pub struct PretrainArgs {
     /// Robot demo token datasets (`vqvae encode` of `collect` output).
@@ -25,33 +54,27 @@ pub struct PretrainArgs {
     /// The VQ-VAE checkpoint folder that made the tokens.
     #[arg(long)]
     vqvae: PathBuf,
-    #[arg(long)]
-    out: PathBuf,
-    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
-    config: String,
-    /// Training steps (default: pretrain.steps of the config).
-    #[arg(long)]
-    steps: Option<u64>,
-    #[arg(long)]
-    resume: bool,
     #[command(flatten)]
-    encoder: EncoderArgs,
+    stage: StageArgs,
 }
 
 impl PretrainArgs {
     pub fn run(self) -> Result<()> {
-        let mut config = Config::load(&self.config)?;
-        if let Some(s) = self.steps {
-            config.pretrain.steps = s;
-        }
+        let config = self.stage.config(|c| &mut c.pretrain)?;
         let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
         let mut tokens = self.tokens;
         if !self.no_actionless {
             tokens.extend(self.actionless);
         }
-        let instructions = instructions_of(&self.encoder.load()?, &tokens, &[])?;
-        let opts =
-            vpdd_train::pretrain::PretrainOptions { tokens, out: self.out, config, instructions, resume: self.resume, progress: true };
+        let instructions = instructions_of(&self.stage.encoder.load()?, &tokens, &[])?;
+        let opts = vpdd_train::pretrain::PretrainOptions {
+            tokens,
+            out: self.stage.out,
+            config,
+            instructions,
+            resume: self.stage.resume,
+            progress: true,
+        };
         let start = std::time::Instant::now();
         vpdd_train::pretrain::pretrain(&opts, &vqvae)?;
         println!("p_θ1 trained to step {} in {:.0} s → {}", opts.config.pretrain.steps, start.elapsed().as_secs_f64(), opts.out.display());
@@ -67,32 +90,21 @@ pub struct FinetuneArgs {
     /// The pre-training folder (p_θ1), kept frozen.
     #[arg(long)]
     pretrained: PathBuf,
-    #[arg(long)]
-    out: PathBuf,
-    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
-    config: String,
-    #[arg(long)]
-    steps: Option<u64>,
-    #[arg(long)]
-    resume: bool,
     #[command(flatten)]
-    encoder: EncoderArgs,
+    stage: StageArgs,
 }
 
 impl FinetuneArgs {
     pub fn run(self) -> Result<()> {
-        let mut config = Config::load(&self.config)?;
-        if let Some(s) = self.steps {
-            config.finetune.steps = s;
-        }
-        let instructions = instructions_of(&self.encoder.load()?, &self.tokens, &[])?;
+        let config = self.stage.config(|c| &mut c.finetune)?;
+        let instructions = instructions_of(&self.stage.encoder.load()?, &self.tokens, &[])?;
         let opts = vpdd_train::finetune::FinetuneOptions {
             tokens: self.tokens,
             video_model: self.pretrained,
-            out: self.out,
+            out: self.stage.out,
             config,
             instructions,
-            resume: self.resume,
+            resume: self.stage.resume,
             progress: true,
         };
         let start = std::time::Instant::now();

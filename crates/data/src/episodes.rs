@@ -36,11 +36,11 @@ pub enum DatasetError {
     Io { path: String, source: std::io::Error },
 }
 
-fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
+pub(crate) fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
     DatasetError::Invalid { path: path.display().to_string(), reason: reason.into() }
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
     move |source| DatasetError::Io { path: path.display().to_string(), source }
 }
 
@@ -348,6 +348,12 @@ impl EpisodeDataset {
     pub fn episode(&self, index: usize) -> Result<EpisodeView<'_>, DatasetError> {
         let record = self.record(index)?;
         let frames = self.frames(index, 0, record.length as usize + 1)?;
+        Ok(EpisodeView { record, frames, actions: self.actions(index)? })
+    }
+
+    /// The actions of episode `index`, `length × dims`, without its frames.
+    pub fn actions(&self, index: usize) -> Result<Vec<f32>, DatasetError> {
+        let record = self.record(index)?;
         let dims = self.meta.spec.action_dims as usize;
         let (path, map) = (shard_path(&self.dir, record.shard), self.shard(record.shard)?);
         let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
@@ -355,7 +361,7 @@ impl EpisodeDataset {
         let a0 = record.offset as usize * dims * 4;
         let a1 = a0 + record.length as usize * dims * 4;
         let bytes = actions.data().get(a0..a1).ok_or_else(|| invalid(&path, "is shorter than meta.json says"))?;
-        Ok(EpisodeView { record, frames, actions: bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect() })
+        Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
     }
 
     fn record(&self, index: usize) -> Result<&EpisodeRecord, DatasetError> {

@@ -17,7 +17,7 @@
 //! renames it into place when done, so a dataset that opens is complete.
 
 use crate::atomic;
-use crate::episodes::DatasetError;
+use crate::episodes::{invalid, io, DatasetError};
 use memmap2::Mmap;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
@@ -25,14 +25,6 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 pub const TOKEN_SCHEMA: u32 = 1;
-
-fn invalid(path: &Path, reason: impl Into<String>) -> DatasetError {
-    DatasetError::Invalid { path: path.display().to_string(), reason: reason.into() }
-}
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
-    move |source| DatasetError::Io { path: path.display().to_string(), source }
-}
 
 /// How clips are cut from an episode's frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -315,29 +307,46 @@ impl TokenDataset {
         self.meta.episodes.is_empty()
     }
 
-    pub fn episode(&self, index: usize) -> Result<TokenEpisodeView<'_>, DatasetError> {
-        let record =
-            self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))?;
+    fn record(&self, index: usize) -> Result<&TokenEpisode, DatasetError> {
+        self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))
+    }
+
+    /// Rows `from..to` of the u16 tensor `name` (rows of `width`) in `record`'s shard.
+    fn u16_rows(&self, record: &TokenEpisode, name: &str, width: usize, from: usize, to: usize) -> Result<Vec<u16>, DatasetError> {
         let path = shard_path(&self.dir, record.shard);
         let map = self.shards.get(record.shard as usize).ok_or_else(|| invalid(&path, "missing shard"))?;
         let st = SafeTensors::deserialize(map).map_err(|e| invalid(&path, format!("{e:?}")))?;
-        let (l, d) = (self.meta.tokens_per_clip(), self.meta.action_dims as usize);
-        let video = st.tensor("video").map_err(|_| invalid(&path, "lacks `video`"))?;
-        let (c0, c1) = (record.clip_offset as usize * l, (record.clip_offset + record.clips as u64) as usize * l);
-        if video.dtype() != Dtype::U16 || video.data().len() < 2 * c1 {
-            return Err(invalid(&path, "its `video` is not u16 or shorter than tokens.json says"));
+        let t = st.tensor(name).map_err(|_| invalid(&path, format!("lacks `{name}`")))?;
+        if t.dtype() != Dtype::U16 || t.data().len() < 2 * to * width {
+            return Err(invalid(&path, format!("its `{name}` is not u16 or shorter than tokens.json says")));
         }
-        let actions = if d == 0 {
-            Vec::new()
-        } else {
-            let a = st.tensor("actions").map_err(|_| invalid(&path, "lacks `actions`"))?;
-            let (s0, s1) = (record.step_offset as usize * d, (record.step_offset + record.steps as u64) as usize * d);
-            if a.dtype() != Dtype::U16 || a.data().len() < 2 * s1 {
-                return Err(invalid(&path, "its `actions` are not u16 or shorter than tokens.json says"));
-            }
-            read_u16(&a, s0, s1)
-        };
-        Ok(TokenEpisodeView { record, video: read_u16(&video, c0, c1), actions })
+        Ok(read_u16(&t, from * width, to * width))
+    }
+
+    /// Codes of clips `first..first + count` of episode `index`, `count × t·h·w`.
+    pub fn clips(&self, index: usize, first: usize, count: usize) -> Result<Vec<u16>, DatasetError> {
+        let record = self.record(index)?;
+        if first + count > record.clips as usize {
+            return Err(invalid(&self.dir, format!("episode {index} has {} clips, not {}", record.clips, first + count)));
+        }
+        let c0 = record.clip_offset as usize + first;
+        self.u16_rows(record, "video", self.meta.tokens_per_clip(), c0, c0 + count)
+    }
+
+    /// Action bins of episode `index`, `steps × dims` (empty without actions).
+    pub fn actions(&self, index: usize) -> Result<Vec<u16>, DatasetError> {
+        let record = self.record(index)?;
+        let d = self.meta.action_dims as usize;
+        if d == 0 {
+            return Ok(Vec::new());
+        }
+        let s0 = record.step_offset as usize;
+        self.u16_rows(record, "actions", d, s0, s0 + record.steps as usize)
+    }
+
+    pub fn episode(&self, index: usize) -> Result<TokenEpisodeView<'_>, DatasetError> {
+        let record = self.record(index)?;
+        Ok(TokenEpisodeView { record, video: self.clips(index, 0, record.clips as usize)?, actions: self.actions(index)? })
     }
 }
 

@@ -279,8 +279,7 @@ pub fn run(opts: &RunOptions) -> Result<()> {
             let mut table = instructions.table.clone();
             table.extend(instructions_of(&encoder, &[], &texts)?.table);
             let instructions = Instructions { table, ..instructions.clone() };
-            let vq = vpdd_train::vqvae::load_vqvae(&at.vqvae, vpdd_models::vqvae::device(c))?;
-            let policy = vpdd_policy::Policy::load(c, vq, &at.pretrain, &at.finetune, instructions)?;
+            let policy = vpdd_policy::Policy::load(c, vqvae, &at.pretrain, &at.finetune, instructions)?;
             let eo = vpdd_policy::EvalOptions {
                 tasks: tasks.clone(),
                 episodes: c.eval.episodes_per_task,

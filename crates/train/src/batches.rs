@@ -100,20 +100,21 @@ pub fn make_batch(
     let (mut history, mut future, mut actions) = (Vec::new(), Vec::new(), Vec::new());
     let mut texts = Vec::new();
     for it in items {
+        // Only the two clips (and the actions) an item needs are read from the shard.
         let ds = &datasets[it.dataset];
-        let ep = ds.episode(it.episode)?;
-        let clips = ep.record.clips as usize;
-        let target = ds.meta.layout.clip_after(it.clip, gap, clips);
-        history.extend(ep.video[it.clip * l..(it.clip + 1) * l].iter().map(|&c| c as i64));
-        future.extend(ep.video[target * l..(target + 1) * l].iter().map(|&c| c as i64));
+        let record = &ds.meta.episodes[it.episode];
+        let target = ds.meta.layout.clip_after(it.clip, gap, record.clips as usize);
+        history.extend(ds.clips(it.episode, it.clip, 1)?.into_iter().map(|c| c as i64));
+        future.extend(ds.clips(it.episode, target, 1)?.into_iter().map(|c| c as i64));
         if horizon > 0 {
             let d = ds.meta.action_dims as usize;
+            let bins = ds.actions(it.episode)?;
             for s in it.clip..it.clip + horizon {
-                let row = if s < ep.record.steps as usize { &ep.actions[s * d..(s + 1) * d] } else { pad };
+                let row = if s < record.steps as usize { &bins[s * d..(s + 1) * d] } else { pad };
                 actions.extend(row.iter().map(|&b| b as i64));
             }
         }
-        texts.push(ep.record.instruction.clone());
+        texts.push(record.instruction.clone());
     }
     let b = items.len() as i64;
     let texts: Vec<&str> = texts.iter().map(String::as_str).collect();

@@ -60,9 +60,10 @@ fn fit_actions(opts: &EncodeOptions, ds: &EpisodeDataset) -> Result<Option<Actio
     if opts.actions.layout != vpdd_config::ActionLayout::Bins {
         bail!("only actions.layout = \"bins\" can be fitted on a dataset; give --action-tokenizer for other layouts");
     }
-    let views: Vec<_> = (0..ds.len()).map(|i| ds.episode(i)).collect::<Result<_, _>>()?;
-    let names: Vec<String> = views.iter().map(|v| format!("{} #{}", v.record.task, v.record.slot)).collect();
-    let episodes: Vec<EpisodeActions> = views.iter().zip(&names).map(|(v, n)| EpisodeActions { name: n, actions: &v.actions }).collect();
+    // Actions only: the frames of a large dataset need not fit in memory.
+    let actions: Vec<Vec<f32>> = (0..ds.len()).map(|i| ds.actions(i)).collect::<Result<_, _>>()?;
+    let names: Vec<String> = ds.meta.episodes.iter().map(|r| format!("{} #{}", r.task, r.slot)).collect();
+    let episodes: Vec<EpisodeActions> = actions.iter().zip(&names).map(|(a, n)| EpisodeActions { name: n, actions: a }).collect();
     let mut t = ActionTokenizer::fit(opts.actions.binning, opts.actions.bins as usize, dims, &episodes)?;
     t.fitted_on = ds.dir.display().to_string();
     Ok(Some(t))

@@ -106,17 +106,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     let mut vs = nn::VarStore::new(dev);
     let model = ActionDenoiser::new(&vs.root(), c, video.width(), opts.instructions.dim);
     let inputs = finetune_inputs(c, &video_inputs, &token_hashes(&opts.tokens)?, &tokenizer);
-    let mut t = StageTrainer::start(
-        "finetune",
-        &mut vs,
-        &opts.out,
-        &c.finetune,
-        inputs,
-        c.diffusion.timesteps as usize,
-        c.diffusion.importance_warmup as u64,
-        opts.resume,
-        opts.progress,
-    )?;
+    let mut t = StageTrainer::start("finetune", &mut vs, &opts.out, &c.finetune, inputs, &c.diffusion, opts.resume, opts.progress)?;
     tokenizer.save(&opts.out.join("actions.json"))?;
     let d = diffusion_of(c);
     let b = c.finetune.batch_size as usize;
@@ -127,12 +117,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
         let bins = batch.actions.as_ref().expect("robot batches hold actions");
         let (k, pk) = t.sampler.sample(b);
         let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch.history, &batch.future, bins, &batch.language, &k);
-        let vlb = per_sequence.mean(Kind::Float).double_value(&[]);
-        let loss = t.sampler.weighted_loss(&per_sequence, &k, &pk);
-        let mut m = serde_json::Map::new();
-        m.insert("vlb".into(), vlb.into());
-        m.insert("accuracy".into(), accuracy.into());
-        t.update(&loss, m)?;
+        t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
     }
     t.finish()
 }

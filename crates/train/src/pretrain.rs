@@ -96,17 +96,7 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
     let mut vs = nn::VarStore::new(dev);
     let model = VideoDenoiser::new(&vs.root(), c, codebook, opts.instructions.dim);
     let inputs = pretrain_inputs(c, vqvae_hash, &token_hashes(&opts.tokens)?, &opts.instructions);
-    let mut t = StageTrainer::start(
-        "pretrain",
-        &mut vs,
-        &opts.out,
-        &c.pretrain,
-        inputs,
-        c.diffusion.timesteps as usize,
-        c.diffusion.importance_warmup as u64,
-        opts.resume,
-        opts.progress,
-    )?;
+    let mut t = StageTrainer::start("pretrain", &mut vs, &opts.out, &c.pretrain, inputs, &c.diffusion, opts.resume, opts.progress)?;
     let d = diffusion_of(c);
     let b = c.pretrain.batch_size as usize;
     while !t.done() {
@@ -114,12 +104,7 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
         let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, 0, &[], dev)?;
         let (k, pk) = t.sampler.sample(b);
         let (per_sequence, accuracy) = video_loss(&model, &d, &batch.history, &batch.future, &batch.language, &k);
-        let vlb = per_sequence.mean(Kind::Float).double_value(&[]);
-        let loss = t.sampler.weighted_loss(&per_sequence, &k, &pk);
-        let mut m = serde_json::Map::new();
-        m.insert("vlb".into(), vlb.into());
-        m.insert("accuracy".into(), accuracy.into());
-        t.update(&loss, m)?;
+        t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
     }
     t.finish()
 }

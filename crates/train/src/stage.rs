@@ -16,7 +16,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::nn::{self, OptimizerConfig};
 use tch::Tensor;
-use vpdd_config::TrainConfig;
+use vpdd_config::{DiffusionConfig, TrainConfig};
 use vpdd_diffusion::TimestepSampler;
 use vpdd_models::checkpoint::{self, named_variables};
 
@@ -84,12 +84,12 @@ impl StageTrainer {
         out: &Path,
         settings: &TrainConfig,
         inputs: serde_json::Value,
-        timesteps: usize,
-        warmup: u64,
+        diffusion: &DiffusionConfig,
         resume: bool,
         progress: bool,
     ) -> Result<Self> {
-        let mut sampler = TimestepSampler::new(timesteps, warmup);
+        let timesteps = diffusion.timesteps as usize;
+        let mut sampler = TimestepSampler::new(timesteps, diffusion.importance_warmup as u64);
         let mut step = 0;
         let state_path = out.join(STATE_FILE);
         let mut ema_file = None;
@@ -196,6 +196,18 @@ impl StageTrainer {
             self.checkpoint()?;
         }
         Ok(value)
+    }
+
+    /// The optimiser step of a diffusion stage: the importance-weighted batch
+    /// loss from per-sequence VLB terms `[B]` at the drawn `k` (probabilities
+    /// `pk`), logged with the unweighted VLB and x̃0's argmax accuracy.
+    pub fn update_vlb(&mut self, per_sequence: &Tensor, k: &[usize], pk: &[f64], accuracy: f64) -> Result<f64> {
+        let vlb = per_sequence.mean(tch::Kind::Float).double_value(&[]);
+        let loss = self.sampler.weighted_loss(per_sequence, k, pk);
+        let mut m = serde_json::Map::new();
+        m.insert("vlb".into(), vlb.into());
+        m.insert("accuracy".into(), accuracy.into());
+        self.update(&loss, m)
     }
 
     /// Scales the gradients to a total norm ≤ grad_clip; returns the norm before.
