@@ -27,9 +27,9 @@ pub enum Command {
         /// A folder of actionless (human) videos to ingest and pre-train on.
         #[arg(long)]
         videos: Option<std::path::PathBuf>,
-        /// Evaluation episodes run side by side (simulator processes).
-        #[arg(long, default_value_t = 10)]
-        parallel: usize,
+        /// Evaluation episodes run side by side, one simulator process each (default: eval.processes).
+        #[arg(long)]
+        parallel: Option<usize>,
         #[command(flatten)]
         encoder: crate::embed::EncoderArgs,
     },
@@ -124,6 +124,8 @@ pub enum VqvaeCommand {
 pub enum EvalCommand {
     /// Success rates per task in Meta-World, with rollout GIFs beside the imagined futures.
     Metaworld(crate::stages::EvalArgs),
+    /// The scripted expert on the same evaluation goals (the reference row of a table).
+    Expert(crate::stages::ExpertEvalArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -211,6 +213,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Pretrain(args) => args.run(),
         Command::Finetune(args) => args.run(),
         Command::Eval { what: EvalCommand::Metaworld(args) } => args.run(),
+        Command::Eval { what: EvalCommand::Expert(args) } => args.run(),
         Command::Predict(args) => args.run(),
         Command::Embed(args) => args.run(),
     }

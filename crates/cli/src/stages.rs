@@ -8,7 +8,7 @@ use std::time::Duration;
 use vpdd_config::Config;
 use vpdd_data::EpisodeDataset;
 use vpdd_pipeline::{instructions_of, EVAL_SEED_OFFSET};
-use vpdd_policy::{evaluate, EvalOptions, Policy};
+use vpdd_policy::{evaluate, Actor, EvalOptions, Policy};
 use vpdd_train::vqvae::load_vqvae;
 
 /// What both training stages take besides their inputs.
@@ -156,6 +156,22 @@ impl PolicyArgs {
 pub struct EvalArgs {
     #[command(flatten)]
     policy: PolicyArgs,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
+}
+
+/// `vpdd eval expert`: the scripted expert on the evaluation goals.
+#[derive(Args, Debug)]
+pub struct ExpertEvalArgs {
+    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
+    config: String,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
+}
+
+/// Which episodes an evaluation runs and where its report goes.
+#[derive(Args, Debug)]
+pub struct EpisodeArgs {
     /// Tasks, comma-separated, or mt10 / mt50 (default: the config's).
     #[arg(long)]
     tasks: Option<String>,
@@ -164,9 +180,9 @@ pub struct EvalArgs {
     episodes: Option<u32>,
     #[arg(long)]
     max_steps: Option<u32>,
-    /// Episodes run side by side, one simulator process each.
-    #[arg(long, default_value_t = 10)]
-    parallel: usize,
+    /// Episodes run side by side, one simulator process each (default: eval.processes).
+    #[arg(long)]
+    parallel: Option<usize>,
     /// Rollout GIFs per task.
     #[arg(long, default_value_t = 1)]
     gifs: usize,
@@ -176,23 +192,26 @@ pub struct EvalArgs {
     timeout: u64,
 }
 
-impl EvalArgs {
-    pub fn run(self) -> Result<()> {
-        let config = Config::load(&self.policy.config)?;
+impl EpisodeArgs {
+    /// The tasks to run and their instructions.
+    fn tasks(&self, config: &Config) -> Result<(Vec<String>, Vec<&'static str>)> {
         let tasks = match &self.tasks {
             Some(t) => vpdd_sim::tasks::expand(&t.split(',').map(str::to_string).collect::<Vec<_>>()).map_err(anyhow::Error::msg)?,
             None => vpdd_sim::tasks::expand(&config.data.tasks).map_err(anyhow::Error::msg)?,
         };
-        let texts: Vec<&str> = tasks
+        let texts = tasks
             .iter()
             .map(|t| vpdd_sim::tasks::instruction(t).with_context(|| format!("no instruction for {t}")))
             .collect::<Result<_>>()?;
-        let policy = self.policy.load(&texts)?;
+        Ok((tasks, texts))
+    }
+
+    fn run(self, config: &Config, tasks: Vec<String>, actor: &Actor) -> Result<()> {
         let opts = EvalOptions {
             tasks,
             episodes: self.episodes.unwrap_or(config.eval.episodes_per_task),
             max_steps: self.max_steps.unwrap_or(config.eval.max_steps),
-            parallel: self.parallel,
+            parallel: self.parallel.unwrap_or(config.eval.processes as usize),
             seed: config.seed + EVAL_SEED_OFFSET,
             out: self.out,
             gifs: self.gifs,
@@ -200,10 +219,27 @@ impl EvalArgs {
             timeout: Duration::from_secs(self.timeout),
             progress: true,
         };
-        let report = evaluate(&policy, &opts)?;
+        let report = evaluate(actor, &opts)?;
         print!("{}", vpdd_policy::eval::markdown(&report));
         println!("wrote {}/eval.json, eval.md and {} GIFs", opts.out.display(), report.gifs.len());
         Ok(())
+    }
+}
+
+impl EvalArgs {
+    pub fn run(self) -> Result<()> {
+        let config = Config::load(&self.policy.config)?;
+        let (tasks, texts) = self.episodes.tasks(&config)?;
+        let policy = self.policy.load(&texts)?;
+        self.episodes.run(&config, tasks, &Actor::Policy(&policy))
+    }
+}
+
+impl ExpertEvalArgs {
+    pub fn run(self) -> Result<()> {
+        let config = Config::load(&self.config)?;
+        let (tasks, _) = self.episodes.tasks(&config)?;
+        self.episodes.run(&config, tasks, &Actor::Expert(&config))
     }
 }
 

@@ -26,8 +26,8 @@ pub struct RunOptions {
     /// Actionless videos to ingest and pre-train on.
     pub videos: Option<PathBuf>,
     pub encoder: vpdd_text::EncoderChoice,
-    /// Episodes run side by side in evaluation.
-    pub parallel: usize,
+    /// Episodes run side by side in evaluation (default: eval.processes).
+    pub parallel: Option<usize>,
     pub progress: bool,
 }
 
@@ -263,9 +263,10 @@ pub fn run(opts: &RunOptions) -> Result<()> {
     }
 
     let tasks = vpdd_sim::tasks::expand(&c.data.tasks).map_err(anyhow::Error::msg)?;
+    let parallel = opts.parallel.unwrap_or(c.eval.processes as usize);
     let eval_inputs = serde_json::json!({
         "finetune": fine_inputs, "finetune_step": c.finetune.steps, "pretrain_step": c.pretrain.steps,
-        "eval": c.eval, "tasks": tasks, "parallel": opts.parallel,
+        "eval": c.eval, "tasks": tasks, "parallel": parallel,
     });
     let eval_inputs_path = at.eval.join("inputs.json");
     let done = std::fs::read(&eval_inputs_path).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
@@ -284,7 +285,7 @@ pub fn run(opts: &RunOptions) -> Result<()> {
                 tasks: tasks.clone(),
                 episodes: c.eval.episodes_per_task,
                 max_steps: c.eval.max_steps,
-                parallel: opts.parallel,
+                parallel,
                 seed: c.seed + EVAL_SEED_OFFSET,
                 out: at.eval.clone(),
                 gifs: 1,
@@ -292,7 +293,7 @@ pub fn run(opts: &RunOptions) -> Result<()> {
                 timeout: std::time::Duration::from_secs(120),
                 progress: opts.progress,
             };
-            let r = vpdd_policy::evaluate(&policy, &eo)?;
+            let r = vpdd_policy::evaluate(&vpdd_policy::Actor::Policy(&policy), &eo)?;
             vpdd_data::atomic::write(&eval_inputs_path, serde_json::to_string_pretty(&eval_inputs)?.as_bytes())?;
             print!("{}", vpdd_policy::eval::markdown(&r));
             Ok(format!("mean success {:.0} % over {} episodes", 100.0 * r.mean.rate, r.mean.episodes))

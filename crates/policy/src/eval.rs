@@ -13,6 +13,22 @@ use vpdd_data::tokens::clip_ending_at;
 use vpdd_data::visual::{frames_to_images, grid, save_gif, upscale};
 use vpdd_sim::{EnvSpec, MetaWorld};
 
+/// Who chooses the actions: the trained policy, or Meta-World's scripted
+/// expert on the same goals (the upper reference of every table).
+pub enum Actor<'a> {
+    Policy(&'a Policy),
+    Expert(&'a vpdd_config::Config),
+}
+
+impl Actor<'_> {
+    fn config(&self) -> &vpdd_config::Config {
+        match self {
+            Actor::Policy(p) => &p.config,
+            Actor::Expert(c) => c,
+        }
+    }
+}
+
 pub struct EvalOptions {
     pub tasks: Vec<String>,
     pub episodes: u32,
@@ -53,6 +69,7 @@ pub struct TaskResult {
 pub struct EvalReport {
     pub tasks: Vec<TaskResult>,
     pub mean: TaskResult,
+    /// 0 for the scripted expert.
     pub sample_steps: usize,
     /// Mean wall time of one batched decision, and per action (÷ episodes in the batch).
     pub ms_per_decision: f64,
@@ -95,8 +112,8 @@ struct Running {
     imagined: Vec<Vec<u16>>,
 }
 
-pub fn evaluate(policy: &Policy, opts: &EvalOptions) -> Result<EvalReport> {
-    let c = &policy.config;
+pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
+    let c = actor.config();
     let size = c.data.frame_size;
     let frame_bytes = (size * size * 3) as usize;
     let f = c.data.clip_frames as usize;
@@ -134,21 +151,26 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions) -> Result<EvalReport> {
                 if active.is_empty() {
                     break;
                 }
-                let histories: Vec<Vec<u8>> = active
-                    .iter()
-                    .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
-                    .collect();
-                let start = Instant::now();
-                let plan = policy.act(&histories, &vec![instruction; active.len()])?;
-                decision_ms += start.elapsed().as_secs_f64() * 1e3;
-                decisions += 1;
-                actions += active.len();
-                for (&i, d) in active.iter().zip(&plan) {
-                    if running[i].record {
-                        running[i].imagined.push(d.imagined.clone());
+                let chosen: Vec<(usize, Option<Vec<f32>>)> = match actor {
+                    Actor::Policy(policy) => {
+                        let histories: Vec<Vec<u8>> = active
+                            .iter()
+                            .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
+                            .collect();
+                        let start = Instant::now();
+                        let plan = policy.act(&histories, &vec![instruction; active.len()])?;
+                        decision_ms += start.elapsed().as_secs_f64() * 1e3;
+                        decisions += 1;
+                        actions += active.len();
+                        for (&i, d) in active.iter().zip(&plan) {
+                            if running[i].record {
+                                running[i].imagined.push(d.imagined.clone());
+                            }
+                        }
+                        active.iter().zip(plan).map(|(&i, d)| (i, Some(d.action))).collect()
                     }
-                }
-                let chosen: Vec<(usize, Vec<f32>)> = active.iter().zip(plan).map(|(&i, d)| (i, d.action)).collect();
+                    Actor::Expert(_) => active.iter().map(|&i| (i, None)).collect(),
+                };
                 let steps = step_all(&mut running, &chosen)?;
                 for (i, success) in steps {
                     let r = &mut running[i];
@@ -159,7 +181,7 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions) -> Result<EvalReport> {
                 }
             }
             for (i, r) in running.iter().enumerate() {
-                if r.record {
+                if let (true, Actor::Policy(policy)) = (r.record, actor) {
                     let path = opts.out.join(format!("rollout-{task}-{}.gif", slot as usize + i));
                     write_rollout_gif(policy, &r.frames, &r.imagined, &path)?;
                     gifs.push(path.file_name().unwrap().to_string_lossy().into_owned());
@@ -178,7 +200,10 @@ pub fn evaluate(policy: &Policy, opts: &EvalOptions) -> Result<EvalReport> {
     let report = EvalReport {
         mean: summarise("mean", &results.iter().collect::<Vec<_>>()),
         tasks: per_task,
-        sample_steps: policy.steps,
+        sample_steps: match actor {
+            Actor::Policy(p) => p.steps,
+            Actor::Expert(_) => 0,
+        },
         ms_per_decision: decision_ms / decisions.max(1) as f64,
         ms_per_action: decision_ms / actions.max(1) as f64,
         episodes: results,
@@ -198,14 +223,18 @@ fn in_parallel(running: &mut [Running], f: impl Fn(&mut Running) -> Result<()> +
     Ok(())
 }
 
-/// Steps the chosen episodes, appending their frames; returns (episode, success).
-fn step_all(running: &mut [Running], chosen: &[(usize, Vec<f32>)]) -> Result<Vec<(usize, bool)>> {
+/// Steps the chosen episodes with their action, or the scripted expert's where
+/// none is given, appending their frames; returns (episode, success).
+fn step_all(running: &mut [Running], chosen: &[(usize, Option<Vec<f32>>)]) -> Result<Vec<(usize, bool)>> {
     std::thread::scope(|s| {
         let mut handles = Vec::new();
         for (i, r) in running.iter_mut().enumerate() {
             if let Some((_, a)) = chosen.iter().find(|(j, _)| *j == i) {
                 handles.push(s.spawn(move || -> Result<(usize, bool)> {
-                    let step = r.env.step(a)?;
+                    let step = match a {
+                        Some(a) => r.env.step(a)?,
+                        None => r.env.step_expert(0.0)?,
+                    };
                     r.frames.extend_from_slice(&step.frame);
                     Ok((i, step.success))
                 }));
@@ -250,9 +279,13 @@ pub fn markdown(r: &EvalReport) -> String {
         s += &row(t);
     }
     s += &row(&r.mean);
-    s += &format!(
-        "\n{} reverse steps per decision; {:.0} ms per batched decision, {:.0} ms per action\n",
-        r.sample_steps, r.ms_per_decision, r.ms_per_action
-    );
+    if r.sample_steps == 0 {
+        s += "\nMeta-World's scripted expert (no sampling)\n";
+    } else {
+        s += &format!(
+            "\n{} reverse steps per decision; {:.0} ms per batched decision, {:.0} ms per action\n",
+            r.sample_steps, r.ms_per_decision, r.ms_per_action
+        );
+    }
     s
 }

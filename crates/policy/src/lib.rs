@@ -4,5 +4,5 @@
 pub mod eval;
 pub mod policy;
 
-pub use eval::{evaluate, EvalOptions, EvalReport};
+pub use eval::{evaluate, Actor, EvalOptions, EvalReport};
 pub use policy::{predict_future, Decision, Policy};

@@ -1,9 +1,10 @@
 //! The policy with small random networks: decisions hold valid tokens and
 //! actions inside the tokenizer's bounds, and an evaluation runs through the
-//! real simulator and writes its report.
+//! real simulator and writes its report; the scripted expert runs through the
+//! same loop.
 
 use vpdd_config::Config;
-use vpdd_policy::{evaluate, EvalOptions, Policy};
+use vpdd_policy::{evaluate, Actor, EvalOptions, Policy};
 
 const TASK: &str = "reach-v3";
 
@@ -13,6 +14,22 @@ fn random_policy() -> Policy {
     c.actions.dims = 4; // Meta-World's action
     c.eval.sample_steps = 4;
     Policy::random(&c, &[vpdd_sim::tasks::instruction(TASK).unwrap()]).unwrap()
+}
+
+/// `episodes` of reach-v3 side by side, at most `max_steps` each, one GIF.
+fn eval_options(out: &std::path::Path, episodes: u32, max_steps: u32) -> EvalOptions {
+    EvalOptions {
+        tasks: vec![TASK.into()],
+        episodes,
+        max_steps,
+        parallel: episodes as usize,
+        seed: 5,
+        out: out.to_path_buf(),
+        gifs: 1,
+        python: vpdd_sim::find_python(),
+        timeout: std::time::Duration::from_secs(120),
+        progress: false,
+    }
 }
 
 #[test]
@@ -46,19 +63,8 @@ fn an_evaluation_runs_in_the_simulator_and_writes_its_report() {
     let policy = random_policy();
     let out = std::env::temp_dir().join(format!("vpdd-eval-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let opts = EvalOptions {
-        tasks: vec![TASK.into()],
-        episodes: 1,
-        max_steps: 3,
-        parallel: 1,
-        seed: 5,
-        out: out.clone(),
-        gifs: 1,
-        python: vpdd_sim::find_python(),
-        timeout: std::time::Duration::from_secs(120),
-        progress: false,
-    };
-    let report = evaluate(&policy, &opts).unwrap();
+    let opts = eval_options(&out, 1, 3);
+    let report = evaluate(&Actor::Policy(&policy), &opts).unwrap();
     assert_eq!(report.episodes.len(), 1);
     assert!(report.episodes[0].steps <= 3);
     assert_eq!(report.tasks[0].episodes, 1);
@@ -68,6 +74,20 @@ fn an_evaluation_runs_in_the_simulator_and_writes_its_report() {
     assert!(md.contains(TASK) && md.contains("| mean |"), "{md}");
     let gif = image::open(out.join(&report.gifs[0])).unwrap();
     assert_eq!(gif.width(), 3 * (2 * 16 + 6), "real | imagined, upscaled 3×");
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+#[test]
+fn the_scripted_expert_succeeds_on_the_evaluation_goals() {
+    let c = random_policy().config;
+    let out = std::env::temp_dir().join(format!("vpdd-eval-expert-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let opts = eval_options(&out, 2, 150);
+    let report = evaluate(&Actor::Expert(&c), &opts).unwrap();
+    assert_eq!(report.mean.successes, 2, "{:?}", report.episodes);
+    assert!(report.episodes.iter().all(|e| e.steps < 150), "success ends an episode early: {:?}", report.episodes);
+    assert!(report.gifs.is_empty(), "the expert imagines nothing to show");
+    assert!(std::fs::read_to_string(out.join("eval.md")).unwrap().contains("scripted expert"));
     std::fs::remove_dir_all(out).unwrap();
 }
 
