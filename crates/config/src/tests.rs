@@ -81,8 +81,10 @@ fn inconsistent_sizes_are_refused() {
 fn missing_key_and_bad_syntax_are_one_line() {
     let e = err_of(&tiny_with("commitment = 0.25\n", ""));
     assert!(e.contains("commitment"), "{e}");
-    let e = err_of(&tiny_with("seed = 0", "seed = = 0"));
-    assert!(e.contains("line 3"), "{e}");
+    let broken = tiny_with("seed = 0", "seed = = 0");
+    let line = 1 + broken.lines().position(|l| l == "seed = = 0").unwrap();
+    let e = err_of(&broken);
+    assert!(e.contains(&format!("line {line}:")), "{e}");
 }
 
 #[test]
