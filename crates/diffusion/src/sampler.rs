@@ -20,8 +20,14 @@ pub fn truncate_top_r(log_p: &Tensor, r: f64) -> Tensor {
         return log_p.shallow_clone();
     }
     if log_p.device() == Device::Cpu {
-        return truncate_top_r_rows(log_p, r);
+        truncate_top_r_rows(log_p, r)
+    } else {
+        truncate_top_r_sorted(log_p, r)
     }
+}
+
+/// [`truncate_top_r`] with tensor ops: one sort over the classes.
+fn truncate_top_r_sorted(log_p: &Tensor, r: f64) -> Tensor {
     let (sorted, order) = log_p.sort(-1, true);
     let p = sorted.exp();
     let before = p.cumsum(-1, p.kind()) - &p;
@@ -31,40 +37,139 @@ pub fn truncate_top_r(log_p: &Tensor, r: f64) -> Tensor {
     &kept - kept.logsumexp([-1], true)
 }
 
-/// [`truncate_top_r`] row by row in plain Rust: libtorch's CPU sort over the
-/// classes costs ~20 ms per call here (×100 reverse steps per action), a
-/// per-row `sort_unstable` a few.
+/// Buckets of log-probability per row in [`truncate_top_r_rows`].
+const BUCKETS: usize = 64;
+/// Classes this far (in nats) below the top share the last bucket: e^-30 of
+/// mass cannot move the cut.
+const BUCKET_SPAN: f64 = 30.0;
+
+/// [`truncate_top_r`] row by row in plain Rust. libtorch's CPU sort over the
+/// classes cost ~20 ms per call here (×K reverse steps per action), and so
+/// does a full per-row sort. Instead the classes go into buckets of equal
+/// width in log-probability below the top; whole buckets are kept while the
+/// mass before them is under r, and only the bucket where the cut falls is
+/// sorted. The kept set is the same as after one full sort.
 fn truncate_top_r_rows(log_p: &Tensor, r: f64) -> Tensor {
+    let log_p = log_p.contiguous();
+    match log_p.kind() {
+        Kind::Double => truncate_rows::<f64>(&log_p, r),
+        Kind::Float => truncate_rows::<f32>(&log_p, r),
+        other => truncate_rows::<f32>(&log_p.to_kind(Kind::Float), r).to_kind(other),
+    }
+}
+
+/// The rows of [`truncate_top_r_rows`] in the tensor's own float type (a
+/// conversion costs as much as the truncation).
+fn truncate_rows<T>(log_p: &Tensor, r: f64) -> Tensor
+where
+    T: tch::kind::Element + Copy + Into<f64> + FromF64,
+{
     let shape = log_p.size();
     let n = *shape.last().expect("classes") as usize;
-    let values = Vec::<f64>::try_from(log_p.to_kind(Kind::Double).contiguous().view([-1])).expect("f64 values");
-    let mut out = vec![LOG_ZERO; values.len()];
-    let mut order: Vec<usize> = Vec::with_capacity(n);
-    for (row, o) in values.chunks(n).zip(out.chunks_mut(n)) {
+    let flat = log_p.view([-1]);
+    let values = Vec::<T>::try_from(&flat).expect("float values");
+    let probs = Vec::<T>::try_from(flat.exp()).expect("float values");
+    let mut out = vec![T::from_f64(LOG_ZERO); values.len()];
+    let mut kept: Vec<usize> = Vec::with_capacity(n);
+    let mut cut: Vec<u64> = Vec::with_capacity(n);
+    for ((row, p), o) in values.chunks(n).zip(probs.chunks(n)).zip(out.chunks_mut(n)) {
+        let v = |i: usize| -> f64 { row[i].into() };
+        let q = |i: usize| -> f64 { p[i].into() };
+        let top = (0..n).max_by(|&a, &b| v(a).total_cmp(&v(b))).expect("classes");
         // A confident row (the usual case late in sampling) keeps its top class alone.
-        let top = (0..n).max_by(|&a, &b| row[a].total_cmp(&row[b])).expect("classes");
-        if row[top].exp() >= r {
-            o[top] = 0.0;
+        if q(top) >= r {
+            o[top] = T::from_f64(0.0);
             continue;
         }
-        order.clear();
-        order.extend(0..n);
-        order.sort_unstable_by(|&a, &b| row[b].total_cmp(&row[a]));
-        let mut mass = 0.0;
-        let mut kept = 0;
-        for &i in &order {
+        let hi = v(top);
+        let lo = (0..n).map(v).fold(hi, f64::min).max(hi - BUCKET_SPAN);
+        let width = ((hi - lo) / BUCKETS as f64).max(f64::MIN_POSITIVE);
+        let bucket = |x: f64| (((hi - x) / width) as usize).min(BUCKETS - 1);
+        let mut in_bucket = [0.0f64; BUCKETS];
+        for i in 0..n {
+            in_bucket[bucket(v(i))] += q(i);
+        }
+        let (mut mass, mut c) = (0.0, 0);
+        while c < BUCKETS - 1 && mass + in_bucket[c] < r {
+            mass += in_bucket[c];
+            c += 1;
+        }
+        kept.clear();
+        cut.clear();
+        for i in 0..n {
+            match bucket(v(i)).cmp(&c) {
+                std::cmp::Ordering::Less => kept.push(i),
+                std::cmp::Ordering::Equal => cut.push(descending_key(v(i), i)),
+                std::cmp::Ordering::Greater => {}
+            }
+        }
+        cut.sort_unstable();
+        for &key in &cut {
             if mass >= r {
                 break;
             }
-            mass += row[i].exp();
-            kept += 1;
+            let i = key as u32 as usize;
+            mass += q(i);
+            kept.push(i);
         }
         let log_mass = mass.ln();
-        for &i in &order[..kept] {
-            o[i] = row[i] - log_mass;
+        for &i in &kept {
+            o[i] = T::from_f64(v(i) - log_mass);
         }
     }
-    Tensor::from_slice(&out).view(shape.as_slice()).to_kind(log_p.kind())
+    Tensor::from_slice(&out).view(shape.as_slice())
+}
+
+/// The float types a truncated row is written in.
+trait FromF64 {
+    fn from_f64(x: f64) -> Self;
+}
+impl FromF64 for f32 {
+    fn from_f64(x: f64) -> Self {
+        x as f32
+    }
+}
+impl FromF64 for f64 {
+    fn from_f64(x: f64) -> Self {
+        x
+    }
+}
+
+/// A key whose ascending order is class `i`'s descending log-probability
+/// (as f32), then its index: plain integer sorts are several times faster
+/// than sorting indices through a comparator.
+fn descending_key(log_p: f64, i: usize) -> u64 {
+    let bits = (log_p as f32).to_bits();
+    let ascending = if bits >> 31 == 1 { !bits } else { bits | 0x8000_0000 };
+    (u64::from(!ascending) << 32) | i as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A row whose kept set needs classes far below the top, beside random
+    /// rows from flat to peaked: the bucketed version keeps what one sort of
+    /// the tensor keeps.
+    #[test]
+    fn row_wise_truncation_equals_the_sorted_one_on_long_tails() {
+        tch::manual_seed(1);
+        let n = 3000;
+        let noise = Tensor::rand([n], (Kind::Double, Device::Cpu)) * 1e-3;
+        let long_tail = (Tensor::full([n], (0.5f64 / (n - 1) as f64).ln(), (Kind::Double, Device::Cpu)) + &noise)
+            .index_put_(&[Some(Tensor::from_slice(&[7i64]))], &Tensor::from_slice(&[0.5f64.ln()]), false);
+        let scales = Tensor::from_slice(&[0.3f64, 1.0, 3.0, 8.0, 20.0]).view([5, 1]);
+        let random = (Tensor::randn([5, n], (Kind::Double, Device::Cpu)) * scales).log_softmax(-1, Kind::Double);
+        let log_p = Tensor::cat(&[long_tail.log_softmax(-1, Kind::Double).view([1, n]), random], 0).view([1, 6, n]);
+        let rows = truncate_top_r_rows(&log_p, 0.88);
+        let sorted = truncate_top_r_sorted(&log_p, 0.88);
+        let kept_rows = rows.gt(LOG_ZERO / 2.0);
+        assert!(kept_rows.equal(&sorted.gt(LOG_ZERO / 2.0)), "the same classes are kept");
+        let long_tail_kept = i64::try_from(kept_rows.get(0).get(0).sum(Kind::Int64)).unwrap();
+        assert!(long_tail_kept > 1000, "the long-tail row needs most of its tail: {long_tail_kept}");
+        let diff = f64::try_from((rows.exp() - sorted.exp()).abs().max()).unwrap();
+        assert!(diff < 1e-9, "{diff}");
+    }
 }
 
 impl Diffusion {
