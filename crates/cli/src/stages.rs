@@ -11,33 +11,40 @@ use vpdd_pipeline::{instructions_of, EVAL_SEED_OFFSET};
 use vpdd_policy::{evaluate, Actor, EvalOptions, Policy};
 use vpdd_train::vqvae::load_vqvae;
 
-/// What both training stages take besides their inputs.
+/// What every training command takes besides its inputs.
 #[derive(Args, Debug)]
-pub struct StageArgs {
-    /// The stage's folder: weights, EMA weights, state.json, metrics.jsonl, curves.png.
+pub struct TrainingArgs {
+    /// Output folder: weights, state, metrics.jsonl, curves.png (resumable).
     #[arg(long)]
-    out: PathBuf,
+    pub out: PathBuf,
     #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
-    config: String,
+    pub config: String,
     /// Training steps (default: the stage's `steps` in the config).
     #[arg(long)]
-    steps: Option<u64>,
+    pub steps: Option<u64>,
     /// Continue the checkpoint in --out.
     #[arg(long)]
-    resume: bool,
-    #[command(flatten)]
-    encoder: EncoderArgs,
+    pub resume: bool,
 }
 
-impl StageArgs {
+impl TrainingArgs {
     /// The config, with --steps applied to the stage `pick` selects.
-    fn config(&self, pick: fn(&mut Config) -> &mut vpdd_config::TrainConfig) -> Result<Config> {
+    pub fn config(&self, pick: fn(&mut Config) -> &mut u64) -> Result<Config> {
         let mut config = Config::load(&self.config)?;
         if let Some(s) = self.steps {
-            pick(&mut config).steps = s;
+            *pick(&mut config) = s;
         }
         Ok(config)
     }
+}
+
+/// What both diffusion stages take besides their inputs.
+#[derive(Args, Debug)]
+pub struct StageArgs {
+    #[command(flatten)]
+    training: TrainingArgs,
+    #[command(flatten)]
+    encoder: EncoderArgs,
 }
 
 #[derive(Args, Debug)]
@@ -60,7 +67,7 @@ pub struct PretrainArgs {
 
 impl PretrainArgs {
     pub fn run(self) -> Result<()> {
-        let config = self.stage.config(|c| &mut c.pretrain)?;
+        let config = self.stage.training.config(|c| &mut c.pretrain.steps)?;
         let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
         let mut tokens = self.tokens;
         if !self.no_actionless {
@@ -69,10 +76,10 @@ impl PretrainArgs {
         let instructions = instructions_of(&self.stage.encoder.load()?, &tokens, &[])?;
         let opts = vpdd_train::pretrain::PretrainOptions {
             tokens,
-            out: self.stage.out,
+            out: self.stage.training.out,
             config,
             instructions,
-            resume: self.stage.resume,
+            resume: self.stage.training.resume,
             progress: true,
         };
         let start = std::time::Instant::now();
@@ -96,15 +103,15 @@ pub struct FinetuneArgs {
 
 impl FinetuneArgs {
     pub fn run(self) -> Result<()> {
-        let config = self.stage.config(|c| &mut c.finetune)?;
+        let config = self.stage.training.config(|c| &mut c.finetune.steps)?;
         let instructions = instructions_of(&self.stage.encoder.load()?, &self.tokens, &[])?;
         let opts = vpdd_train::finetune::FinetuneOptions {
             tokens: self.tokens,
             video_model: self.pretrained,
-            out: self.stage.out,
+            out: self.stage.training.out,
             config,
             instructions,
-            resume: self.stage.resume,
+            resume: self.stage.training.resume,
             progress: true,
         };
         let start = std::time::Instant::now();

@@ -16,18 +16,8 @@ pub struct TrainArgs {
     /// Clip datasets (repeat for several: robot demos, ingested human videos).
     #[arg(long = "data", required = true)]
     data: Vec<PathBuf>,
-    /// Output folder: vqvae.safetensors, vqvae.json, metrics.jsonl.
-    #[arg(long)]
-    out: PathBuf,
-    /// Config (file or preset) whose [vqvae] and [data] sections are used.
-    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
-    config: String,
-    /// Training steps (default: vqvae.steps of the config).
-    #[arg(long)]
-    steps: Option<u64>,
-    /// Continue the checkpoint in --out.
-    #[arg(long)]
-    resume: bool,
+    #[command(flatten)]
+    training: crate::stages::TrainingArgs,
     /// Fraction of episodes held out for evaluation.
     #[arg(long, default_value_t = 0.1)]
     held_out: f64,
@@ -39,17 +29,14 @@ pub struct TrainArgs {
 
 impl TrainArgs {
     pub fn run(self) -> Result<()> {
-        let mut config = Config::load(&self.config)?;
-        if let Some(s) = self.steps {
-            config.vqvae.steps = s;
-        }
+        let config = self.training.config(|c| &mut c.vqvae.steps)?;
         anyhow::ensure!((0.0..1.0).contains(&self.held_out), "--held-out must be in [0, 1)");
         anyhow::ensure!(self.eval_every >= 1 && self.checkpoint_every >= 1, "--eval-every and --checkpoint-every must be at least 1");
         let opts = VqVaeTrain {
             datasets: self.data,
-            out: self.out,
+            out: self.training.out,
             config,
-            resume: self.resume,
+            resume: self.training.resume,
             held_out: self.held_out,
             eval_every: self.eval_every,
             checkpoint_every: self.checkpoint_every,

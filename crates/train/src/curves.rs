@@ -89,31 +89,21 @@ fn draw_panel(panel: &Panel, points: &[(f64, f64)], field: &str, log: bool, text
     if text {
         chart.caption(field, ("sans-serif", 16)).x_label_area_size(30).y_label_area_size(55);
     }
-    let line = LineSeries::new(points.iter().copied(), BLUE.stroke_width(1));
-    if log && lo > 0.0 {
-        let mut c = chart.build_cartesian_2d(x0..x1, (lo * 0.9..hi * 1.1).log_scale())?;
-        if text {
-            c.configure_mesh()
-                .x_desc("step")
-                .max_light_lines(1)
-                .x_label_formatter(&|x| format!("{x:.0}"))
-                .y_label_formatter(&|y| short(*y))
-                .draw()?;
-        }
-        c.draw_series(line)?;
-    } else {
-        let pad = ((hi - lo) * 0.05).max(1e-9);
-        let mut c = chart.build_cartesian_2d(x0..x1, lo - pad..hi + pad)?;
-        if text {
-            c.configure_mesh()
-                .x_desc("step")
-                .max_light_lines(1)
-                .x_label_formatter(&|x| format!("{x:.0}"))
-                .y_label_formatter(&|y| short(*y))
-                .draw()?;
-        }
-        c.draw_series(line)?;
+    // A log axis is a linear axis over log10 y, labelled with y itself.
+    let log = log && lo > 0.0;
+    let (to_axis, from_axis): (fn(f64) -> f64, fn(f64) -> f64) = if log { (f64::log10, |y| 10f64.powf(y)) } else { (|y| y, |y| y) };
+    let (lo, hi) = if log { ((lo * 0.9).log10(), (hi * 1.1).log10()) } else { (lo, hi) };
+    let pad = if log { 0.0 } else { ((hi - lo) * 0.05).max(1e-9) };
+    let mut c = chart.build_cartesian_2d(x0..x1, lo - pad..hi + pad)?;
+    if text {
+        c.configure_mesh()
+            .x_desc("step")
+            .max_light_lines(1)
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| short(from_axis(*y)))
+            .draw()?;
     }
+    c.draw_series(LineSeries::new(points.iter().map(|&(x, y)| (x, to_axis(y))), BLUE.stroke_width(1)))?;
     Ok(())
 }
 
