@@ -69,8 +69,8 @@ pub struct TaskResult {
 pub struct EvalReport {
     pub tasks: Vec<TaskResult>,
     pub mean: TaskResult,
-    /// 0 for the scripted expert.
-    pub sample_steps: usize,
+    /// Reverse steps per decision; none for the scripted expert.
+    pub sample_steps: Option<usize>,
     /// Mean wall time of one batched decision, and per action (÷ episodes in the batch).
     pub ms_per_decision: f64,
     pub ms_per_action: f64,
@@ -201,8 +201,8 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         mean: summarise("mean", &results.iter().collect::<Vec<_>>()),
         tasks: per_task,
         sample_steps: match actor {
-            Actor::Policy(p) => p.steps,
-            Actor::Expert(_) => 0,
+            Actor::Policy(p) => Some(p.steps),
+            Actor::Expert(_) => None,
         },
         ms_per_decision: decision_ms / decisions.max(1) as f64,
         ms_per_action: decision_ms / actions.max(1) as f64,
@@ -279,13 +279,12 @@ pub fn markdown(r: &EvalReport) -> String {
         s += &row(t);
     }
     s += &row(&r.mean);
-    if r.sample_steps == 0 {
-        s += "\nMeta-World's scripted expert (no sampling)\n";
-    } else {
-        s += &format!(
-            "\n{} reverse steps per decision; {:.0} ms per batched decision, {:.0} ms per action\n",
-            r.sample_steps, r.ms_per_decision, r.ms_per_action
-        );
-    }
+    s += &match r.sample_steps {
+        None => "\nMeta-World's scripted expert (no sampling)\n".to_string(),
+        Some(k) => format!(
+            "\n{k} reverse steps per decision; {:.0} ms per batched decision, {:.0} ms per action\n",
+            r.ms_per_decision, r.ms_per_action
+        ),
+    };
     s
 }
