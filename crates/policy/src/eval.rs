@@ -113,6 +113,10 @@ struct Running {
 }
 
 pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
+    anyhow::ensure!(
+        opts.parallel >= 1 && opts.episodes >= 1 && opts.max_steps >= 1,
+        "--parallel, --episodes and --max-steps must be at least 1"
+    );
     let c = actor.config();
     let size = c.data.frame_size;
     let frame_bytes = (size * size * 3) as usize;
@@ -129,7 +133,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         let spec = EnvSpec { task: task.clone(), camera: c.data.camera.clone(), size, max_steps: opts.max_steps };
         let mut slot = 0u32;
         while slot < opts.episodes {
-            let n = (opts.episodes - slot).min(opts.parallel.max(1) as u32) as usize;
+            let n = (opts.episodes - slot).min(opts.parallel as u32) as usize;
             while envs.len() < n {
                 envs.push(MetaWorld::new(spec.clone(), &opts.python, opts.timeout)?);
             }
