@@ -2,7 +2,7 @@
 
 Protocol (one request at a time):
   request : one JSON object on one line of stdin, e.g.
-            {"cmd": "make", "task": "reach-v3", "camera": "corner2", "size": 64, "max_steps": 200}
+            {"cmd": "make", "task": "reach-v3", "camera": "corner2", "size": 64, "crop": 0.54, "max_steps": 200}
             {"cmd": "reset", "seed": 3}
             {"cmd": "step", "action": [0.1, 0.0, -0.2, 1.0]}
             {"cmd": "step", "expert": true, "noise": 0.2}
@@ -11,7 +11,8 @@ Protocol (one request at a time):
   reply   : one JSON object on one line of stdout, with "ok": true or
             "ok": false and "error"; when it has "frame_bytes": N, exactly N raw
             bytes follow the newline: an RGB frame, size × size × 3, u8,
-            row-major, top row first.
+            row-major, top row first. With "crop" c < 1 the camera renders at
+            round(size / c) and the centre size × size is kept.
 Everything else the process prints goes to stderr, so stdout carries nothing
 but the protocol.
 """
@@ -73,6 +74,9 @@ class Server:
         from metaworld.policies import ENV_POLICY_MAP
 
         task = req["task"]
+        crop = float(req.get("crop", 1.0))
+        if not 0.05 <= crop <= 1.0:
+            raise ValueError(f"crop must be in [0.05, 1], got {crop}")
         key = f"{task}-goal-observable"
         if key not in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE:
             raise ValueError(f"unknown task `{task}`; valid tasks: {', '.join(self.tasks())}")
@@ -81,6 +85,9 @@ class Server:
         self.env.max_path_length = int(req.get("max_steps", 500))
         self.policy = ENV_POLICY_MAP[task]()
         self.size = int(req.get("size", 64))
+        # Rendering larger and keeping the centre is the official code's crop
+        # (480 px, [110:370]) without its resize.
+        self.render_size = max(self.size, int(round(self.size / crop)))
         self.camera = req.get("camera", "corner2")
         model = self.env.model
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera) < 0:
@@ -90,9 +97,9 @@ class Server:
         # multisampling a 64×64 frame costs ~6 ms on the CPU instead of ~90 ms.
         model.vis.quality.offsamples = 0
         model.vis.quality.shadowsize = 0
-        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.size)
-        model.vis.global_.offheight = max(model.vis.global_.offheight, self.size)
-        self.renderer = mujoco.Renderer(model, self.size, self.size)
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.render_size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, self.render_size)
+        self.renderer = mujoco.Renderer(model, self.render_size, self.render_size)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.rotate = self.camera.startswith("corner")
@@ -108,6 +115,9 @@ class Server:
         if self.rotate:
             # the corner cameras come out upside down
             img = img[::-1, ::-1]
+        if self.render_size != self.size:
+            o = (self.render_size - self.size) // 2
+            img = img[o : o + self.size, o : o + self.size]
         return np.ascontiguousarray(img, dtype=np.uint8).tobytes()
 
     def reset(self, req):

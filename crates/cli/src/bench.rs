@@ -143,6 +143,9 @@ pub struct CollectBenchArgs {
     /// Frame size.
     #[arg(long, default_value_t = 64)]
     size: u32,
+    /// The centre fraction of the view kept (rendered at size / crop).
+    #[arg(long, default_value_t = 0.5417)]
+    crop: f64,
     /// Expert steps per process and measurement.
     #[arg(long, default_value_t = 300)]
     steps: u32,
@@ -154,7 +157,7 @@ pub struct CollectBenchArgs {
 impl CollectBenchArgs {
     pub fn run(&self) -> Result<()> {
         ensure!(self.processes >= 1 && self.steps >= 1, "--processes and --steps must be at least 1");
-        let rows = vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), self.size, self.steps, self.processes)?;
+        let rows = vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), self.size, self.crop, self.steps, self.processes)?;
         println!("collection at {}×{} (reach-v3, scripted expert, noise 0.2), {} cores", self.size, self.size, num_cores());
         println!("| processes | collect frames/s | render-only frames/s (limit) | render ms/frame | ratio |");
         println!("|---:|---:|---:|---:|---:|");

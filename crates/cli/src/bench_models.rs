@@ -238,8 +238,9 @@ impl SuiteBench {
             figures.extend(bench_denoisers(&config, batch, self.repeats, &[config.diffusion.timesteps as usize, 10], threads)?);
             eprintln!("bench: {} done", config.name);
         }
-        let size = Config::load(&self.presets[0])?.data.frame_size;
-        for r in vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), size, 200, 1)? {
+        let data = Config::load(&self.presets[0])?.data;
+        let size = data.frame_size;
+        for r in vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), size, data.view_crop, 200, 1)? {
             figures.push(Figure {
                 preset: format!("{size}×{size}"),
                 what: format!("simulator frames/s, {} process (expert collection)", r.processes),

@@ -126,6 +126,9 @@ pub enum EvalCommand {
     Metaworld(crate::stages::EvalArgs),
     /// The scripted expert on the same evaluation goals (the reference row of a table).
     Expert(crate::stages::ExpertEvalArgs),
+    /// Offline, on held-out demos: the executed action's error against the expert's and the
+    /// imagined future's PSNR against copying the history (seconds, no simulator).
+    Offline(crate::stages::OfflineEvalArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -214,6 +217,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Finetune(args) => args.run(),
         Command::Eval { what: EvalCommand::Metaworld(args) } => args.run(),
         Command::Eval { what: EvalCommand::Expert(args) } => args.run(),
+        Command::Eval { what: EvalCommand::Offline(args) } => args.run(),
         Command::Predict(args) => args.run(),
         Command::Embed(args) => args.run(),
     }

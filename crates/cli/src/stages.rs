@@ -137,13 +137,35 @@ pub struct PolicyArgs {
     /// Reverse diffusion steps per action (default: eval.sample_steps; K for the full sampler).
     #[arg(long)]
     steps: Option<usize>,
+    /// How executed actions are read: `sample` (the sampler's tokens) or `argmax` (of x̃0 at the
+    /// last step) (default: eval.action_decoding).
+    #[arg(long)]
+    decoding: Option<String>,
+    /// Planned actions executed per decision (default: eval.execute).
+    #[arg(long)]
+    execute: Option<u32>,
     #[command(flatten)]
     encoder: EncoderArgs,
 }
 
 impl PolicyArgs {
     pub fn load(&self, instructions: &[&str]) -> Result<Policy> {
-        let config = Config::load(&self.config)?;
+        let mut config = Config::load(&self.config)?;
+        if let Some(d) = &self.decoding {
+            config.eval.action_decoding = match d.as_str() {
+                "sample" => vpdd_config::ActionDecoding::Sample,
+                "argmax" => vpdd_config::ActionDecoding::Argmax,
+                other => anyhow::bail!("--decoding is `sample` or `argmax`, not `{other}`"),
+            };
+        }
+        if let Some(n) = self.execute {
+            anyhow::ensure!(
+                (1..=config.actions.horizon).contains(&n),
+                "--execute must be in 1..={} (actions.horizon)",
+                config.actions.horizon
+            );
+            config.eval.execute = n;
+        }
         let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
         let instructions = instructions_of(&self.encoder.load()?, &[], instructions)?;
         let mut p = Policy::load(&config, vqvae, &self.pretrained, &self.finetuned, instructions)?;
@@ -303,6 +325,38 @@ impl PredictArgs {
             c.data.future_gap,
             path.display()
         );
+        Ok(())
+    }
+}
+
+/// `vpdd eval offline`: the policy on held-out demo steps (a dataset it was not trained on).
+#[derive(Args, Debug)]
+pub struct OfflineEvalArgs {
+    #[command(flatten)]
+    policy: PolicyArgs,
+    /// An episode dataset of held-out demos (e.g. `vpdd collect metaworld --seed 1000`).
+    #[arg(long)]
+    data: PathBuf,
+    /// Held-out steps per task.
+    #[arg(long, default_value_t = 32)]
+    samples: usize,
+    /// Steps decided in one batch.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl OfflineEvalArgs {
+    pub fn run(self) -> Result<()> {
+        let ds = EpisodeDataset::open(&self.data)?;
+        let mut texts: Vec<&str> = ds.meta.episodes.iter().map(|e| e.instruction.as_str()).collect();
+        texts.sort();
+        texts.dedup();
+        let policy = self.policy.load(&texts)?;
+        let report = vpdd_policy::offline::evaluate_offline(&policy, &ds, self.samples, self.batch, &self.out)?;
+        print!("{}", vpdd_policy::offline::markdown(&report));
+        println!("wrote {}/offline.json, offline.md and {} strips", self.out.display(), report.strips.len());
         Ok(())
     }
 }

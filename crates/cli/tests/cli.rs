@@ -9,25 +9,16 @@ fn vpdd(args: &[&str]) -> (i32, String, String) {
 
 #[test]
 fn stage_commands_on_missing_inputs_name_them_and_fail_cleanly() {
-    let calls: [&[&str]; 4] = [
-        &["pretrain", "--tokens", "/no/tokens", "--vqvae", "/no/vqvae", "--out", "/tmp/x"],
-        &["finetune", "--tokens", "/no/tokens", "--pretrained", "/no/pre", "--out", "/tmp/x"],
-        &["eval", "metaworld", "--vqvae", "/no/vqvae", "--pretrained", "/no/pre", "--finetuned", "/no/fine", "--out", "/tmp/x"],
-        &[
-            "predict",
-            "--data",
-            "/no/demos",
-            "--vqvae",
-            "/no/vqvae",
-            "--pretrained",
-            "/no/pre",
-            "--finetuned",
-            "/no/fine",
-            "--out",
-            "/tmp/x",
-        ],
+    let policy = ["--vqvae", "/no/vqvae", "--pretrained", "/no/pre", "--finetuned", "/no/fine", "--out", "/tmp/x"];
+    let with_policy = |head: &[&'static str]| -> Vec<&'static str> { head.iter().chain(&policy).copied().collect() };
+    let calls: [Vec<&str>; 5] = [
+        vec!["pretrain", "--tokens", "/no/tokens", "--vqvae", "/no/vqvae", "--out", "/tmp/x"],
+        vec!["finetune", "--tokens", "/no/tokens", "--pretrained", "/no/pre", "--out", "/tmp/x"],
+        with_policy(&["eval", "metaworld"]),
+        with_policy(&["eval", "offline", "--data", "/no/heldout"]),
+        with_policy(&["predict", "--data", "/no/demos"]),
     ];
-    for args in calls {
+    for args in &calls {
         let (code, _, err) = vpdd(args);
         assert_ne!(code, 0, "{args:?}");
         assert!(err.contains("/no/") && !err.contains("panicked"), "{args:?}: {err}");
@@ -38,8 +29,9 @@ fn stage_commands_on_missing_inputs_name_them_and_fail_cleanly() {
 fn a_bad_config_is_one_line_naming_the_key() {
     let dir = std::env::temp_dir().join(format!("vpdd-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    assert!(vpdd_config::PRESETS[0].1.contains("heads = 2"));
-    let text = vpdd_config::PRESETS[0].1.replacen("heads = 2", "heads = 0", 1);
+    let edit = ("[action_model]\nlayers = 4\nwidth = 128\nheads = 4", "[action_model]\nlayers = 4\nwidth = 128\nheads = 0");
+    assert!(vpdd_config::PRESETS[0].1.contains(edit.0), "tiny's [action_model] changed shape");
+    let text = vpdd_config::PRESETS[0].1.replacen(edit.0, edit.1, 1);
     let path = dir.join("bad.toml");
     std::fs::write(&path, text).unwrap();
     let (code, _, err) = vpdd(&["config", path.to_str().unwrap()]);
@@ -86,6 +78,10 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
         "pretrain/ema.safetensors",
         "pretrain/curves.png",
         "finetune/ema.safetensors",
+        "heldout/meta.json",
+        "offline/offline.json",
+        "offline/offline.md",
+        "offline/offline-reach-v3.png",
         "eval/eval.json",
         "eval/eval.md",
         "report.md",
@@ -95,16 +91,17 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
         assert!(out.join(f).is_file(), "{f} missing after the run");
     }
     let ran = stage_lines(&err, "ok:");
-    for s in ["collect", "vqvae", "encode demos", "pretrain", "finetune", "eval"] {
+    for s in ["collect", "collect held-out", "vqvae", "encode demos", "pretrain", "finetune", "offline", "eval"] {
         assert!(ran.contains(&s.to_string()), "stage {s} did not run: {err}");
     }
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("| button-press-v3 |") && report.contains("curves.png") && report.contains(".gif"), "{report}");
+    assert!(report.contains("copy history clip") && report.contains("offline-button-press-v3.png"), "{report}");
 
     let (code, _, err) = vpdd(&["--threads", "1", "run", "--config", "micro", "--out", o, "--parallel", "2"]);
     assert_eq!(code, 0, "{err}");
     assert!(stage_lines(&err, "ok:").is_empty(), "a stage ran again: {err}");
-    assert_eq!(stage_lines(&err, "skipped:").len(), 7, "{err}");
+    assert_eq!(stage_lines(&err, "skipped:").len(), 9, "{err}");
 
     // Longer pre-training with frequent checkpoints; kill the run inside it.
     let text = vpdd_config::PRESETS.iter().find(|(n, _)| *n == "micro").unwrap().1;

@@ -59,11 +59,22 @@ pub struct DataConfig {
     /// Frames per clip (the paper's I).
     pub clip_frames: u32,
     pub camera: String,
+    /// The centre fraction of the camera's view that a frame keeps (1 = all
+    /// of it): the simulator renders at `frame_size / view_crop` and crops
+    /// the centre, as the official code keeps [110:370] of a 480 render
+    /// (0.54). At 64 px over the whole view the reach goal and the door and
+    /// window handles are 1–2 px.
+    #[serde(default = "whole_view")]
+    pub view_crop: f64,
     /// Std of the Gaussian noise added to expert actions while collecting.
     pub action_noise: f64,
     pub max_episode_steps: u32,
     /// The paper's h: the target clip starts this many steps after the history clip.
     pub future_gap: u32,
+}
+
+fn whole_view() -> f64 {
+    1.0
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -136,6 +147,11 @@ pub struct VideoModelConfig {
     pub width: u32,
     pub blocks: u32,
     pub heads: u32,
+    /// Each future position is also given the history token at the same
+    /// place (beyond the paper): most of the future clip equals the history,
+    /// so the network has to learn only what changes.
+    #[serde(default)]
+    pub history_skip: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -165,6 +181,29 @@ pub struct EvalConfig {
     pub max_steps: u32,
     pub processes: u32,
     pub sample_steps: u32,
+    /// How the executed actions are read from the reverse process.
+    #[serde(default)]
+    pub action_decoding: ActionDecoding,
+    /// Planned actions executed per decision before replanning (1 = the
+    /// paper's receding horizon; up to `actions.horizon`: action chunking).
+    #[serde(default = "one_action")]
+    pub execute: u32,
+}
+
+fn one_action() -> u32 {
+    1
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionDecoding {
+    /// The action tokens the sampler drew (the paper): each is committed at
+    /// whichever reverse step unmasked it, from the top-r mass of x̃0.
+    #[default]
+    Sample,
+    /// The argmax of p_θ2's x̃0 at the last reverse step, when the future
+    /// clip and the other actions are in place.
+    Argmax,
 }
 
 /// The unified token vocabulary: ids `0..J` are video codes, `J..J+J*` action

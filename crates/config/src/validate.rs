@@ -54,6 +54,7 @@ impl Config {
         if d.camera.trim().is_empty() {
             return fail("data.camera", "must not be empty");
         }
+        in_range("data.view_crop", d.view_crop, 0.05, 1.0, "in [0.05, 1]")?;
         in_range("data.action_noise", d.action_noise, 0.0, 10.0, "in [0, 10]")?;
         at_least("data.max_episode_steps", d.max_episode_steps.into(), 1)?;
         at_least("data.future_gap", d.future_gap.into(), 1)?;
@@ -136,6 +137,9 @@ impl Config {
         at_least("eval.processes", e.processes.into(), 1)?;
         if e.sample_steps == 0 || e.sample_steps > df.timesteps {
             return fail("eval.sample_steps", format!("is {}, must be in 1..={}", e.sample_steps, df.timesteps));
+        }
+        if e.execute == 0 || e.execute > self.actions.horizon {
+            return fail("eval.execute", format!("is {}, must be in 1..=actions.horizon = {}", e.execute, self.actions.horizon));
         }
         Ok(())
     }

@@ -26,8 +26,16 @@ pub enum ActionError {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum DimBins {
-    /// Bin b is [edges[b], edges[b+1]]; decodes to its midpoint.
-    Edges { edges: Vec<f32> },
+    /// Bin b is [edges[b], edges[b+1]]; decodes to `means[b]`, the mean of
+    /// the fitted values that fell into it (its midpoint when it held none,
+    /// or for tokenizers saved without means). A midpoint decode turns a
+    /// saturated +1 into 0.7–0.9 and a closed gripper into 0.5 on
+    /// Meta-World's demos; the mean gives both back exactly.
+    Edges {
+        edges: Vec<f32>,
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        means: Vec<f32>,
+    },
     /// Two bins split at `threshold`; decode to 0 and 1 (a gripper's state).
     Binary { threshold: f32 },
 }
@@ -35,7 +43,7 @@ pub enum DimBins {
 impl DimBins {
     pub fn bins(&self) -> usize {
         match self {
-            DimBins::Edges { edges } => edges.len() - 1,
+            DimBins::Edges { edges, .. } => edges.len() - 1,
             DimBins::Binary { .. } => 2,
         }
     }
@@ -43,20 +51,17 @@ impl DimBins {
     /// Values outside the fitted range fall in the first or last bin.
     fn encode(&self, x: f32) -> u16 {
         match self {
-            DimBins::Edges { edges } => {
-                // The first bin whose upper edge reaches x: a value repeated
-                // in the data (a gripper at -1) falls in the zero-width bin
-                // made of that value, and decodes to it exactly.
-                let b = edges.partition_point(|&e| e < x).saturating_sub(1);
-                b.min(self.bins() - 1) as u16
-            }
+            DimBins::Edges { edges, .. } => bin_of(edges, x) as u16,
             DimBins::Binary { threshold } => (x > *threshold) as u16,
         }
     }
 
     fn decode(&self, b: u16) -> f32 {
         match self {
-            DimBins::Edges { edges } => 0.5 * (edges[b as usize] + edges[b as usize + 1]),
+            DimBins::Edges { edges, means } => match means.get(b as usize) {
+                Some(m) if m.is_finite() => *m,
+                _ => 0.5 * (edges[b as usize] + edges[b as usize + 1]),
+            },
             DimBins::Binary { .. } => b as f32,
         }
     }
@@ -64,10 +69,27 @@ impl DimBins {
     /// Width of bin `b` (0 for the binary kind, which decodes exactly).
     pub fn width(&self, b: u16) -> f32 {
         match self {
-            DimBins::Edges { edges } => edges[b as usize + 1] - edges[b as usize],
+            DimBins::Edges { edges, .. } => edges[b as usize + 1] - edges[b as usize],
             DimBins::Binary { .. } => 0.0,
         }
     }
+}
+
+/// The bin of `x` among `edges` (bin b is [edges[b], edges[b+1]]). A value
+/// that is repeated in the data (a gripper at ±1, a saturated ±1) makes
+/// edges equal to it, and so a zero-width bin [x, x]: x falls there, at
+/// either end of the range, so that it decodes to itself exactly. Any other
+/// value falls in the bin whose interior or upper edge holds it; values
+/// outside the fitted range fall in the first or last bin.
+fn bin_of(edges: &[f32], x: f32) -> usize {
+    let bins = edges.len() - 1;
+    let first = edges.partition_point(|&e| e < x);
+    let past = edges.partition_point(|&e| e <= x);
+    if past >= first + 2 {
+        // edges[first..past] all equal x: the zero-width bin starting at `first`.
+        return first.min(bins - 1);
+    }
+    first.saturating_sub(1).min(bins - 1)
 }
 
 /// The actions of one episode, `steps × dims` row-major, named for errors.
@@ -124,14 +146,25 @@ impl ActionTokenizer {
             .into_iter()
             .map(|mut col| {
                 col.sort_by(f32::total_cmp);
-                let edges = match binning {
+                let edges: Vec<f32> = match binning {
                     Binning::Quantile => (0..=bins).map(|i| quantile(&col, i as f64 / bins as f64)).collect(),
                     Binning::Uniform => {
                         let (lo, hi) = (col[0], col[col.len() - 1]);
                         (0..=bins).map(|i| lo + (hi - lo) * i as f32 / bins as f32).collect()
                     }
                 };
-                DimBins::Edges { edges }
+                let mut sums = vec![(0.0f64, 0usize); bins];
+                for &v in &col {
+                    let s = &mut sums[bin_of(&edges, v)];
+                    s.0 += v as f64;
+                    s.1 += 1;
+                }
+                let means = sums
+                    .iter()
+                    .zip(edges.windows(2))
+                    .map(|(&(sum, n), e)| if n == 0 { 0.5 * (e[0] + e[1]) } else { (sum / n as f64) as f32 })
+                    .collect();
+                DimBins::Edges { edges, means }
             })
             .collect();
         Ok(Self { dims, fitted_on: String::new() })
@@ -141,8 +174,10 @@ impl ActionTokenizer {
     /// position axis over the scene bounds, 1° bins for each Euler angle in
     /// [-180°, 180°), and the binary gripper state.
     pub fn rlbench(position_bounds: [[f32; 2]; 3]) -> Self {
-        let uniform =
-            |lo: f32, hi: f32, n: usize| DimBins::Edges { edges: (0..=n).map(|i| lo + (hi - lo) * i as f32 / n as f32).collect() };
+        let uniform = |lo: f32, hi: f32, n: usize| DimBins::Edges {
+            edges: (0..=n).map(|i| lo + (hi - lo) * i as f32 / n as f32).collect(),
+            means: vec![],
+        };
         let mut dims: Vec<DimBins> = position_bounds.iter().map(|[lo, hi]| uniform(*lo, *hi, 360)).collect();
         dims.extend((0..3).map(|_| uniform(-180.0, 180.0, 360)));
         dims.push(DimBins::Binary { threshold: 0.5 });
@@ -192,7 +227,7 @@ impl ActionTokenizer {
         self.dims
             .iter()
             .map(|d| match d {
-                DimBins::Edges { edges } => [edges[0], edges[edges.len() - 1]],
+                DimBins::Edges { edges, .. } => [edges[0], edges[edges.len() - 1]],
                 DimBins::Binary { .. } => [0.0, 1.0],
             })
             .collect()
@@ -208,9 +243,12 @@ impl ActionTokenizer {
         let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
         let t: Self = serde_json::from_slice(&bytes).map_err(|e| err(format!("not an action tokenizer: {e}")))?;
         for (i, d) in t.dims.iter().enumerate() {
-            if let DimBins::Edges { edges } = d {
+            if let DimBins::Edges { edges, means } = d {
                 if edges.len() < 2 || edges.windows(2).any(|w| !(w[0] <= w[1])) {
                     return Err(err(format!("dim {i}: bin edges must be at least 2 and non-decreasing")));
+                }
+                if !means.is_empty() && means.len() != edges.len() - 1 {
+                    return Err(err(format!("dim {i}: {} bin means for {} bins", means.len(), edges.len() - 1)));
                 }
             }
         }

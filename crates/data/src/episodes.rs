@@ -59,6 +59,38 @@ pub struct DatasetSpec {
     pub settings: serde_json::Value,
 }
 
+impl DatasetSpec {
+    /// The centre fraction of the camera's view its frames keep, for
+    /// simulator datasets (1 for those collected before the setting
+    /// existed); `None` for other producers (ingested videos).
+    pub fn view_crop(&self) -> Option<f64> {
+        let crop = self.settings.get("view_crop").and_then(serde_json::Value::as_f64);
+        crop.or_else(|| self.producer.starts_with("vpdd collect").then_some(1.0))
+    }
+}
+
+impl EpisodeDataset {
+    /// Refuses a dataset whose frames are not what `data` describes (size,
+    /// and for simulator data the view crop): a model trained on one view
+    /// does not see another.
+    pub fn require_frames(&self, data: &vpdd_config::DataConfig) -> Result<(), DatasetError> {
+        let s = &self.meta.spec;
+        if s.frame_size != data.frame_size {
+            return Err(invalid(
+                &self.dir,
+                format!("has {0}×{0} frames, config data.frame_size is {1}", s.frame_size, data.frame_size),
+            ));
+        }
+        match s.view_crop() {
+            Some(crop) if (crop - data.view_crop).abs() > 1e-6 => Err(invalid(
+                &self.dir,
+                format!("was rendered with view_crop = {crop}, config data.view_crop is {}; collect it again", data.view_crop),
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EpisodeRecord {

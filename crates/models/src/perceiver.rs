@@ -8,7 +8,9 @@
 //! timestep, h = LN(h_t ⊙ [h_l, h_t, h_x, h_y] + E_pos), read into N latents by
 //! one cross-attention, refined by self-attention blocks, and read back out at
 //! the future clip's positions by a second cross-attention. The hidden states at the
-//! future positions are z, what p_θ2 is fed.
+//! future positions are z, what p_θ2 is fed. With `history_skip` (beyond the
+//! paper) each future position's input also holds the history code at the
+//! same place, so that "unchanged" is the easy answer.
 
 use crate::layers::{Activation, Block, CrossBlock, LanguageEmbedding, Mlp, TimeEmbedding};
 use tch::nn::{self, Module};
@@ -23,6 +25,9 @@ pub struct VideoDenoiser {
     language: LanguageEmbedding,
     history: Mlp,
     future: Mlp,
+    /// With `history_skip`: the history code at each future position, added
+    /// to that position's input (beyond the paper).
+    skip: Option<nn::Linear>,
     position: Tensor,
     ln_in: nn::LayerNorm,
     latents: Tensor,
@@ -61,6 +66,7 @@ impl VideoDenoiser {
             language: LanguageEmbedding::new(vs / "language", language_dim, w),
             history: Mlp::new(vs / "history", d, w, w, Activation::Mish),
             future: Mlp::new(vs / "future", d, w, w, Activation::Mish),
+            skip: m.history_skip.then(|| nn::linear(vs / "history_skip", d, w, Default::default())),
             position: vs.var("position", &[2 + 2 * tokens, w], init),
             ln_in: nn::layer_norm(vs / "ln_in", vec![w], Default::default()),
             latents: vs.var("latents", &[m.latents as i64, w], init),
@@ -96,8 +102,12 @@ impl VideoDenoiser {
         assert_eq!(history.size(), [b, self.tokens], "history tokens [B, L]");
         let h_t = self.time.forward(k).unsqueeze(1);
         let h_l = self.language.forward(language).unsqueeze(1);
-        let h_x = self.history.forward(&self.code_vectors(history));
-        let h_y = self.future.forward(&self.code_vectors(x_k));
+        let history_codes = self.code_vectors(history);
+        let h_x = self.history.forward(&history_codes);
+        let mut h_y = self.future.forward(&self.code_vectors(x_k));
+        if let Some(skip) = &self.skip {
+            h_y = h_y + skip.forward(&history_codes);
+        }
         let parts = Tensor::cat(&[h_l, h_t.shallow_clone(), h_x, h_y], 1);
         let h = self.ln_in.forward(&(parts * &h_t + &self.position));
         let mut latents = self.read_in.forward(&self.latents.unsqueeze(0).expand([b, -1, -1], false), &h);

@@ -110,6 +110,9 @@ pub struct RunLayout {
     pub human_tokens: PathBuf,
     pub pretrain: PathBuf,
     pub finetune: PathBuf,
+    /// Demos on other goals than the training demos', for the offline diagnostic.
+    pub heldout: PathBuf,
+    pub offline: PathBuf,
     pub eval: PathBuf,
 }
 
@@ -124,6 +127,8 @@ impl RunLayout {
             human_tokens: p("human-tokens"),
             pretrain: p("pretrain"),
             finetune: p("finetune"),
+            heldout: p("heldout"),
+            offline: p("offline"),
             eval: p("eval"),
         }
     }
@@ -147,6 +152,20 @@ pub fn run(opts: &RunOptions) -> Result<()> {
             let summary = vpdd_sim::collect_demos(&collect)?;
             println!("{}", vpdd_sim::collect::summary_table(&summary));
             Ok(format!("{} demos in {}", summary.iter().map(|t| t.kept).sum::<u32>(), at.demos.display()))
+        })?,
+    }
+
+    let mut heldout = vpdd_sim::CollectOptions::from_config(c, at.heldout.clone());
+    heldout.demos_per_task = HELDOUT_DEMOS;
+    heldout.seed = c.seed + HELDOUT_SEED_OFFSET;
+    match EpisodeDataset::open(&at.heldout) {
+        Ok(ds) if ds.meta.spec == heldout.dataset_spec()? => {
+            stages.skip("collect held-out", format!("{} holds {} demos", at.heldout.display(), ds.len()))?
+        }
+        _ => stages.run("collect held-out", || {
+            let _ = std::fs::remove_dir_all(&at.heldout);
+            let summary = vpdd_sim::collect_demos(&heldout)?;
+            Ok(format!("{} demos in {}", summary.iter().map(|t| t.kept).sum::<u32>(), at.heldout.display()))
         })?,
     }
 
@@ -262,6 +281,27 @@ pub fn run(opts: &RunOptions) -> Result<()> {
         })?;
     }
 
+    let offline_inputs = serde_json::json!({
+        "finetune": fine_inputs, "finetune_step": c.finetune.steps, "pretrain_step": c.pretrain.steps,
+        "eval": c.eval, "heldout": EpisodeDataset::open(&at.heldout)?.meta, "samples": OFFLINE_SAMPLES,
+    });
+    let offline_inputs_path = at.offline.join("inputs.json");
+    if read_json(&offline_inputs_path) == Some(offline_inputs.clone()) && at.offline.join("offline.json").is_file() {
+        stages.skip("offline", format!("{} holds the offline diagnostic of these weights", at.offline.display()))?;
+    } else {
+        stages.run("offline", || {
+            let ds = EpisodeDataset::open(&at.heldout)?;
+            let policy = vpdd_policy::Policy::load(c, vpdd_train::vqvae::load_vqvae(&at.vqvae, vpdd_models::vqvae::device(c))?, &at.pretrain, &at.finetune, instructions.clone())?;
+            let r = vpdd_policy::offline::evaluate_offline(&policy, &ds, OFFLINE_SAMPLES, 16, &at.offline)?;
+            vpdd_data::atomic::write(&offline_inputs_path, serde_json::to_string_pretty(&offline_inputs)?.as_bytes())?;
+            print!("{}", vpdd_policy::offline::markdown(&r));
+            Ok(format!(
+                "action error {:.3}; future PSNR {:.2} dB vs {:.2} dB copying the history",
+                r.mean.action_error, r.mean.psnr_predicted, r.mean.psnr_copy_clip
+            ))
+        })?;
+    }
+
     let tasks = vpdd_sim::tasks::expand(&c.data.tasks).map_err(anyhow::Error::msg)?;
     let parallel = opts.parallel.unwrap_or(c.eval.processes as usize);
     let eval_inputs = serde_json::json!({
@@ -269,9 +309,7 @@ pub fn run(opts: &RunOptions) -> Result<()> {
         "eval": c.eval, "tasks": tasks, "parallel": parallel,
     });
     let eval_inputs_path = at.eval.join("inputs.json");
-    let done = std::fs::read(&eval_inputs_path).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-        == Some(eval_inputs.clone())
-        && at.eval.join("eval.json").is_file();
+    let done = read_json(&eval_inputs_path) == Some(eval_inputs.clone()) && at.eval.join("eval.json").is_file();
     if done {
         stages.skip("eval", format!("{} holds the evaluation of these weights", at.eval.display()))?;
     } else {
@@ -307,3 +345,12 @@ pub fn run(opts: &RunOptions) -> Result<()> {
 
 /// Goals of evaluation episodes are drawn from seeds offset from the demos'.
 pub const EVAL_SEED_OFFSET: u64 = 1_000_003;
+/// The held-out demos' seeds, apart from both the demos' and the evaluation's.
+pub const HELDOUT_SEED_OFFSET: u64 = 2_000_029;
+/// Held-out demos per task, and the steps of them that the offline diagnostic decides.
+pub const HELDOUT_DEMOS: u32 = 2;
+pub const OFFLINE_SAMPLES: usize = 32;
+
+fn read_json(path: &Path) -> Option<serde_json::Value> {
+    std::fs::read(path).ok().and_then(|b| serde_json::from_slice(&b).ok())
+}

@@ -11,6 +11,21 @@ fn relative(path: &Path, out: &Path) -> String {
     path.strip_prefix(out).unwrap_or(path).display().to_string()
 }
 
+/// The files of `dir` with extension `ext`, sorted, relative to `out`.
+fn files_ending(dir: &Path, ext: &str, out: &Path) -> Vec<String> {
+    let mut files: Vec<String> = std::fs::read_dir(dir)
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == ext))
+                .map(|p| relative(&p, out))
+                .collect()
+        })
+        .unwrap_or_default();
+    files.sort();
+    files
+}
+
 /// The last row of a metrics file that has `field`.
 fn last_with(jsonl: &Path, field: &str) -> Option<serde_json::Value> {
     let text = std::fs::read_to_string(jsonl).ok()?;
@@ -23,7 +38,8 @@ pub fn write_report(opts: &RunOptions, at: &RunLayout, stages: &BTreeMap<String,
     let mut md = format!("# vpdd run `{}`\n\nConfig hash `{}`; folder `{}`.\n\n", c.name, vpdd_config::Config::hash_of(c), out.display());
     md += "## Stages\n\n| stage | status | wall time | note |\n|---|---|---:|---|\n";
     let mut total = 0.0;
-    let order = ["collect", "ingest", "vqvae", "encode demos", "encode human", "pretrain", "finetune", "eval"];
+    let order =
+        ["collect", "collect held-out", "ingest", "vqvae", "encode demos", "encode human", "pretrain", "finetune", "offline", "eval"];
     let mut names: Vec<&String> = stages.keys().collect();
     names.sort_by_key(|n| order.iter().position(|o| o == n).unwrap_or(order.len()));
     for name in names {
@@ -55,21 +71,17 @@ pub fn write_report(opts: &RunOptions, at: &RunLayout, stages: &BTreeMap<String,
     for (title, path) in &images {
         md += &format!("**{title}**\n\n![{title}]({path})\n\n");
     }
-    md += "## Success in Meta-World\n\n";
+    md += "## Offline diagnostic (held-out demos)\n\n";
+    md += &std::fs::read_to_string(at.offline.join("offline.md")).unwrap_or_else(|_| "(not run)\n".into());
+    md += "\n";
+    for s in &files_ending(&at.offline, "png", out) {
+        md += &format!("![{s}]({s})\n");
+    }
+    md += "\n## Success in Meta-World\n\n";
     let eval_md = std::fs::read_to_string(at.eval.join("eval.md")).unwrap_or_else(|_| "(no evaluation)\n".into());
     md += &eval_md;
     md += "\n## Rollouts (left: what the robot saw; right: the last frame of the future clip it imagined there)\n\n";
-    let mut gifs: Vec<String> = std::fs::read_dir(&at.eval)
-        .map(|d| {
-            d.filter_map(|e| e.ok())
-                .map(|e| e.path())
-                .filter(|p| p.extension().is_some_and(|x| x == "gif"))
-                .map(|p| relative(&p, out))
-                .collect()
-        })
-        .unwrap_or_default();
-    gifs.sort();
-    for g in &gifs {
+    for g in &files_ending(&at.eval, "gif", out) {
         md += &format!("![{g}]({g})\n");
     }
     let cfg = &opts.config_arg;

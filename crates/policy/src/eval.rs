@@ -74,6 +74,13 @@ pub struct EvalReport {
     /// Mean wall time of one batched decision, and per action (÷ episodes in the batch).
     pub ms_per_decision: f64,
     pub ms_per_action: f64,
+    /// Planned actions executed per decision (`eval.execute`); 1 for the expert.
+    pub execute: usize,
+    /// Batched decisions made (0 for the expert).
+    pub decisions: usize,
+    /// The evaluation's wall time, and episodes per minute of it.
+    pub wall_s: f64,
+    pub episodes_per_minute: f64,
     pub episodes: Vec<EpisodeResult>,
     pub gifs: Vec<String>,
 }
@@ -109,7 +116,11 @@ struct Running {
     frames: Vec<u8>,
     done: Option<EpisodeResult>,
     record: bool,
+    /// The imagined future clip behind each executed action.
     imagined: Vec<Vec<u16>>,
+    /// Planned actions still to execute before the next decision (`eval.execute` > 1).
+    queued: std::collections::VecDeque<Vec<f32>>,
+    last_imagined: Vec<u16>,
 }
 
 pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
@@ -117,6 +128,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         opts.parallel >= 1 && opts.episodes >= 1 && opts.max_steps >= 1,
         "--parallel, --episodes and --max-steps must be at least 1"
     );
+    let started = Instant::now();
     let c = actor.config();
     let size = c.data.frame_size;
     let frame_bytes = (size * size * 3) as usize;
@@ -127,10 +139,11 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     bar.set_style(ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {msg} ({elapsed}, eta {eta})")?.progress_chars("=> "));
     let mut envs: Vec<MetaWorld> = Vec::new();
     let (mut results, mut gifs) = (Vec::new(), Vec::new());
+    // Batched decisions, their wall time, and the actions executed.
     let (mut decisions, mut decision_ms, mut actions) = (0usize, 0.0, 0usize);
     for task in &opts.tasks {
         let instruction = vpdd_sim::tasks::instruction(task).with_context(|| format!("no instruction for task {task}"))?;
-        let spec = EnvSpec { task: task.clone(), camera: c.data.camera.clone(), size, max_steps: opts.max_steps };
+        let spec = EnvSpec { task: task.clone(), camera: c.data.camera.clone(), size, crop: c.data.view_crop, max_steps: opts.max_steps };
         let mut slot = 0u32;
         while slot < opts.episodes {
             let n = (opts.episodes - slot).min(opts.parallel as u32) as usize;
@@ -142,7 +155,16 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
                 .enumerate()
                 .map(|(i, env)| {
                     let seed = vpdd_sim::collect::episode_seed(opts.seed, task, slot + i as u32, 0);
-                    Running { env, seed, frames: Vec::new(), done: None, record: (slot as usize + i) < opts.gifs, imagined: Vec::new() }
+                    Running {
+                        env,
+                        seed,
+                        frames: Vec::new(),
+                        done: None,
+                        record: (slot as usize + i) < opts.gifs,
+                        imagined: Vec::new(),
+                        queued: Default::default(),
+                        last_imagined: Vec::new(),
+                    }
                 })
                 .collect();
             in_parallel(&mut running, |r| {
@@ -157,21 +179,36 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
                 }
                 let chosen: Vec<(usize, Option<Vec<f32>>)> = match actor {
                     Actor::Policy(policy) => {
-                        let histories: Vec<Vec<u8>> = active
-                            .iter()
-                            .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
-                            .collect();
-                        let start = Instant::now();
-                        let plan = policy.act(&histories, &vec![instruction; active.len()])?;
-                        decision_ms += start.elapsed().as_secs_f64() * 1e3;
-                        decisions += 1;
-                        actions += active.len();
-                        for (&i, d) in active.iter().zip(&plan) {
-                            if running[i].record {
-                                running[i].imagined.push(d.imagined.clone());
+                        // Episodes whose queue of planned actions ran out decide again, in one batch.
+                        let deciding: Vec<usize> = active.iter().copied().filter(|&i| running[i].queued.is_empty()).collect();
+                        if !deciding.is_empty() {
+                            let histories: Vec<Vec<u8>> = deciding
+                                .iter()
+                                .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
+                                .collect();
+                            let start = Instant::now();
+                            let plan = policy.act(&histories, &vec![instruction; deciding.len()])?;
+                            decision_ms += start.elapsed().as_secs_f64() * 1e3;
+                            decisions += 1;
+                            let execute = (policy.config.eval.execute as usize).max(1);
+                            for (&i, d) in deciding.iter().zip(plan) {
+                                running[i].queued.extend(d.plan.into_iter().take(execute));
+                                if running[i].record {
+                                    running[i].last_imagined = d.imagined;
+                                }
                             }
                         }
-                        active.iter().zip(plan).map(|(&i, d)| (i, Some(d.action))).collect()
+                        actions += active.len();
+                        active
+                            .iter()
+                            .map(|&i| {
+                                let r = &mut running[i];
+                                if r.record {
+                                    r.imagined.push(r.last_imagined.clone());
+                                }
+                                (i, Some(r.queued.pop_front().expect("a decision queued actions")))
+                            })
+                            .collect()
                     }
                     Actor::Expert(_) => active.iter().map(|&i| (i, None)).collect(),
                 };
@@ -210,6 +247,13 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         },
         ms_per_decision: decision_ms / decisions.max(1) as f64,
         ms_per_action: decision_ms / actions.max(1) as f64,
+        execute: match actor {
+            Actor::Policy(p) => p.config.eval.execute as usize,
+            Actor::Expert(_) => 1,
+        },
+        decisions,
+        wall_s: started.elapsed().as_secs_f64(),
+        episodes_per_minute: results.len() as f64 / (started.elapsed().as_secs_f64() / 60.0).max(1e-9),
         episodes: results,
         gifs,
     };
@@ -286,8 +330,9 @@ pub fn markdown(r: &EvalReport) -> String {
     s += &match r.sample_steps {
         None => "\nMeta-World's scripted expert (no sampling)\n".to_string(),
         Some(k) => format!(
-            "\n{k} reverse steps per decision; {:.0} ms per batched decision, {:.0} ms per action\n",
-            r.ms_per_decision, r.ms_per_action
+            "\n{k} reverse steps per decision, {} planned action(s) executed per decision; {:.0} ms per batched decision, \
+             {:.0} ms of decision per action; {:.1} episodes per minute\n",
+            r.execute, r.ms_per_decision, r.ms_per_action, r.episodes_per_minute
         ),
     };
     s

@@ -2,6 +2,7 @@
 //! ([`policy`]), its evaluation in Meta-World ([`eval`]) and video prediction.
 
 pub mod eval;
+pub mod offline;
 pub mod policy;
 
 pub use eval::{evaluate, Actor, EvalOptions, EvalReport};

@@ -8,7 +8,7 @@ use anyhow::{ensure, Context, Result};
 use std::path::Path;
 use tch::nn;
 use tch::{Device, Kind, Tensor};
-use vpdd_config::Config;
+use vpdd_config::{ActionDecoding, Config};
 use vpdd_data::ActionTokenizer;
 use vpdd_diffusion::{Diffusion, SeqLayout};
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
@@ -115,14 +115,24 @@ impl Policy {
         let history = Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).view([b as i64, l]).to_device(dev);
         let language = self.instructions.batch(instructions, dev)?;
         let d = &self.diffusion;
+        let j = self.config.vocab().video as i64;
+        // p_θ2's logits at the last reverse step, for argmax decoding.
+        let mut last_action_logits: Option<Tensor> = None;
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
             let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
             let video = self.video.forward(&history, &x_k.narrow(1, 0, l), &kt, &language);
             let action = self.action.forward(&video.hidden, &x_k.narrow(1, l, a), &kt, &language);
-            d.log_x0_from_logits(&layout, Some(&video.logits), Some(&action))
+            let log_x0 = d.log_x0_from_logits(&layout, Some(&video.logits), Some(&action));
+            last_action_logits = Some(action);
+            log_x0
         });
+        let x = match (self.config.eval.action_decoding, last_action_logits) {
+            (ActionDecoding::Argmax, Some(logits)) => {
+                Tensor::cat(&[x.narrow(1, 0, l), logits.argmax(-1, false).to_kind(x.kind()) + j], 1)
+            }
+            _ => x,
+        };
         let x = Vec::<i64>::try_from(x.to_device(Device::Cpu).to_kind(Kind::Int64).flatten(0, -1))?;
-        let j = self.config.vocab().video as i64;
         let dims = self.tokenizer.dims.len();
         x.chunks(layout.len())
             .map(|row| {
@@ -187,5 +197,53 @@ impl Policy {
             .collect();
         let instructions = Instructions { encoder: "random".into(), dim, table };
         Ok(Self::from_parts(config, vqvae, video, action, tokenizer, instructions, vec![video_vs, action_vs]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A p_θ2 whose logits ignore their input: bin 7 gets the largest
+    /// logit, bin 3 one just below, so that both sit inside the top-0.88 mass.
+    fn policy_preferring_bin_7(decoding: ActionDecoding) -> Policy {
+        tch::manual_seed(3);
+        let mut c: Config = vpdd_models::testing::small_diffusion_config();
+        c.actions.dims = 4;
+        c.eval.sample_steps = 4;
+        c.eval.action_decoding = decoding;
+        let p = Policy::random(&c, &["reach the goal"]).unwrap();
+        tch::no_grad(|| {
+            for (name, mut v) in p._weights[1].variables() {
+                if name.starts_with("heads.") {
+                    v.zero_();
+                    if name.ends_with(".bias") {
+                        let _ = v.get(7).fill_(8.0);
+                        let _ = v.get(3).fill_(7.8);
+                    }
+                }
+            }
+        });
+        p
+    }
+
+    fn executed_bins(p: &Policy) -> Vec<u16> {
+        let clip = (p.config.data.clip_frames * p.config.data.frame_size.pow(2) * 3) as usize;
+        let histories: Vec<Vec<u8>> = (0..6).map(|i| vec![(i * 40) as u8; clip]).collect();
+        let decisions = p.act(&histories, &["reach the goal"; 6]).unwrap();
+        decisions.iter().flat_map(|d| d.plan.iter().flat_map(|a| p.tokenizer.encode(a).unwrap())).collect()
+    }
+
+    /// Argmax decoding takes x̃0's most probable bin at every action
+    /// position; the paper's sampler draws from the top-r mass and so also
+    /// commits the runner-up.
+    #[test]
+    fn argmax_decoding_commits_the_most_probable_bin_where_sampling_draws_others() {
+        let argmax = executed_bins(&policy_preferring_bin_7(ActionDecoding::Argmax));
+        assert_eq!(argmax.len(), 6 * 2 * 4, "6 decisions of 2 steps × 4 dims");
+        assert!(argmax.iter().all(|&b| b == 7), "{argmax:?}");
+        let sampled = executed_bins(&policy_preferring_bin_7(ActionDecoding::Sample));
+        assert!(sampled.contains(&7) && sampled.contains(&3), "{sampled:?}");
+        assert!(sampled.iter().all(|&b| b == 7 || b == 3), "only the two bins inside the top-r mass: {sampled:?}");
     }
 }

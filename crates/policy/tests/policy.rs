@@ -77,6 +77,25 @@ fn an_evaluation_runs_in_the_simulator_and_writes_its_report() {
     std::fs::remove_dir_all(out).unwrap();
 }
 
+/// With `eval.execute = 2` an episode decides at every other step: 5 steps
+/// take 3 decisions (steps 0, 2, 4), and each executed action is one of the
+/// plan's (inside the tokenizer's bounds).
+#[test]
+fn action_chunks_execute_several_planned_actions_per_decision() {
+    let mut policy = random_policy();
+    policy.config.eval.execute = 2;
+    let out = std::env::temp_dir().join(format!("vpdd-eval-chunks-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let report = evaluate(&Actor::Policy(&policy), &eval_options(&out, 1, 5)).unwrap();
+    let steps = report.episodes[0].steps as usize;
+    assert_eq!(report.decisions, steps.div_ceil(2), "{steps} steps");
+    assert_eq!(report.execute, 2);
+    policy.config.eval.execute = 1;
+    let report = evaluate(&Actor::Policy(&policy), &eval_options(&out, 1, 5)).unwrap();
+    assert_eq!(report.decisions, report.episodes[0].steps as usize);
+    std::fs::remove_dir_all(out).unwrap();
+}
+
 #[test]
 fn the_scripted_expert_succeeds_on_the_evaluation_goals() {
     let c = random_policy().config;

@@ -142,6 +142,9 @@ pub struct EnvSpec {
     pub camera: String,
     /// Frames are `size` × `size` RGB.
     pub size: u32,
+    /// The centre fraction of the camera's view kept (1 = the whole view):
+    /// rendered at `size / crop`, cropped to `size`.
+    pub crop: f64,
     pub max_steps: u32,
 }
 
@@ -197,7 +200,7 @@ impl MetaWorld {
         let timeout = std::mem::replace(&mut p.timeout, STARTUP_TIMEOUT);
         let made = p.request(&json!({
             "cmd": "make", "task": spec.task, "camera": spec.camera,
-            "size": spec.size, "max_steps": spec.max_steps,
+            "size": spec.size, "crop": spec.crop, "max_steps": spec.max_steps,
         }));
         p.timeout = timeout;
         made.map(|_| ())

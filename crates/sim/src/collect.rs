@@ -19,6 +19,8 @@ pub struct CollectOptions {
     pub demos_per_task: u32,
     pub frame_size: u32,
     pub camera: String,
+    /// The centre fraction of the view kept (config `data.view_crop`).
+    pub view_crop: f64,
     pub max_steps: u32,
     /// Std of the Gaussian noise added to the expert's actions (then clipped).
     pub noise: f64,
@@ -46,6 +48,7 @@ impl CollectOptions {
             demos_per_task: d.demos_per_task,
             frame_size: d.frame_size,
             camera: d.camera.clone(),
+            view_crop: d.view_crop,
             max_steps: d.max_episode_steps,
             noise: d.action_noise,
             seed: config.seed,
@@ -72,7 +75,7 @@ impl CollectOptions {
             action_dims: 4,
             settings: serde_json::json!({
                 "demos_per_task": self.demos_per_task, "max_steps": self.max_steps, "noise": self.noise,
-                "seed": self.seed, "keep_failures": self.keep_failures,
+                "seed": self.seed, "keep_failures": self.keep_failures, "view_crop": self.view_crop,
             }),
         })
     }
@@ -173,7 +176,13 @@ pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> 
             let mut env: Option<MetaWorld> = None;
             while !stop.load(Ordering::Relaxed) {
                 let Some((task, slot)) = queue.lock().unwrap().pop_front() else { break };
-                let spec = EnvSpec { task: task.clone(), camera: opts.camera.clone(), size: opts.frame_size, max_steps: opts.max_steps };
+                let spec = EnvSpec {
+                    task: task.clone(),
+                    camera: opts.camera.clone(),
+                    size: opts.frame_size,
+                    crop: opts.view_crop,
+                    max_steps: opts.max_steps,
+                };
                 let ready = match env.as_mut() {
                     Some(e) => e.set_spec(spec),
                     None => MetaWorld::with_env(spec, &opts.python, opts.timeout, opts.sim_env.clone()).map(|e| env = Some(e)),
@@ -285,8 +294,14 @@ pub struct CollectBench {
 /// For 1..=`max_processes` simulator processes in parallel: render-only
 /// throughput and expert-collection throughput (reach-v3, `steps` expert
 /// steps per process, noise 0.2).
-pub fn bench_collect(python: &std::path::Path, size: u32, steps: u32, max_processes: usize) -> anyhow::Result<Vec<CollectBench>> {
-    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size, max_steps: steps };
+pub fn bench_collect(
+    python: &std::path::Path,
+    size: u32,
+    crop: f64,
+    steps: u32,
+    max_processes: usize,
+) -> anyhow::Result<Vec<CollectBench>> {
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size, crop, max_steps: steps };
     let mut envs: Vec<MetaWorld> =
         (0..max_processes).map(|_| MetaWorld::new(spec.clone(), python, Duration::from_secs(120))).collect::<Result<_, _>>()?;
     let mut out = Vec::new();

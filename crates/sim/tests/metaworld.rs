@@ -19,6 +19,7 @@ fn options(out: PathBuf) -> CollectOptions {
         demos_per_task: 2,
         frame_size: 32,
         camera: "corner2".into(),
+        view_crop: 1.0,
         max_steps: 150,
         noise: 0.0,
         seed: 0,
@@ -60,7 +61,7 @@ fn collects_successful_demos_that_reopen_and_replay() {
     }
     // The recorded seed replays the same episode.
     let ep = ds.episode(0).unwrap();
-    let spec = EnvSpec { task: ep.record.task.clone(), camera: "corner2".into(), size: 32, max_steps: 150 };
+    let spec = EnvSpec { task: ep.record.task.clone(), camera: "corner2".into(), size: 32, crop: 1.0, max_steps: 150 };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let again = expert_episode(&mut env, ep.record.seed, 0.0).unwrap();
     assert_eq!(again.actions, ep.actions);
@@ -88,7 +89,7 @@ fn a_simulator_that_dies_mid_episode_is_a_clear_error_and_leaves_no_complete_dat
 
 #[test]
 fn a_killed_process_is_restarted_at_the_next_episode_and_bad_names_are_listed() {
-    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, max_steps: 50 };
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 0.5, max_steps: 50 };
     let mut env = MetaWorld::new(spec.clone(), &find_python(), Duration::from_secs(60)).unwrap();
     env.reset(1).unwrap();
     env.step(&[0.1, 0.0, 0.0, 0.0]).unwrap();
@@ -106,4 +107,20 @@ fn a_killed_process_is_restarted_at_the_next_episode_and_bad_names_are_listed() 
     assert!(e.contains("reach-v9") && e.contains("reach-v3"), "{e}");
     let e = env.set_spec(EnvSpec { camera: "nowhere".into(), ..spec }).unwrap_err().to_string();
     assert!(e.contains("corner2"), "{e}");
+}
+
+/// A cropped view is the centre of the whole view rendered at the larger
+/// size: `crop` 0.5 at 32 px renders at 64 and keeps [16, 48) of each axis.
+#[test]
+fn a_cropped_frame_is_the_centre_of_the_larger_render() {
+    let whole = EnvSpec { task: "door-open-v3".into(), camera: "corner2".into(), size: 64, crop: 1.0, max_steps: 50 };
+    let mut env = MetaWorld::new(whole.clone(), &find_python(), Duration::from_secs(60)).unwrap();
+    let big = env.reset(5).unwrap().frame;
+    env.set_spec(EnvSpec { size: 32, crop: 0.5, ..whole }).unwrap();
+    let small = env.reset(5).unwrap().frame;
+    assert_eq!(small.len(), 32 * 32 * 3);
+    let centre: Vec<u8> = (16..48).flat_map(|y| big[(y * 64 + 16) * 3..(y * 64 + 48) * 3].to_vec()).collect();
+    assert_eq!(small, centre);
+    let e = env.set_spec(EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 0.0, max_steps: 5 }).unwrap_err().to_string();
+    assert!(e.contains("crop"), "{e}");
 }

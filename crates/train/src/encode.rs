@@ -87,15 +87,7 @@ fn encode_episode(vqvae: &TrainedVqVae, frames: &[u8], layout: ClipLayout, batch
 pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<TokenMeta> {
     let ds = EpisodeDataset::open(&opts.source)?;
     let data = &vqvae.config.data;
-    if ds.meta.spec.frame_size != data.frame_size {
-        bail!(
-            "dataset {} has {s}×{s} frames; the VQ-VAE in {} was trained on {f}×{f}",
-            ds.dir.display(),
-            vqvae.weights.display(),
-            s = ds.meta.spec.frame_size,
-            f = data.frame_size
-        );
-    }
+    ds.require_frames(data).with_context(|| format!("the VQ-VAE in {} was trained on other frames", vqvae.weights.display()))?;
     if opts.stride == 0 {
         bail!("--stride must be at least 1");
     }

@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use tch::nn;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 use vpdd_config::Config;
 use vpdd_data::ActionTokenizer;
 use vpdd_diffusion::{Diffusion, SeqLayout};
@@ -43,7 +43,7 @@ pub fn shared_action_tokenizer(dirs: &[PathBuf]) -> Result<ActionTokenizer> {
     found.map(|f| f.0).context("no token dataset given")
 }
 
-/// One loss evaluation of p_θ2: (per-sequence VLB over the action positions `[B]`, bin accuracy).
+/// One loss evaluation of p_θ2: (per-sequence VLB over the action positions `[B]`, bin accuracy at masked positions).
 #[allow(clippy::too_many_arguments)]
 pub fn action_loss(
     video: &VideoDenoiser,
@@ -65,7 +65,7 @@ pub fn action_loss(
     let log_x0 = d.log_x0_from_logits(&layout, None, Some(&logits));
     let x0_a = x0.narrow(1, l, a);
     let per_sequence = d.vlb_loss(&log_x0, &x0_a, &x_k.narrow(1, l, a), k, &layout.positions(false, true, future.device()));
-    let accuracy = logits.argmax(-1, false).eq_tensor(bins).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    let accuracy = crate::stage::masked_accuracy(&logits, bins, &x_k.narrow(1, l, a), d.vocab.mask() as i64);
     (per_sequence, accuracy)
 }
 

@@ -49,7 +49,7 @@ pub fn diffusion_of(config: &Config) -> Diffusion {
     Diffusion::from_config(config.vocab(), &config.diffusion)
 }
 
-/// One loss evaluation of p_θ1 on a batch: (per-sequence VLB `[B]`, x̃0 argmax accuracy).
+/// One loss evaluation of p_θ1 on a batch: (per-sequence VLB `[B]`, x̃0 argmax accuracy at masked positions).
 pub fn video_loss(
     model: &VideoDenoiser,
     d: &Diffusion,
@@ -65,7 +65,7 @@ pub fn video_loss(
     let log_x0 = d.log_x0_from_logits(&layout, Some(&pred.logits), None);
     let mask = layout.positions(true, false, future.device());
     let per_sequence = d.vlb_loss(&log_x0, future, &x_k, k, &mask);
-    let accuracy = pred.logits.argmax(-1, false).eq_tensor(future).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    let accuracy = crate::stage::masked_accuracy(&pred.logits, future, &x_k, d.vocab.mask() as i64);
     (per_sequence, accuracy)
 }
 

@@ -200,13 +200,14 @@ impl StageTrainer {
 
     /// The optimiser step of a diffusion stage: the importance-weighted batch
     /// loss from per-sequence VLB terms `[B]` at the drawn `k` (probabilities
-    /// `pk`), logged with the unweighted VLB and x̃0's argmax accuracy.
+    /// `pk`), logged with the unweighted VLB and x̃0's argmax accuracy at the
+    /// masked positions ([`masked_accuracy`]).
     pub fn update_vlb(&mut self, per_sequence: &Tensor, k: &[usize], pk: &[f64], accuracy: f64) -> Result<f64> {
         let vlb = per_sequence.mean(tch::Kind::Float).double_value(&[]);
         let loss = self.sampler.weighted_loss(per_sequence, k, pk);
         let mut m = serde_json::Map::new();
         m.insert("vlb".into(), vlb.into());
-        m.insert("accuracy".into(), accuracy.into());
+        m.insert("masked_accuracy".into(), accuracy.into());
         self.update(&loss, m)
     }
 
@@ -241,7 +242,7 @@ impl StageTrainer {
             &self.out.join("metrics.jsonl"),
             &self.out.join("curves.png"),
             &self.name,
-            &["loss", "vlb", "accuracy"],
+            &["loss", "vlb", "masked_accuracy"],
             &["loss", "vlb"],
         )
     }
@@ -254,5 +255,20 @@ impl StageTrainer {
             self.checkpoint()?;
         }
         Ok(())
+    }
+}
+
+/// x̃0's argmax accuracy at the positions that x_k masked (`[B, L, N]`
+/// logits, `[B, L]` targets and noisy ids). Unmasked positions are left out:
+/// they mostly hold x0 already, and counting them makes a model that copies
+/// its input look accurate. 0 when nothing is masked.
+pub fn masked_accuracy(logits: &Tensor, target: &Tensor, x_k: &Tensor, mask_id: i64) -> f64 {
+    let masked = x_k.eq(mask_id);
+    let right = logits.argmax(-1, false).eq_tensor(target).logical_and(&masked);
+    let n = masked.sum(tch::Kind::Float).double_value(&[]);
+    if n == 0.0 {
+        0.0
+    } else {
+        right.sum(tch::Kind::Float).double_value(&[]) / n
     }
 }

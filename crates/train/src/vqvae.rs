@@ -139,15 +139,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
         bail!("no clip dataset given");
     }
     for ds in &datasets {
-        if ds.meta.spec.frame_size != c.data.frame_size {
-            bail!(
-                "dataset {} has {}×{} frames, config data.frame_size is {}",
-                ds.dir.display(),
-                ds.meta.spec.frame_size,
-                ds.meta.spec.frame_size,
-                c.data.frame_size
-            );
-        }
+        ds.require_frames(&c.data)?;
     }
     let frames = c.data.clip_frames as usize;
     let size = c.data.frame_size as i64;

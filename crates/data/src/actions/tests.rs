@@ -32,7 +32,7 @@ fn episodes(d: &[Vec<f32>]) -> Vec<EpisodeActions<'_>> {
 }
 
 #[test]
-fn round_trip_is_within_half_a_bin_for_both_binnings() {
+fn round_trip_is_within_a_bin_for_both_binnings() {
     let d = demos();
     for binning in [Binning::Quantile, Binning::Uniform] {
         let tok = ActionTokenizer::fit(binning, 48, 4, &episodes(&d)).unwrap();
@@ -42,9 +42,10 @@ fn round_trip_is_within_half_a_bin_for_both_binnings() {
                 let bins = tok.encode(step).unwrap();
                 let back = tok.decode(&bins).unwrap();
                 for dim in 0..4 {
-                    let half = tok.dims[dim].width(bins[dim]) / 2.0;
+                    // a bin decodes to the mean of its values, somewhere inside it
+                    let width = tok.dims[dim].width(bins[dim]);
                     assert!(
-                        (back[dim] - step[dim]).abs() <= half + 1e-6,
+                        (back[dim] - step[dim]).abs() <= width + 1e-6,
                         "{binning:?} dim {dim}: {} -> bin {} -> {}",
                         step[dim],
                         bins[dim],
@@ -129,4 +130,75 @@ fn save_load_round_trip_and_bad_files() {
     let e = ActionTokenizer::load(&dir.join("missing.json")).unwrap_err().to_string();
     assert!(e.contains("missing.json"), "{e}");
     std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// Actions shaped like Meta-World's experts: xyz saturate at ±1 a fifth of
+/// the time (more at +1 than at -1), the gripper sits at -1 or +1, and zero
+/// is frequent.
+fn saturated_demos() -> Vec<f32> {
+    let n = 4000;
+    let u = noise(4 * n, 77);
+    let mut a = Vec::with_capacity(4 * n);
+    for t in 0..n {
+        for dim in 0..3 {
+            let r = u[4 * t + dim];
+            a.push(match r {
+                r if r > 0.7 => 1.0,
+                r if r < -0.85 => -1.0,
+                r if r.abs() < 0.08 => 0.0,
+                r => r * 1.1,
+            });
+        }
+        a.push(if u[4 * t + 3] > 0.2 { 1.0 } else { -1.0 });
+    }
+    a
+}
+
+/// Every demo action encodes and decodes back: values repeated in the data
+/// (±1 on each axis, the gripper's two states, 0) exactly, every other value
+/// within the width of its bin. A midpoint decode fails this at +1 (the
+/// issue that brought it in: +1 on z came back as 0.69, a closed gripper as 0.5).
+#[test]
+fn demo_actions_round_trip_with_saturated_ends_exact() {
+    let a = saturated_demos();
+    let tok = ActionTokenizer::fit(Binning::Quantile, 48, 4, &[EpisodeActions { name: "demos", actions: &a }]).unwrap();
+    let mut exact = 0;
+    for step in a.chunks(4) {
+        let bins = tok.encode(step).unwrap();
+        let back = tok.decode(&bins).unwrap();
+        for dim in 0..4 {
+            let (x, y) = (step[dim], back[dim]);
+            if x == 1.0 || x == -1.0 || x == 0.0 {
+                assert_eq!(y, x, "dim {dim}: {x} must round-trip exactly (bin {})", bins[dim]);
+                exact += 1;
+            } else {
+                let width = tok.dims[dim].width(bins[dim]);
+                assert!(width > 0.0 && (y - x).abs() <= width, "dim {dim}: {x} -> bin {} -> {y}, width {width}", bins[dim]);
+            }
+        }
+    }
+    assert!(exact > 4000, "the data holds many repeated values: {exact}");
+    // the extremes of every dim, on their own
+    for dim in 0..4 {
+        for x in [-1.0f32, 1.0] {
+            let mut step = [0.5f32; 4];
+            step[dim] = x;
+            assert_eq!(tok.decode(&tok.encode(&step).unwrap()).unwrap()[dim], x, "dim {dim} at {x}");
+        }
+    }
+    // and the means survive a save and load
+    let dir = std::env::temp_dir().join(format!("vpdd-tok-means-{}", std::process::id()));
+    let p = dir.join("actions.json");
+    tok.save(&p).unwrap();
+    assert_eq!(ActionTokenizer::load(&p).unwrap(), tok);
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// A tokenizer saved before bins had means still loads, and decodes to midpoints.
+#[test]
+fn a_tokenizer_without_means_decodes_to_midpoints() {
+    let json = r#"{"dims":[{"kind":"edges","edges":[-1.0,0.0,1.0]}],"fitted_on":""}"#;
+    let tok: ActionTokenizer = serde_json::from_str(json).unwrap();
+    assert_eq!(tok.decode(&[0]).unwrap(), vec![-0.5]);
+    assert_eq!(tok.decode(&[1]).unwrap(), vec![0.5]);
 }

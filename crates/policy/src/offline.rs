@@ -1,0 +1,239 @@
+//! `vpdd eval offline`: the policy on held-out demo steps, without the
+//! simulator. It measures what closed-loop success depends on, in seconds:
+//!
+//! - the executed action: the first decoded action of a full reverse
+//!   process from all-[MASK] against the expert's action at that step, in
+//!   action units (mean absolute error per dimension);
+//! - the imagined future: the decoded future clip against the real one
+//!   (PSNR), next to the trivial predictors that copy the history clip or
+//!   its last frame, and to the VQ-VAE's own reconstruction of the real
+//!   future (the ceiling of any prediction through its codes).
+//!
+//! Token accuracy at a random diffusion step cannot show failure (most
+//! tokens are unmasked at small k); these can.
+
+use crate::policy::Policy;
+use anyhow::{ensure, Result};
+use serde::Serialize;
+use std::path::Path;
+use vpdd_data::tokens::clip_ending_at;
+use vpdd_data::visual::{frames_to_images, grid, save_png, upscale};
+use vpdd_data::EpisodeDataset;
+
+/// One held-out step: an episode of the dataset and the step its history clip ends at.
+#[derive(Debug, Clone, Copy)]
+struct Probe {
+    episode: usize,
+    step: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct OfflineTask {
+    pub task: String,
+    pub samples: usize,
+    /// Mean |decoded first action − expert action| per action dimension.
+    pub action_mae: Vec<f64>,
+    /// The mean over the dimensions of `action_mae`.
+    pub action_error: f64,
+    /// PSNR (dB) of the decoded predicted future clip against the real one.
+    pub psnr_predicted: f64,
+    /// PSNR of the history clip taken as the prediction.
+    pub psnr_copy_clip: f64,
+    /// PSNR of the history's last frame repeated over the clip.
+    pub psnr_copy_last: f64,
+    /// PSNR of the VQ-VAE's reconstruction of the real future.
+    pub psnr_reconstruction: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct OfflineReport {
+    pub tasks: Vec<OfflineTask>,
+    pub mean: OfflineTask,
+    pub sample_steps: usize,
+    pub strips: Vec<String>,
+}
+
+/// PSNR of two u8 clips of equal length (255 peak); 99 dB when equal.
+pub fn psnr(a: &[u8], b: &[u8]) -> f64 {
+    assert_eq!(a.len(), b.len(), "clips of equal size");
+    let mse = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / a.len().max(1) as f64;
+    if mse == 0.0 {
+        99.0
+    } else {
+        10.0 * (255.0f64 * 255.0 / mse).log10()
+    }
+}
+
+/// `n` probes spread over the episodes of `episodes` (indices into the
+/// dataset): episode i % E, at evenly spaced fractions of its length, so
+/// that early (reaching) and late (manipulating) steps both appear.
+fn probes(ds: &EpisodeDataset, episodes: &[usize], n: usize) -> Vec<Probe> {
+    (0..n)
+        .map(|i| {
+            let episode = episodes[i % episodes.len()];
+            let len = ds.meta.episodes[episode].length as usize;
+            // the golden-ratio sequence covers [0, 1) evenly for any n
+            let frac = (i as f64 * 0.618_033_988_75).fract();
+            Probe { episode, step: ((frac * len as f64) as usize).min(len.saturating_sub(1)) }
+        })
+        .collect()
+}
+
+/// Evaluates `policy` on `samples` held-out steps per task of `ds` (demos
+/// the policy was not trained on), in batches of `batch`; writes a strip per
+/// task to `out` (rows: history's last frame | real future | predicted |
+/// reconstruction, the last frame of each clip).
+pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, batch: usize, out: &Path) -> Result<OfflineReport> {
+    ensure!(samples >= 1 && batch >= 1, "samples and batch must be at least 1");
+    let c = &policy.config;
+    ds.require_frames(&c.data)?;
+    std::fs::create_dir_all(out)?;
+    let size = c.data.frame_size;
+    let (fb, f) = ((size * size * 3) as usize, c.data.clip_frames as usize);
+    let gap = c.data.future_gap as usize;
+    let dims = c.action_dims() as usize;
+    let mut tasks = Vec::new();
+    let mut strips = Vec::new();
+    let mut names: Vec<String> = ds.meta.episodes.iter().map(|e| e.task.clone()).collect();
+    names.dedup();
+    let mut seen = std::collections::BTreeSet::new();
+    names.retain(|t| seen.insert(t.clone()));
+    for task in &names {
+        let episodes: Vec<usize> = (0..ds.len()).filter(|&i| &ds.meta.episodes[i].task == task).collect();
+        let instruction = ds.meta.episodes[episodes[0]].instruction.clone();
+        let probes = probes(ds, &episodes, samples);
+        let mut acc = Sums::new(dims);
+        let mut strip_rows = Vec::new();
+        for chunk in probes.chunks(batch) {
+            let (mut histories, mut futures, mut experts) = (Vec::new(), Vec::new(), Vec::new());
+            for p in chunk {
+                let ep = ds.episode(p.episode)?;
+                let n = ep.frames.len() / fb;
+                histories.push(clip_ending_at(&ep.frames, fb, p.step, f));
+                futures.push(clip_ending_at(&ep.frames, fb, (p.step + gap).min(n - 1), f));
+                experts.push(ep.actions[p.step * dims..(p.step + 1) * dims].to_vec());
+            }
+            let decisions = policy.act(&histories, &vec![instruction.as_str(); chunk.len()])?;
+            let imagined: Vec<u16> = decisions.iter().flat_map(|d| d.imagined.iter().copied()).collect();
+            let predicted = vpdd_train::encode::decode_codes(&policy.vqvae, &imagined)?;
+            let real_codes = vpdd_train::encode::encode_clips(&policy.vqvae, &futures.concat())?;
+            let reconstructed = vpdd_train::encode::decode_codes(&policy.vqvae, &real_codes)?;
+            let clip = f * fb;
+            for (i, d) in decisions.iter().enumerate() {
+                let (h, real) = (&histories[i], &futures[i]);
+                let (pred, rec) = (&predicted[i * clip..(i + 1) * clip], &reconstructed[i * clip..(i + 1) * clip]);
+                let last = h[(f - 1) * fb..].repeat(f);
+                acc.add(&d.action, &experts[i], [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real)]);
+                if strip_rows.len() < 6 {
+                    let frame = |x: &[u8]| frames_to_images(&x[(f - 1) * fb..], size).remove(0);
+                    strip_rows.extend([frame(h), frame(real), frame(pred), frame(rec)]);
+                }
+            }
+        }
+        let name = format!("offline-{task}.png");
+        save_png(&upscale(&grid(&strip_rows, 4), 2), &out.join(&name))?;
+        strips.push(name);
+        tasks.push(acc.result(task));
+    }
+    let mut total = Sums::new(dims);
+    for t in &tasks {
+        total.merge(t);
+    }
+    let report = OfflineReport { mean: total.result("mean"), tasks, sample_steps: policy.steps, strips };
+    vpdd_data::atomic::write(&out.join("offline.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    vpdd_data::atomic::write(&out.join("offline.md"), markdown(&report).as_bytes())?;
+    Ok(report)
+}
+
+/// Running sums of one task's figures.
+struct Sums {
+    n: usize,
+    abs: Vec<f64>,
+    psnr: [f64; 4],
+}
+
+impl Sums {
+    fn new(dims: usize) -> Self {
+        Self { n: 0, abs: vec![0.0; dims], psnr: [0.0; 4] }
+    }
+
+    fn add(&mut self, action: &[f32], expert: &[f32], psnr: [f64; 4]) {
+        self.n += 1;
+        for (s, (&a, &e)) in self.abs.iter_mut().zip(action.iter().zip(expert)) {
+            *s += (a as f64 - e as f64).abs();
+        }
+        for (s, p) in self.psnr.iter_mut().zip(psnr) {
+            *s += p;
+        }
+    }
+
+    /// Adds a finished task's means back as sums (the mean over all samples).
+    fn merge(&mut self, t: &OfflineTask) {
+        let n = t.samples as f64;
+        self.n += t.samples;
+        for (s, m) in self.abs.iter_mut().zip(&t.action_mae) {
+            *s += m * n;
+        }
+        let p = [t.psnr_predicted, t.psnr_copy_clip, t.psnr_copy_last, t.psnr_reconstruction];
+        for (s, m) in self.psnr.iter_mut().zip(p) {
+            *s += m * n;
+        }
+    }
+
+    fn result(&self, task: &str) -> OfflineTask {
+        let n = self.n.max(1) as f64;
+        let action_mae: Vec<f64> = self.abs.iter().map(|s| s / n).collect();
+        OfflineTask {
+            task: task.to_string(),
+            samples: self.n,
+            action_error: action_mae.iter().sum::<f64>() / action_mae.len().max(1) as f64,
+            action_mae,
+            psnr_predicted: self.psnr[0] / n,
+            psnr_copy_clip: self.psnr[1] / n,
+            psnr_copy_last: self.psnr[2] / n,
+            psnr_reconstruction: self.psnr[3] / n,
+        }
+    }
+}
+
+pub fn markdown(r: &OfflineReport) -> String {
+    let mut s = String::from(
+        "| task | samples | action error (mean abs, x y z grip) | predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling |\n\
+         |---|---:|---|---:|---:|---:|---:|\n",
+    );
+    for t in r.tasks.iter().chain([&r.mean]) {
+        let dims: Vec<String> = t.action_mae.iter().map(|v| format!("{v:.3}")).collect();
+        s += &format!(
+            "| {} | {} | {:.3} ({}) | {:.2} dB | {:.2} dB | {:.2} dB | {:.2} dB |\n",
+            t.task,
+            t.samples,
+            t.action_error,
+            dims.join(" "),
+            t.psnr_predicted,
+            t.psnr_copy_clip,
+            t.psnr_copy_last,
+            t.psnr_reconstruction
+        );
+    }
+    s += &format!(
+        "\nFull reverse sampling from all-[MASK], {} steps. Strips (last frame of each clip): history | real future | predicted | VQ-VAE reconstruction.\n",
+        r.sample_steps
+    );
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::psnr;
+
+    #[test]
+    fn psnr_matches_its_formula() {
+        let a = vec![0u8; 100];
+        let mut b = a.clone();
+        assert_eq!(psnr(&a, &b), 99.0);
+        b[0] = 10; // mse = 100 / 100 = 1
+        assert!((psnr(&a, &b) - 20.0 * 255f64.log10()).abs() < 1e-9);
+        let c = vec![255u8; 100]; // mse = 255²: 0 dB
+        assert!(psnr(&a, &c).abs() < 1e-9);
+    }
+}
