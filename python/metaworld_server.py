@@ -5,7 +5,7 @@ Protocol (one request at a time):
             {"cmd": "make", "task": "reach-v3", "camera": "corner2", "size": 64, "crop": 0.54, "max_steps": 200}
             {"cmd": "reset", "seed": 3}
             {"cmd": "step", "action": [0.1, 0.0, -0.2, 1.0]}
-            {"cmd": "step", "expert": true, "noise": 0.2}
+            {"cmd": "step", "expert": true, "noise": 0.2}   (reply adds "expert_action", before the noise)
             {"cmd": "tasks"}
             {"cmd": "close"}
   reply   : one JSON object on one line of stdout, with "ok": true or
@@ -142,8 +142,10 @@ class Server:
         self.need_env()
         if self.obs is None:
             raise ValueError("step before reset")
+        expert_action = None
         if req.get("expert"):
             action = np.asarray(self.policy.get_action(self.obs), dtype=np.float64)
+            expert_action = np.clip(action, -1.0, 1.0)
             noise = float(req.get("noise", 0.0))
             if noise > 0:
                 action = action + self.rng.normal(0.0, noise, size=action.shape)
@@ -165,6 +167,8 @@ class Server:
             "truncated": bool(truncated),
             "obs": self.obs.tolist(),
         }
+        if expert_action is not None:
+            header["expert_action"] = expert_action.tolist()
         return header, self.frame()
 
     def render_bench(self, req):

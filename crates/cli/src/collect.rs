@@ -29,6 +29,10 @@ pub struct CollectArgs {
     /// Std of Gaussian noise on the expert's actions (official: 0.2), clipped to [-1, 1].
     #[arg(long)]
     noise: Option<f64>,
+    /// What a noisy demo records: `executed` (expert + noise) or `expert` (the clean action
+    /// at the state the noise led to) (default: data.action_labels).
+    #[arg(long)]
+    labels: Option<String>,
     #[arg(long)]
     seed: Option<u64>,
     /// Simulator processes in parallel (default: one per core).
@@ -54,6 +58,13 @@ impl CollectArgs {
         opts.frame_size = self.size.unwrap_or(opts.frame_size);
         opts.camera = self.camera.unwrap_or(opts.camera);
         opts.noise = self.noise.unwrap_or(opts.noise);
+        if let Some(l) = &self.labels {
+            opts.labels = match l.as_str() {
+                "executed" => vpdd_config::ActionLabels::Executed,
+                "expert" => vpdd_config::ActionLabels::Expert,
+                other => anyhow::bail!("--labels is `executed` or `expert`, not `{other}`"),
+            };
+        }
         opts.seed = self.seed.unwrap_or(opts.seed);
         opts.processes = self.processes.unwrap_or(opts.processes);
         opts.keep_failures = self.keep_failures;

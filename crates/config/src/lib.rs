@@ -68,9 +68,22 @@ pub struct DataConfig {
     pub view_crop: f64,
     /// Std of the Gaussian noise added to expert actions while collecting.
     pub action_noise: f64,
+    /// Which action a noisy demo records: the one executed (expert + noise),
+    /// or the expert's own at the state the noise led to (DART: the demos
+    /// then show how to recover from the errors a policy makes).
+    #[serde(default)]
+    pub action_labels: ActionLabels,
     pub max_episode_steps: u32,
     /// The paper's h: the target clip starts this many steps after the history clip.
     pub future_gap: u32,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionLabels {
+    #[default]
+    Executed,
+    Expert,
 }
 
 fn whole_view() -> f64 {

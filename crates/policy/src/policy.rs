@@ -216,7 +216,7 @@ mod tests {
         tch::no_grad(|| {
             for (name, mut v) in p._weights[1].variables() {
                 if name.starts_with("heads.") {
-                    v.zero_();
+                    let _ = v.zero_();
                     if name.ends_with(".bias") {
                         let _ = v.get(7).fill_(8.0);
                         let _ = v.get(3).fill_(7.8);

@@ -24,6 +24,8 @@ pub struct CollectOptions {
     pub max_steps: u32,
     /// Std of the Gaussian noise added to the expert's actions (then clipped).
     pub noise: f64,
+    /// Record the executed (noisy) action or the expert's clean one.
+    pub labels: vpdd_config::ActionLabels,
     pub seed: u64,
     pub processes: usize,
     /// Keep failed episodes too (one attempt per demo); by default a demo is
@@ -51,6 +53,7 @@ impl CollectOptions {
             view_crop: d.view_crop,
             max_steps: d.max_episode_steps,
             noise: d.action_noise,
+            labels: d.action_labels,
             seed: config.seed,
             processes: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
             keep_failures: false,
@@ -67,16 +70,21 @@ impl CollectOptions {
     /// The spec of the dataset these options make (what a resumed or
     /// skipped collection must match).
     pub fn dataset_spec(&self) -> anyhow::Result<DatasetSpec> {
+        let mut settings = serde_json::json!({
+            "demos_per_task": self.demos_per_task, "max_steps": self.max_steps, "noise": self.noise,
+            "seed": self.seed, "keep_failures": self.keep_failures, "view_crop": self.view_crop,
+        });
+        // Recorded only where it changes the data (datasets made before it existed stay valid).
+        if self.labels != vpdd_config::ActionLabels::Executed {
+            settings["labels"] = serde_json::json!(self.labels);
+        }
         Ok(DatasetSpec {
             producer: "vpdd collect metaworld".into(),
             frame_size: self.frame_size,
             camera: self.camera.clone(),
             tasks: tasks::expand(&self.tasks).map_err(anyhow::Error::msg)?,
             action_dims: 4,
-            settings: serde_json::json!({
-                "demos_per_task": self.demos_per_task, "max_steps": self.max_steps, "noise": self.noise,
-                "seed": self.seed, "keep_failures": self.keep_failures, "view_crop": self.view_crop,
-            }),
+            settings,
         })
     }
 }
@@ -112,8 +120,10 @@ pub fn episode_seed(base: u64, task: &str, slot: u32, attempt: u32) -> u64 {
     (h ^ (h >> 31)) & 0xffff_ffff
 }
 
-/// One episode of the scripted expert from `seed`.
-pub fn expert_episode(env: &mut MetaWorld, seed: u64, noise: f64) -> Result<Episode, SimError> {
+/// One episode of the scripted expert from `seed`, with noise of std
+/// `noise` on the executed actions, recording the executed action or the
+/// expert's clean one (`labels`).
+pub fn expert_episode(env: &mut MetaWorld, seed: u64, noise: f64, labels: vpdd_config::ActionLabels) -> Result<Episode, SimError> {
     let first = env.reset(seed)?;
     let mut frames = first.frame;
     let mut actions = Vec::new();
@@ -121,7 +131,10 @@ pub fn expert_episode(env: &mut MetaWorld, seed: u64, noise: f64) -> Result<Epis
     for _ in 0..env.spec.max_steps {
         let step = env.step_expert(noise)?;
         frames.extend_from_slice(&step.frame);
-        actions.extend_from_slice(&step.action);
+        actions.extend_from_slice(match labels {
+            vpdd_config::ActionLabels::Expert => &step.expert_action,
+            vpdd_config::ActionLabels::Executed => &step.action,
+        });
         if step.success {
             success = true;
             break;
@@ -195,7 +208,7 @@ pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> 
                 let attempts = if opts.keep_failures { 1 } else { opts.max_attempts };
                 for attempt in 0..attempts {
                     let seed = episode_seed(opts.seed, &task, slot, attempt);
-                    match expert_episode(env, seed, opts.noise) {
+                    match expert_episode(env, seed, opts.noise, opts.labels) {
                         Ok(mut ep) => {
                             let steps = (ep.actions.len() / 4) as u64;
                             let _ = tx.send(Report::Attempt { task: task.clone(), success: ep.success, steps });

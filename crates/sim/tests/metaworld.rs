@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 use vpdd_data::EpisodeDataset;
 use vpdd_sim::collect::{collect_demos, expert_episode, CollectOptions};
+use vpdd_config::ActionLabels;
 use vpdd_sim::{find_python, EnvSpec, MetaWorld, SimError};
 
 fn tmp(name: &str) -> PathBuf {
@@ -22,6 +23,7 @@ fn options(out: PathBuf) -> CollectOptions {
         view_crop: 1.0,
         max_steps: 150,
         noise: 0.0,
+        labels: ActionLabels::Executed,
         seed: 0,
         processes: 2,
         keep_failures: false,
@@ -63,7 +65,7 @@ fn collects_successful_demos_that_reopen_and_replay() {
     let ep = ds.episode(0).unwrap();
     let spec = EnvSpec { task: ep.record.task.clone(), camera: "corner2".into(), size: 32, crop: 1.0, max_steps: 150 };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
-    let again = expert_episode(&mut env, ep.record.seed, 0.0).unwrap();
+    let again = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed).unwrap();
     assert_eq!(again.actions, ep.actions);
     assert_eq!(again.frames, ep.frames);
     // A second run refuses the complete dataset.
@@ -123,4 +125,26 @@ fn a_cropped_frame_is_the_centre_of_the_larger_render() {
     assert_eq!(small, centre);
     let e = env.set_spec(EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 0.0, max_steps: 5 }).unwrap_err().to_string();
     assert!(e.contains("crop"), "{e}");
+}
+
+/// With noise and `ActionLabels::Expert`, a demo goes where the noisy actions
+/// take it (the same frames as with executed labels, same seed) but records
+/// the expert's clean action there; replaying the executed actions
+/// reproduces the frames.
+#[test]
+fn noisy_demos_can_record_the_experts_clean_actions() {
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 1.0, max_steps: 40 };
+    let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
+    let executed = expert_episode(&mut env, 11, 0.3, ActionLabels::Executed).unwrap();
+    let clean = expert_episode(&mut env, 11, 0.3, ActionLabels::Expert).unwrap();
+    assert_eq!(executed.frames, clean.frames, "the same noisy rollout");
+    assert_eq!(executed.actions.len(), clean.actions.len());
+    let diff = executed.actions.iter().zip(&clean.actions).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(diff > 0.1, "labels differ by the noise: {diff}");
+    assert!(clean.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+    let mut frames = env.reset(11).unwrap().frame;
+    for a in executed.actions.chunks(4) {
+        frames.extend(env.step(a).unwrap().frame);
+    }
+    assert_eq!(frames, executed.frames, "the executed actions replay the rollout");
 }
