@@ -86,6 +86,10 @@ pub enum ActionLabels {
     Expert,
 }
 
+fn is_false(b: &bool) -> bool {
+    !*b
+}
+
 fn whole_view() -> f64 {
     1.0
 }
@@ -163,7 +167,7 @@ pub struct VideoModelConfig {
     /// Each future position is also given the history token at the same
     /// place (beyond the paper): most of the future clip equals the history,
     /// so the network has to learn only what changes.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "is_false")]
     pub history_skip: bool,
 }
 
@@ -174,6 +178,13 @@ pub struct ActionModelConfig {
     pub width: u32,
     pub heads: u32,
     pub inner: u32,
+    /// Beyond the paper: each z position also gets the history clip's code
+    /// at that place, so that p_θ2 sees the present directly and not only
+    /// through p_θ1's prediction of the future.
+    // Left out of the serialised config when off, so that checkpoints made
+    // before the switch existed still match a config without it.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub history_input: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,9 +1,12 @@
 //! p_θ2, the action denoiser (the paper's §3.2): a causal GPT2 stack over
 //! [timestep, language, z, noisy action tokens], where z is p_θ1's hidden
 //! states for the future clip (detached: fine-tuning never reaches p_θ1), with
-//! one output head per action dimension over its J* bins.
+//! one output head per action dimension over its J* bins. With
+//! `history_input` (beyond the paper) each z position also gets the history
+//! clip's code vector at that place.
 
 use crate::layers::{Block, LanguageEmbedding, TimeEmbedding};
+use crate::perceiver::VideoPrediction;
 use tch::nn::{self, Module};
 use tch::Tensor;
 use vpdd_config::Config;
@@ -13,6 +16,8 @@ pub struct ActionDenoiser {
     time: TimeEmbedding,
     language: LanguageEmbedding,
     video: nn::Linear,
+    /// With `history_input`: the history code at each z position (beyond the paper).
+    history: Option<nn::Linear>,
     action: nn::Embedding,
     position: Tensor,
     blocks: Vec<Block>,
@@ -29,6 +34,7 @@ pub struct ActionDenoiser {
 impl ActionDenoiser {
     /// p_θ2 of `config.action_model`, fed z of width `video_width`.
     pub fn new(vs: &nn::Path, config: &Config, video_width: i64, language_dim: i64) -> Self {
+        let code_dim = config.vqvae.code_dim as i64;
         let m = &config.action_model;
         let w = m.width as i64;
         let vocab = config.vocab();
@@ -39,6 +45,7 @@ impl ActionDenoiser {
             time: TimeEmbedding::new(vs / "time", w),
             language: LanguageEmbedding::new(vs / "language", language_dim, w),
             video: nn::linear(vs / "video", video_width, w, Default::default()),
+            history: m.history_input.then(|| nn::linear(vs / "history", code_dim, w, Default::default())),
             // J* bins and [MASK].
             action: nn::embedding(vs / "action", bins + 1, w, Default::default()),
             position: vs.var("position", &[2 + video_tokens + steps * dims, w], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
@@ -54,21 +61,22 @@ impl ActionDenoiser {
     }
 
     /// x̃0's logits `[B, H·D, J*]` for the noisy actions `x_k` `[B, H·D]`
-    /// (unified ids: bins J.., [MASK]) at steps `k` `[B]`, given z `[B, L, W1]`
-    /// and the instruction embeddings `[B, D_l]`.
-    pub fn forward(&self, z: &Tensor, x_k: &Tensor, k: &Tensor, language: &Tensor) -> Tensor {
+    /// (unified ids: bins J.., [MASK]) at steps `k` `[B]`, given p_θ1's
+    /// output on the same noisy sequence (z `[B, L, W1]` and the history's
+    /// code vectors) and the instruction embeddings `[B, D_l]`.
+    pub fn forward(&self, video: &VideoPrediction, x_k: &Tensor, k: &Tensor, language: &Tensor) -> Tensor {
+        let z = &video.hidden;
         let b = x_k.size()[0];
         let a = self.steps * self.dims;
         assert_eq!(x_k.size(), [b, a], "noisy action tokens [B, H·D]");
         assert_eq!(z.size()[..2], [b, self.video_tokens], "z [B, L, W]");
         let ids = (x_k - self.first_action_id).clamp(0, self.bins);
+        let mut video_in = self.video.forward(&z.detach());
+        if let Some(history) = &self.history {
+            video_in = video_in + history.forward(&video.history.detach());
+        }
         let seq = Tensor::cat(
-            &[
-                self.time.forward(k).unsqueeze(1),
-                self.language.forward(language).unsqueeze(1),
-                self.video.forward(&z.detach()),
-                self.action.forward(&ids),
-            ],
+            &[self.time.forward(k).unsqueeze(1), self.language.forward(language).unsqueeze(1), video_in, self.action.forward(&ids)],
             1,
         ) + &self.position;
         let mut h = seq;

@@ -46,6 +46,8 @@ pub struct VideoPrediction {
     pub logits: Tensor,
     /// `[B, L, W]`: z, the hidden states there.
     pub hidden: Tensor,
+    /// `[B, L, d]`: the history clip's code vectors (the frozen codebook's).
+    pub history: Tensor,
 }
 
 impl VideoDenoiser {
@@ -117,6 +119,6 @@ impl VideoDenoiser {
         // Only the future positions are read back out: nothing downstream uses the others.
         let queries = h.narrow(1, 2 + self.tokens, self.tokens);
         let hidden = self.ln_out.forward(&self.read_out.forward(&queries, &latents));
-        VideoPrediction { logits: self.head.forward(&hidden), hidden }
+        VideoPrediction { logits: self.head.forward(&hidden), hidden, history: history_codes }
     }
 }

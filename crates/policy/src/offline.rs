@@ -81,7 +81,7 @@ fn probes(ds: &EpisodeDataset, episodes: &[usize], n: usize) -> Vec<Probe> {
 
 /// Evaluates `policy` on `samples` held-out steps per task of `ds` (demos
 /// the policy was not trained on), in batches of `batch`; writes a strip per
-/// task to `out` (rows: history's last frame | real future | predicted |
+/// task to `out` (4 rows: history's last frame | real future | predicted |
 /// reconstruction, the last frame of each clip).
 pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, batch: usize, out: &Path) -> Result<OfflineReport> {
     ensure!(samples >= 1 && batch >= 1, "samples and batch must be at least 1");
@@ -124,7 +124,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
                 let (pred, rec) = (&predicted[i * clip..(i + 1) * clip], &reconstructed[i * clip..(i + 1) * clip]);
                 let last = h[(f - 1) * fb..].repeat(f);
                 acc.add(&d.action, &experts[i], [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real)]);
-                if strip_rows.len() < 6 {
+                if strip_rows.len() < 4 * 4 {
                     let frame = |x: &[u8]| frames_to_images(&x[(f - 1) * fb..], size).remove(0);
                     strip_rows.extend([frame(h), frame(real), frame(pred), frame(rec)]);
                 }

@@ -121,7 +121,7 @@ impl Policy {
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
             let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
             let video = self.video.forward(&history, &x_k.narrow(1, 0, l), &kt, &language);
-            let action = self.action.forward(&video.hidden, &x_k.narrow(1, l, a), &kt, &language);
+            let action = self.action.forward(&video, &x_k.narrow(1, l, a), &kt, &language);
             let log_x0 = d.log_x0_from_logits(&layout, Some(&video.logits), Some(&action));
             last_action_logits = Some(action);
             log_x0

@@ -59,7 +59,7 @@ pub fn action_loss(
     let x0 = Tensor::cat(&[future.shallow_clone(), bins + d.vocab.video as i64], 1);
     let x_k = d.q_sample(&x0, k);
     let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(future.device());
-    let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language).hidden);
+    let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language));
     let logits = action.forward(&z, &x_k.narrow(1, l, a), &kt, language);
     let layout = SeqLayout::new(0, a as usize);
     let log_x0 = d.log_x0_from_logits(&layout, None, Some(&logits));
