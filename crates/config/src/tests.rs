@@ -99,14 +99,14 @@ fn unknown_preset_and_missing_file() {
 fn view_crop_and_action_execution_are_checked() {
     let e = err_of(&tiny_with("view_crop = 0.5417", "view_crop = 0"));
     assert!(e.contains("data.view_crop") && e.contains("[0.05, 1]"), "{e}");
-    let e = err_of(&tiny_with("execute = 1", "execute = 5"));
+    let e = err_of(&tiny_with("execute = 2", "execute = 5"));
     assert!(e.contains("eval.execute") && e.contains("actions.horizon = 4"), "{e}");
     let e = err_of(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"greedy\""));
     assert!(e.contains("action_decoding") && e.contains("greedy"), "{e}");
     let c = Config::from_toml_str(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"argmax\""), "x").unwrap();
     assert_eq!(c.eval.action_decoding, ActionDecoding::Argmax);
     // configs written before these keys existed load with the paper's behaviour
-    let old = tiny_with("view_crop = 0.5417\n", "").replace("action_decoding = \"sample\"\n", "").replace("execute = 1\n", "");
+    let old = tiny_with("view_crop = 0.5417\n", "").replace("action_decoding = \"sample\"\n", "").replace("execute = 2\n", "");
     let old = old.replace("history_skip = true\n", "");
     let c = Config::from_toml_str(&old, "old.toml").unwrap();
     assert_eq!((c.data.view_crop, c.eval.action_decoding, c.eval.execute, c.video_model.history_skip), (1.0, ActionDecoding::Sample, 1, false));
