@@ -281,18 +281,18 @@ pub fn run(opts: &RunOptions) -> Result<()> {
         })?;
     }
 
+    let heldout_demos = EpisodeDataset::open(&at.heldout)?;
     let offline_inputs = serde_json::json!({
         "finetune": fine_inputs, "finetune_step": c.finetune.steps, "pretrain_step": c.pretrain.steps,
-        "eval": c.eval, "heldout": EpisodeDataset::open(&at.heldout)?.meta, "samples": OFFLINE_SAMPLES,
+        "eval": c.eval, "heldout": heldout_demos.meta, "samples": OFFLINE_SAMPLES,
     });
     let offline_inputs_path = at.offline.join("inputs.json");
     if read_json(&offline_inputs_path) == Some(offline_inputs.clone()) && at.offline.join("offline.json").is_file() {
         stages.skip("offline", format!("{} holds the offline diagnostic of these weights", at.offline.display()))?;
     } else {
         stages.run("offline", || {
-            let ds = EpisodeDataset::open(&at.heldout)?;
             let policy = vpdd_policy::Policy::load(c, vpdd_train::vqvae::load_vqvae(&at.vqvae, vpdd_models::vqvae::device(c))?, &at.pretrain, &at.finetune, instructions.clone())?;
-            let r = vpdd_policy::offline::evaluate_offline(&policy, &ds, OFFLINE_SAMPLES, 16, &at.offline)?;
+            let r = vpdd_policy::offline::evaluate_offline(&policy, &heldout_demos, OFFLINE_SAMPLES, 16, &at.offline)?;
             vpdd_data::atomic::write(&offline_inputs_path, serde_json::to_string_pretty(&offline_inputs)?.as_bytes())?;
             print!("{}", vpdd_policy::offline::markdown(&r));
             Ok(format!(

@@ -238,6 +238,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     bar.finish_and_clear();
     let per_task: Vec<TaskResult> =
         opts.tasks.iter().map(|t| summarise(t, &results.iter().filter(|e| &e.task == t).collect::<Vec<_>>())).collect();
+    let wall_s = started.elapsed().as_secs_f64();
     let report = EvalReport {
         mean: summarise("mean", &results.iter().collect::<Vec<_>>()),
         tasks: per_task,
@@ -252,8 +253,8 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
             Actor::Expert(_) => 1,
         },
         decisions,
-        wall_s: started.elapsed().as_secs_f64(),
-        episodes_per_minute: results.len() as f64 / (started.elapsed().as_secs_f64() / 60.0).max(1e-9),
+        wall_s,
+        episodes_per_minute: results.len() as f64 / (wall_s / 60.0).max(1e-9),
         episodes: results,
         gifs,
     };

@@ -94,11 +94,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
     let dims = c.action_dims() as usize;
     let mut tasks = Vec::new();
     let mut strips = Vec::new();
-    let mut names: Vec<String> = ds.meta.episodes.iter().map(|e| e.task.clone()).collect();
-    names.dedup();
-    let mut seen = std::collections::BTreeSet::new();
-    names.retain(|t| seen.insert(t.clone()));
-    for task in &names {
+    for task in ds.task_stats().iter().map(|s| &s.task) {
         let episodes: Vec<usize> = (0..ds.len()).filter(|&i| &ds.meta.episodes[i].task == task).collect();
         let instruction = ds.meta.episodes[episodes[0]].instruction.clone();
         let probes = probes(ds, &episodes, samples);
