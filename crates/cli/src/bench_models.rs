@@ -6,7 +6,7 @@ use clap::Args;
 use serde::Serialize;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
-use vpdd_config::Config;
+use vpdd_config::{Config, Precision};
 use vpdd_models::VqVae;
 
 /// One measured figure: the median of `repeats` after a warm-up.
@@ -14,6 +14,8 @@ use vpdd_models::VqVae;
 pub struct Figure {
     pub preset: String,
     pub what: String,
+    /// What the matrix products ran in (`f32` or `bf16`).
+    pub precision: String,
     pub batch: i64,
     pub median: f64,
     pub unit: &'static str,
@@ -23,15 +25,27 @@ pub struct Figure {
 
 pub fn print_figures(title: &str, figures: &[Figure]) {
     println!("{title}");
-    println!("| preset | what | batch | median | unit | threads | repeats |");
-    println!("|---|---|---:|---:|---|---:|---:|");
+    println!("| preset | what | precision | batch | median | unit | threads | repeats |");
+    println!("|---|---|---|---:|---:|---|---:|---:|");
     for f in figures {
-        println!("| {} | {} | {} | {:.1} | {} | {} | {} |", f.preset, f.what, f.batch, f.median, f.unit, f.threads, f.repeats);
+        println!(
+            "| {} | {} | {} | {} | {:.1} | {} | {} | {} |",
+            f.preset, f.what, f.precision, f.batch, f.median, f.unit, f.threads, f.repeats
+        );
     }
 }
 
 pub fn write_json(path: &std::path::Path, figures: &[Figure]) -> Result<()> {
     Ok(vpdd_data::atomic::write(path, serde_json::to_string_pretty(figures)?.as_bytes())?)
+}
+
+fn precision_name(p: Precision) -> String {
+    serde_json::to_value(p).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
+}
+
+/// `config` once per precision, in the order given.
+fn in_each_precision(config: &Config, precisions: &[Precision]) -> Vec<Config> {
+    precisions.iter().map(|&precision| Config { precision, ..config.clone() }).collect()
 }
 
 #[derive(Args, Debug)]
@@ -45,6 +59,9 @@ pub struct VqVaeBench {
     /// Clips per encoder call.
     #[arg(long, default_value_t = 16)]
     encode_batch: i64,
+    /// Precisions of the matrix products, each measured in the same run.
+    #[arg(long, value_delimiter = ',', default_value = "f32,bf16", value_parser = parse_precision)]
+    precisions: Vec<Precision>,
     #[arg(long, default_value_t = 5)]
     repeats: usize,
     /// Also write the figures as JSON here.
@@ -55,6 +72,7 @@ pub struct VqVaeBench {
 /// Train-step time (ms) and encode throughput (clips/s) of the VQ-VAE of `config`.
 pub fn bench_vqvae(config: &Config, batch: i64, encode_batch: i64, repeats: usize, threads: usize) -> Result<Vec<Figure>> {
     ensure!(repeats >= 1 && batch >= 1 && encode_batch >= 1, "repeats and batches must be at least 1");
+    let _precision = vpdd_models::precision::products_in(config.precision);
     let dev = vpdd_models::vqvae::device(config);
     let vs = nn::VarStore::new(dev);
     let mut model = VqVae::new(&vs.root(), config);
@@ -87,6 +105,7 @@ pub fn bench_vqvae(config: &Config, batch: i64, encode_batch: i64, repeats: usiz
     let fig = |what: &str, batch: i64, median: f64, unit| Figure {
         preset: config.name.clone(),
         what: what.into(),
+        precision: precision_name(config.precision),
         batch,
         median,
         unit,
@@ -102,7 +121,9 @@ impl VqVaeBench {
         for p in &self.presets {
             let config = Config::load(p)?;
             let batch = if config.name == "paper" { self.paper_batch } else { config.vqvae.batch_size as i64 };
-            figures.extend(bench_vqvae(&config, batch, self.encode_batch, self.repeats, threads)?);
+            for config in in_each_precision(&config, &self.precisions) {
+                figures.extend(bench_vqvae(&config, batch, self.encode_batch, self.repeats, threads)?);
+            }
         }
         print_figures(&format!("VQ-VAE (random clips, device {:?})", Device::cuda_if_available()), &figures);
         if let Some(path) = &self.json {
@@ -118,6 +139,7 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     use vpdd_train::finetune::action_loss;
     use vpdd_train::pretrain::{diffusion_of, video_loss};
     ensure!(repeats >= 1 && batch >= 1, "repeats and batch must be at least 1");
+    let _precision = vpdd_models::precision::products_in(config.precision);
     let dev = vpdd_models::vqvae::device(config);
     let (j, l) = (config.vqvae.codebook_size as i64, config.tokens_per_clip() as i64);
     let a = config.action_tokens() as i64;
@@ -129,7 +151,14 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     let mut video_vs = nn::VarStore::new(dev);
     let video = vpdd_models::VideoDenoiser::new(&video_vs.root(), config, &codebook, 8);
     let action_vs = nn::VarStore::new(dev);
-    let action = vpdd_models::ActionDenoiser::new(&action_vs.root(), config, video.width(), 8);
+    let action = vpdd_models::ActionDenoiser::new(&action_vs.root(), config, video.width(), 8, 0);
+    let robot = vpdd_train::batches::Batch {
+        history: history.shallow_clone(),
+        future: future.shallow_clone(),
+        language: lang.shallow_clone(),
+        actions: Some(bins.shallow_clone()),
+        proprio: None,
+    };
     let k: Vec<usize> = (0..batch as usize).map(|i| 1 + (i * 37) % d.timesteps()).collect();
     let timed = |vs: &nn::VarStore, loss: &dyn Fn() -> Tensor| -> Result<f64> {
         let mut opt = nn::Adam::default().build(vs, 1e-4)?;
@@ -148,10 +177,11 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     };
     let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0)?;
     video_vs.freeze();
-    let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &history, &future, &bins, &lang, &k).0)?;
+    let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &robot, &k).0)?;
     let fig = |what: String, batch: i64, median: f64, unit, repeats| Figure {
         preset: config.name.clone(),
         what,
+        precision: precision_name(config.precision),
         batch,
         median,
         unit,
@@ -170,7 +200,7 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
         let mut t = Vec::new();
         for rep in 0..=reps {
             let ms = time_ms(|| {
-                policy.act(&history, &["bench"]).expect("a decision");
+                policy.act(&history, &[], &["bench"]).expect("a decision");
             });
             if rep > 0 {
                 t.push(ms);
@@ -194,8 +224,15 @@ pub struct DenoiserBench {
     latency_steps: Vec<usize>,
     #[arg(long, default_value_t = 3)]
     repeats: usize,
+    /// Precisions of the matrix products, each measured in the same run.
+    #[arg(long, value_delimiter = ',', default_value = "f32,bf16", value_parser = parse_precision)]
+    precisions: Vec<Precision>,
     #[arg(long)]
     json: Option<std::path::PathBuf>,
+}
+
+fn parse_precision(s: &str) -> Result<Precision, String> {
+    serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("`{s}` is not a precision (f32 or bf16)"))
 }
 
 impl DenoiserBench {
@@ -204,7 +241,9 @@ impl DenoiserBench {
         for p in &self.presets {
             let config = Config::load(p)?;
             let batch = if config.name == "paper" { self.paper_batch } else { config.pretrain.batch_size as i64 };
-            figures.extend(bench_denoisers(&config, batch, self.repeats, &self.latency_steps, threads)?);
+            for config in in_each_precision(&config, &self.precisions) {
+                figures.extend(bench_denoisers(&config, batch, self.repeats, &self.latency_steps, threads)?);
+            }
         }
         print_figures("p_θ1 / p_θ2 and the policy (random weights)", &figures);
         if let Some(path) = &self.json {
@@ -233,9 +272,11 @@ impl SuiteBench {
             let config = Config::load(p)?;
             let paper = config.name == "paper";
             let vq_batch = if paper { 1 } else { config.vqvae.batch_size as i64 };
-            figures.extend(bench_vqvae(&config, vq_batch, 16, self.repeats, threads)?);
             let batch = if paper { 1 } else { config.pretrain.batch_size as i64 };
-            figures.extend(bench_denoisers(&config, batch, self.repeats, &[config.diffusion.timesteps as usize, 10], threads)?);
+            for config in in_each_precision(&config, &[Precision::F32, Precision::Bf16]) {
+                figures.extend(bench_vqvae(&config, vq_batch, 16, self.repeats, threads)?);
+                figures.extend(bench_denoisers(&config, batch, self.repeats, &[config.diffusion.timesteps as usize, 10], threads)?);
+            }
             eprintln!("bench: {} done", config.name);
         }
         let data = Config::load(&self.presets[0])?.data;
@@ -244,6 +285,7 @@ impl SuiteBench {
             figures.push(Figure {
                 preset: format!("{size}×{size}"),
                 what: format!("simulator frames/s, {} process (expert collection)", r.processes),
+                precision: "-".into(),
                 batch: 1,
                 median: r.collect_fps,
                 unit: "frames/s",

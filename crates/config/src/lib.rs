@@ -29,6 +29,11 @@ pub struct Config {
     pub name: String,
     pub seed: u64,
     pub device: Device,
+    /// What the networks' matrix products run in: `f32`, or `bf16` (mixed
+    /// precision: weights, optimizer, norms, softmax and losses stay f32).
+    // Left out when f32, so that configs written before it existed keep their hash.
+    #[serde(default, skip_serializing_if = "Precision::is_f32")]
+    pub precision: Precision,
     pub data: DataConfig,
     pub actions: ActionConfig,
     pub vqvae: VqVaeConfig,
@@ -185,6 +190,11 @@ pub struct ActionModelConfig {
     // before the switch existed still match a config without it.
     #[serde(default, skip_serializing_if = "is_false")]
     pub history_input: bool,
+    /// Beyond the paper: p_θ2 also sees the robot's own state (Meta-World:
+    /// end-effector position and gripper opening) at the decision's frame.
+    /// Needs demos collected with proprioception.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub proprio: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -216,6 +226,22 @@ pub struct EvalConfig {
 
 fn one_action() -> u32 {
     1
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    /// Matrix products and convolutions in bfloat16 (the CPU's AMX units
+    /// and tensor cores do them several times faster), results back in f32.
+    Bf16,
+}
+
+impl Precision {
+    pub fn is_f32(&self) -> bool {
+        *self == Precision::F32
+    }
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

@@ -109,5 +109,8 @@ fn view_crop_and_action_execution_are_checked() {
     let old = tiny_with("view_crop = 0.5417\n", "").replace("action_decoding = \"sample\"\n", "").replace("execute = 2\n", "");
     let old = old.replace("history_skip = true\n", "");
     let c = Config::from_toml_str(&old, "old.toml").unwrap();
-    assert_eq!((c.data.view_crop, c.eval.action_decoding, c.eval.execute, c.video_model.history_skip), (1.0, ActionDecoding::Sample, 1, false));
+    assert_eq!(
+        (c.data.view_crop, c.eval.action_decoding, c.eval.execute, c.video_model.history_skip),
+        (1.0, ActionDecoding::Sample, 1, false)
+    );
 }

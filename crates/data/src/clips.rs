@@ -78,6 +78,7 @@ mod tests {
             camera: "c".into(),
             tasks: vec!["a".into()],
             action_dims: 1,
+            proprio_dims: 0,
             settings: serde_json::json!({}),
         };
         let mut w = EpisodeWriter::create_or_resume(&dir, spec).unwrap();

@@ -5,7 +5,9 @@
 //!   dims and bounds, one record per episode (task, instruction, seed,
 //!   success, length, shard, offset), and `complete`;
 //! - `shard-NNNNN.safetensors`: whole episodes back to back, `frames` u8
-//!   `[steps + episodes, size, size, 3]` and `actions` f32 `[steps, dims]`.
+//!   `[steps + episodes, size, size, 3]`, `actions` f32 `[steps, dims]` and,
+//!   for datasets with proprioception, `proprio` f32 `[steps + episodes, P]`
+//!   (the robot's own state at each frame).
 //!
 //! An episode of T actions has T + 1 frames: frame t is what the robot saw
 //! before action t, frame T what it saw at the end. Actionless videos (human
@@ -54,9 +56,18 @@ pub struct DatasetSpec {
     pub camera: String,
     pub tasks: Vec<String>,
     pub action_dims: u32,
+    /// Proprioceptive values recorded at each frame (Meta-World: the
+    /// end-effector position and the gripper opening); 0 for none.
+    // Left out when 0, so that datasets made before it existed keep their spec.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub proprio_dims: u32,
     /// Free-form settings of the producer (noise, seed, ...) that a resumed
     /// writer must match.
     pub settings: serde_json::Value,
+}
+
+fn is_zero(x: &u32) -> bool {
+    *x == 0
 }
 
 impl DatasetSpec {
@@ -76,10 +87,7 @@ impl EpisodeDataset {
     pub fn require_frames(&self, data: &vpdd_config::DataConfig) -> Result<(), DatasetError> {
         let s = &self.meta.spec;
         if s.frame_size != data.frame_size {
-            return Err(invalid(
-                &self.dir,
-                format!("has {0}×{0} frames, config data.frame_size is {1}", s.frame_size, data.frame_size),
-            ));
+            return Err(invalid(&self.dir, format!("has {0}×{0} frames, config data.frame_size is {1}", s.frame_size, data.frame_size)));
         }
         match s.view_crop() {
             Some(crop) if (crop - data.view_crop).abs() > 1e-6 => Err(invalid(
@@ -133,6 +141,8 @@ pub struct Episode {
     pub frames: Vec<u8>,
     /// `length × dims`.
     pub actions: Vec<f32>,
+    /// `(length + 1) × proprio_dims`: the robot's state at each frame.
+    pub proprio: Vec<f32>,
 }
 
 fn meta_path(dir: &Path) -> PathBuf {
@@ -217,13 +227,19 @@ impl EpisodeWriter {
         let dims = self.meta.spec.action_dims as usize;
         // Without actions the frames alone say how long the episode is.
         let steps = if dims == 0 { (episode.frames.len() / (size * size * 3)).max(1) - 1 } else { episode.actions.len() / dims };
-        if episode.actions.len() != steps * dims || episode.frames.len() != (steps + 1) * size * size * 3 {
+        let proprio_dims = self.meta.spec.proprio_dims as usize;
+        if episode.actions.len() != steps * dims
+            || episode.frames.len() != (steps + 1) * size * size * 3
+            || episode.proprio.len() != (steps + 1) * proprio_dims
+        {
             return Err(invalid(
                 &self.dir,
                 format!(
-                    "episode of {} actions and {} frame bytes does not fit {dims} dims and {size}×{size} frames",
+                    "episode of {} actions, {} frame bytes and {} proprioceptive values does not fit {dims} action dims, \
+                     {size}×{size} frames and {proprio_dims} proprioceptive dims",
                     episode.actions.len(),
-                    episode.frames.len()
+                    episode.frames.len(),
+                    episode.proprio.len()
                 ),
             ));
         }
@@ -246,6 +262,7 @@ impl EpisodeWriter {
         let shard = self.meta.shards;
         let mut frames = Vec::new();
         let mut actions = Vec::new();
+        let mut proprio = Vec::new();
         let mut records = Vec::new();
         // Steps come from the frames (push checked they agree with the
         // actions), which also holds for actionless episodes.
@@ -266,13 +283,19 @@ impl EpisodeWriter {
             steps += length;
             frames.extend_from_slice(&e.frames);
             actions.extend_from_slice(&e.actions);
+            proprio.extend_from_slice(&e.proprio);
         }
         let frame_rows = frames.len() / frame_bytes;
         let action_bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_le_bytes()).collect();
-        let tensors = [
+        let proprio_bytes: Vec<u8> = proprio.iter().flat_map(|a| a.to_le_bytes()).collect();
+        let proprio_dims = self.meta.spec.proprio_dims as usize;
+        let mut tensors = vec![
             ("frames", TensorView::new(Dtype::U8, vec![frame_rows, size, size, 3], &frames).expect("frame shape")),
             ("actions", TensorView::new(Dtype::F32, vec![steps, dims], &action_bytes).expect("action shape")),
         ];
+        if proprio_dims > 0 {
+            tensors.push(("proprio", TensorView::new(Dtype::F32, vec![frame_rows, proprio_dims], &proprio_bytes).expect("proprio shape")));
+        }
         let bytes = safetensors::tensor::serialize(tensors, &None).map_err(|e| invalid(&self.dir, e.to_string()))?;
         let path = shard_path(&self.dir, shard);
         atomic::write(&path, &bytes).map_err(io(&path))?;
@@ -334,6 +357,8 @@ pub struct EpisodeView<'a> {
     pub frames: Vec<u8>,
     /// `length × dims`.
     pub actions: Vec<f32>,
+    /// `(length + 1) × proprio_dims` (empty without proprioception).
+    pub proprio: Vec<f32>,
 }
 
 impl EpisodeDataset {
@@ -380,7 +405,24 @@ impl EpisodeDataset {
     pub fn episode(&self, index: usize) -> Result<EpisodeView<'_>, DatasetError> {
         let record = self.record(index)?;
         let frames = self.frames(index, 0, record.length as usize + 1)?;
-        Ok(EpisodeView { record, frames, actions: self.actions(index)? })
+        Ok(EpisodeView { record, frames, actions: self.actions(index)?, proprio: self.proprio(index)? })
+    }
+
+    /// The proprioception of episode `index` at each of its frames,
+    /// `(length + 1) × proprio_dims` (empty for a dataset without it).
+    pub fn proprio(&self, index: usize) -> Result<Vec<f32>, DatasetError> {
+        let record = self.record(index)?;
+        let dims = self.meta.spec.proprio_dims as usize;
+        if dims == 0 {
+            return Ok(Vec::new());
+        }
+        let (path, map) = (shard_path(&self.dir, record.shard), self.shard(record.shard)?);
+        let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
+        let t = st.tensor("proprio").ok().filter(|a| a.dtype() == Dtype::F32).ok_or_else(|| invalid(&path, "lacks f32 `proprio`"))?;
+        let p0 = self.first_rows[index] * dims * 4;
+        let p1 = p0 + (record.length as usize + 1) * dims * 4;
+        let bytes = t.data().get(p0..p1).ok_or_else(|| invalid(&path, "its `proprio` is shorter than meta.json says"))?;
+        Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
     }
 
     /// The actions of episode `index`, `length × dims`, without its frames.
@@ -483,6 +525,9 @@ impl EpisodeDataset {
         }
         if m.spec.action_dims == 0 {
             return s + "\nno actions (actionless video)\n";
+        }
+        if m.spec.proprio_dims > 0 {
+            s += &format!("\nproprioception: {} values per frame\n", m.spec.proprio_dims);
         }
         s += "\naction ranges:\n";
         for (d, [lo, hi]) in m.action_bounds.iter().enumerate() {

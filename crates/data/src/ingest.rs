@@ -408,6 +408,7 @@ fn decode_video(job: &Job, out: &SyncSender<Event>) {
             success: true,
             frames,
             actions: vec![],
+            proprio: vec![],
         })
     };
     // A partial last frame (a stream cut short) is dropped.
@@ -483,6 +484,7 @@ fn dataset_spec(opts: &IngestOptions, root: &Path, videos: &[PathBuf], captions_
         camera: "video".into(),
         tasks: vec![TASK.into()],
         action_dims: 0,
+        proprio_dims: 0,
         settings: serde_json::json!({
             "videos": videos.len(),
             "videos_sha256": sha256_hex(listing.as_bytes()),

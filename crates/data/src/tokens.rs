@@ -7,7 +7,9 @@
 //!   per episode;
 //! - `tokens-NNNNN.safetensors`: `video` u16 `[clips, t·h·w]` (codes in
 //!   row-major (t, h, w)) and, for datasets with actions, `actions` u16
-//!   `[steps, dims]` (bins, 0..J*-1 per dimension);
+//!   `[steps, dims]` (bins, 0..J*-1 per dimension), and for datasets with
+//!   proprioception `proprio` f32 `[steps, P]` (the robot's state at the
+//!   frame where each action is taken);
 //! - `actions.json`: the action tokenizer the bins come from (robot data only).
 //!
 //! Clip c of an episode holds the `clip_frames` frames that end at frame
@@ -102,8 +104,16 @@ pub struct TokenMeta {
     pub action_dims: u32,
     /// Bins per action dimension (J*), 0 without actions.
     pub action_bins: u32,
+    /// Proprioceptive values per action step, 0 for none.
+    // Left out when 0, so that datasets made before it existed keep their description.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub proprio_dims: u32,
     pub episodes: Vec<TokenEpisode>,
     pub shards: u32,
+}
+
+fn is_zero(x: &u32) -> bool {
+    *x == 0
 }
 
 impl TokenMeta {
@@ -122,6 +132,8 @@ pub struct TokenEpisodeData {
     pub video: Vec<u16>,
     /// `steps × action_dims`.
     pub actions: Vec<u16>,
+    /// `steps × proprio_dims`.
+    pub proprio: Vec<f32>,
 }
 
 fn meta_path(dir: &Path) -> PathBuf {
@@ -166,9 +178,16 @@ impl TokenWriter {
     }
 
     pub fn push(&mut self, episode: TokenEpisodeData) -> Result<(), DatasetError> {
-        let (l, d) = (self.meta.tokens_per_clip(), self.meta.action_dims as usize);
+        let (l, d, p) = (self.meta.tokens_per_clip(), self.meta.action_dims as usize, self.meta.proprio_dims as usize);
         if episode.video.len() % l != 0 || (d == 0 && !episode.actions.is_empty()) || (d > 0 && episode.actions.len() % d != 0) {
             return Err(invalid(&self.dir, format!("episode {}: ragged tokens", episode.source_episode)));
+        }
+        let steps = if d == 0 { 0 } else { episode.actions.len() / d };
+        if episode.proprio.len() != steps * p {
+            return Err(invalid(
+                &self.dir,
+                format!("episode {}: {} proprioceptive values for {steps} steps of {p}", episode.source_episode, episode.proprio.len()),
+            ));
         }
         self.pending_tokens += episode.video.len() + episode.actions.len();
         self.pending.push(episode);
@@ -184,7 +203,7 @@ impl TokenWriter {
         }
         let (l, d) = (self.meta.tokens_per_clip(), self.meta.action_dims as usize);
         let shard = self.meta.shards;
-        let (mut video, mut actions) = (Vec::new(), Vec::new());
+        let (mut video, mut actions, mut proprio) = (Vec::new(), Vec::new(), Vec::new());
         for e in self.pending.drain(..) {
             self.meta.episodes.push(TokenEpisode {
                 task: e.task,
@@ -198,12 +217,18 @@ impl TokenWriter {
             });
             video.extend(e.video);
             actions.extend(e.actions);
+            proprio.extend(e.proprio);
         }
         self.pending_tokens = 0;
         let (vb, ab) = (u16_bytes(&video), u16_bytes(&actions));
+        let pb: Vec<u8> = proprio.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let p = self.meta.proprio_dims as usize;
         let mut tensors = vec![("video", TensorView::new(Dtype::U16, vec![video.len() / l, l], &vb).expect("video shape"))];
         if d > 0 {
             tensors.push(("actions", TensorView::new(Dtype::U16, vec![actions.len() / d, d], &ab).expect("action shape")));
+        }
+        if p > 0 {
+            tensors.push(("proprio", TensorView::new(Dtype::F32, vec![proprio.len() / p, p], &pb).expect("proprio shape")));
         }
         let bytes = safetensors::tensor::serialize(tensors, &None).map_err(|e| invalid(&self.partial, e.to_string()))?;
         let path = shard_path(&self.partial, shard);
@@ -244,6 +269,8 @@ pub struct TokenEpisodeView<'a> {
     pub video: Vec<u16>,
     /// `steps × action_dims`.
     pub actions: Vec<u16>,
+    /// `steps × proprio_dims`.
+    pub proprio: Vec<f32>,
 }
 
 fn read_u16(t: &TensorView, from: usize, to: usize) -> Vec<u16> {
@@ -344,9 +371,30 @@ impl TokenDataset {
         self.u16_rows(record, "actions", d, s0, s0 + record.steps as usize)
     }
 
+    /// Proprioception of episode `index` at each action step, `steps × proprio_dims` (empty without it).
+    pub fn proprio(&self, index: usize) -> Result<Vec<f32>, DatasetError> {
+        let record = self.record(index)?;
+        let p = self.meta.proprio_dims as usize;
+        if p == 0 {
+            return Ok(Vec::new());
+        }
+        let path = shard_path(&self.dir, record.shard);
+        let map = self.shards.get(record.shard as usize).ok_or_else(|| invalid(&path, "missing shard"))?;
+        let st = SafeTensors::deserialize(map).map_err(|e| invalid(&path, format!("{e:?}")))?;
+        let t = st.tensor("proprio").ok().filter(|t| t.dtype() == Dtype::F32).ok_or_else(|| invalid(&path, "lacks f32 `proprio`"))?;
+        let (from, to) = (record.step_offset as usize * p, (record.step_offset + record.steps as u64) as usize * p);
+        let bytes = t.data().get(4 * from..4 * to).ok_or_else(|| invalid(&path, "its `proprio` is shorter than tokens.json says"))?;
+        Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+    }
+
     pub fn episode(&self, index: usize) -> Result<TokenEpisodeView<'_>, DatasetError> {
         let record = self.record(index)?;
-        Ok(TokenEpisodeView { record, video: self.clips(index, 0, record.clips as usize)?, actions: self.actions(index)? })
+        Ok(TokenEpisodeView {
+            record,
+            video: self.clips(index, 0, record.clips as usize)?,
+            actions: self.actions(index)?,
+            proprio: self.proprio(index)?,
+        })
     }
 }
 
@@ -366,6 +414,7 @@ mod tests {
             frame_size: 8,
             action_dims: dims,
             action_bins: if dims == 0 { 0 } else { 5 },
+            proprio_dims: if dims == 0 { 0 } else { 3 },
             episodes: vec![],
             shards: 0,
         }
@@ -385,19 +434,27 @@ mod tests {
                     source_episode: e as u32,
                     video: (0..4 * (e + 1)).map(|x| x * 10 + e).collect(),
                     actions: if dims == 0 { vec![] } else { (0..2 * e).collect() },
+                    proprio: if dims == 0 { vec![] } else { (0..3 * e).map(|x| x as f32 * 0.5 + e as f32).collect() },
                 })
                 .collect();
             for e in &eps {
                 w.push(e.clone()).unwrap();
             }
-            assert!(TokenDataset::open(&dir).is_err() || dims == 2, "nothing is in place before finish");
+            // Before finish nothing new is in place: on the first pass there is
+            // no dataset; on the second the first pass's stays whole until replaced.
+            match TokenDataset::open(&dir) {
+                Err(_) => assert_eq!(dims, 0, "the first pass's dataset vanished before the second finished"),
+                Ok(old) => assert_eq!((dims, old.meta.action_dims, old.len()), (2, 0, 5), "a partial dataset was in place"),
+            }
             let m = w.finish(&[]).unwrap();
             assert!(m.shards > 1);
             let ds = TokenDataset::open(&dir).unwrap();
+            assert_eq!(ds.meta.action_dims, dims, "finish replaced the older dataset");
             assert!(!partial_dir(&dir).exists());
             for (i, e) in eps.iter().enumerate() {
                 let v = ds.episode(i).unwrap();
                 assert_eq!((&v.video, &v.actions, &v.record.task), (&e.video, &e.actions, &e.task));
+                assert_eq!(v.proprio, e.proprio, "episode {i}: a proprioceptive row per action step");
                 assert_eq!(v.record.clips as usize, i + 1);
             }
             ds.require_vqvae("abc", Path::new("x")).unwrap();

@@ -156,8 +156,11 @@ mod tests {
         tch::manual_seed(1);
         let n = 3000;
         let noise = Tensor::rand([n], (Kind::Double, Device::Cpu)) * 1e-3;
-        let long_tail = (Tensor::full([n], (0.5f64 / (n - 1) as f64).ln(), (Kind::Double, Device::Cpu)) + &noise)
-            .index_put_(&[Some(Tensor::from_slice(&[7i64]))], &Tensor::from_slice(&[0.5f64.ln()]), false);
+        let long_tail = (Tensor::full([n], (0.5f64 / (n - 1) as f64).ln(), (Kind::Double, Device::Cpu)) + &noise).index_put_(
+            &[Some(Tensor::from_slice(&[7i64]))],
+            &Tensor::from_slice(&[0.5f64.ln()]),
+            false,
+        );
         let scales = Tensor::from_slice(&[0.3f64, 1.0, 3.0, 8.0, 20.0]).view([5, 1]);
         let random = (Tensor::randn([5, n], (Kind::Double, Device::Cpu)) * scales).log_softmax(-1, Kind::Double);
         let log_p = Tensor::cat(&[long_tail.log_softmax(-1, Kind::Double).view([1, n]), random], 0).view([1, 6, n]);

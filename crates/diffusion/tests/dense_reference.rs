@@ -2,7 +2,7 @@
 //! paper's definitions, for a small vocabulary.
 
 use tch::{Kind, Tensor};
-use vpdd_diffusion::{Diffusion, Schedule, SeqLayout, Vocab};
+use vpdd_diffusion::{Diffusion, Schedule, Vocab};
 
 const J: usize = 5;
 const JA: usize = 3;
@@ -276,5 +276,4 @@ fn skip_schedule_transition_is_the_product() {
     assert!((q[M][1] - t.gamma).abs() < 1e-12);
     assert!((q[1][1] - (t.alpha + t.beta(J))).abs() < 1e-12);
     assert!((q[2][1] - t.beta(J)).abs() < 1e-12);
-    let _ = SeqLayout::new(1, 1);
 }

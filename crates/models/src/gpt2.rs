@@ -3,26 +3,53 @@
 //! states for the future clip (detached: fine-tuning never reaches p_θ1), with
 //! one output head per action dimension over its J* bins. With
 //! `history_input` (beyond the paper) each z position also gets the history
-//! clip's code vector at that place.
+//! clip's code vector at that place. With proprioception (beyond the paper)
+//! the robot's own state, standardised by the demos' statistics, is embedded
+//! and added to the language token.
 
-use crate::layers::{Block, LanguageEmbedding, TimeEmbedding};
+use crate::layers::{linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
 use crate::perceiver::VideoPrediction;
 use tch::nn::{self, Module};
 use tch::Tensor;
 use vpdd_config::Config;
 
+/// The robot's state `[B, P]` → `[B, W]`: standardised by the mean and std
+/// of the demos (kept in the checkpoint, not trained), then an MLP.
+#[derive(Debug)]
+pub struct ProprioEmbedding {
+    mean: Tensor,
+    std: Tensor,
+    mlp: Mlp,
+}
+
+impl ProprioEmbedding {
+    fn new(vs: nn::Path, dims: i64, width: i64) -> Self {
+        Self {
+            mean: vs.zeros_no_train("mean", &[dims]),
+            std: vs.ones_no_train("std", &[dims]),
+            mlp: Mlp::new(&vs / "mlp", dims, width, width, Activation::Mish),
+        }
+    }
+
+    fn forward(&self, proprio: &Tensor) -> Tensor {
+        self.mlp.forward(&((proprio - &self.mean) / &self.std))
+    }
+}
+
 #[derive(Debug)]
 pub struct ActionDenoiser {
     time: TimeEmbedding,
     language: LanguageEmbedding,
-    video: nn::Linear,
+    video: Linear,
     /// With `history_input`: the history code at each z position (beyond the paper).
-    history: Option<nn::Linear>,
+    history: Option<Linear>,
+    /// With proprioception: its embedding, added to the language token.
+    proprio: Option<ProprioEmbedding>,
     action: nn::Embedding,
     position: Tensor,
     blocks: Vec<Block>,
     ln_f: nn::LayerNorm,
-    heads: Vec<nn::Linear>,
+    heads: Vec<Linear>,
     /// J: unified action ids start here.
     first_action_id: i64,
     bins: i64,
@@ -32,8 +59,9 @@ pub struct ActionDenoiser {
 }
 
 impl ActionDenoiser {
-    /// p_θ2 of `config.action_model`, fed z of width `video_width`.
-    pub fn new(vs: &nn::Path, config: &Config, video_width: i64, language_dim: i64) -> Self {
+    /// p_θ2 of `config.action_model`, fed z of width `video_width` and,
+    /// when `proprio_dims` > 0, the robot's state of that many values.
+    pub fn new(vs: &nn::Path, config: &Config, video_width: i64, language_dim: i64, proprio_dims: i64) -> Self {
         let code_dim = config.vqvae.code_dim as i64;
         let m = &config.action_model;
         let w = m.width as i64;
@@ -44,14 +72,15 @@ impl ActionDenoiser {
         Self {
             time: TimeEmbedding::new(vs / "time", w),
             language: LanguageEmbedding::new(vs / "language", language_dim, w),
-            video: nn::linear(vs / "video", video_width, w, Default::default()),
-            history: m.history_input.then(|| nn::linear(vs / "history", code_dim, w, Default::default())),
+            video: linear(vs / "video", video_width, w),
+            history: m.history_input.then(|| linear(vs / "history", code_dim, w)),
+            proprio: (proprio_dims > 0).then(|| ProprioEmbedding::new(vs / "proprio", proprio_dims, w)),
             // J* bins and [MASK].
             action: nn::embedding(vs / "action", bins + 1, w, Default::default()),
             position: vs.var("position", &[2 + video_tokens + steps * dims, w], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
             blocks: (0..m.layers).map(|i| Block::new(vs / "blocks" / i, w, m.heads as i64, m.inner as i64)).collect(),
             ln_f: nn::layer_norm(vs / "ln_f", vec![w], Default::default()),
-            heads: (0..dims).map(|d| nn::linear(vs / "heads" / d, w, bins, Default::default())).collect(),
+            heads: (0..dims).map(|d| linear(vs / "heads" / d, w, bins)).collect(),
             first_action_id: vocab.video as i64,
             bins,
             steps,
@@ -60,11 +89,27 @@ impl ActionDenoiser {
         }
     }
 
+    /// Proprioceptive values it takes (0: none).
+    pub fn proprio_dims(&self) -> i64 {
+        self.proprio.as_ref().map_or(0, |p| p.mean.size()[0])
+    }
+
+    /// Sets the standardisation of the proprioception (`[P]` mean and std,
+    /// std floored so that a constant value does not divide by zero).
+    pub fn set_proprio_stats(&self, mean: &Tensor, std: &Tensor) {
+        let p = self.proprio.as_ref().expect("p_θ2 without proprioception");
+        tch::no_grad(|| {
+            p.mean.shallow_clone().copy_(mean);
+            p.std.shallow_clone().copy_(&std.clamp_min(1e-3));
+        });
+    }
+
     /// x̃0's logits `[B, H·D, J*]` for the noisy actions `x_k` `[B, H·D]`
     /// (unified ids: bins J.., [MASK]) at steps `k` `[B]`, given p_θ1's
     /// output on the same noisy sequence (z `[B, L, W1]` and the history's
-    /// code vectors) and the instruction embeddings `[B, D_l]`.
-    pub fn forward(&self, video: &VideoPrediction, x_k: &Tensor, k: &Tensor, language: &Tensor) -> Tensor {
+    /// code vectors), the instruction embeddings `[B, D_l]` and, for a model
+    /// with proprioception, the robot's state `[B, P]`.
+    pub fn forward(&self, video: &VideoPrediction, x_k: &Tensor, k: &Tensor, language: &Tensor, proprio: Option<&Tensor>) -> Tensor {
         let z = &video.hidden;
         let b = x_k.size()[0];
         let a = self.steps * self.dims;
@@ -75,10 +120,15 @@ impl ActionDenoiser {
         if let Some(history) = &self.history {
             video_in = video_in + history.forward(&video.history.detach());
         }
-        let seq = Tensor::cat(
-            &[self.time.forward(k).unsqueeze(1), self.language.forward(language).unsqueeze(1), video_in, self.action.forward(&ids)],
-            1,
-        ) + &self.position;
+        let mut condition = self.language.forward(language);
+        match (&self.proprio, proprio) {
+            (Some(embed), Some(p)) => condition = condition + embed.forward(p),
+            (None, None) => {}
+            (Some(_), None) => panic!("p_θ2 was built with proprioception and is called without it"),
+            (None, Some(_)) => panic!("p_θ2 was built without proprioception and is called with it"),
+        }
+        let seq = Tensor::cat(&[self.time.forward(k).unsqueeze(1), condition.unsqueeze(1), video_in, self.action.forward(&ids)], 1)
+            + &self.position;
         let mut h = seq;
         for block in &self.blocks {
             h = block.forward(&h, true);

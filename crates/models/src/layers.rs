@@ -1,24 +1,38 @@
 //! Layers shared by the models.
 
+use crate::precision::{in_product_precision, linear as product};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
+
+/// A linear layer whose product runs in the thread's precision
+/// ([`crate::precision`]); its variables are `weight` and `bias` like
+/// `nn::linear`'s, so checkpoints are the same.
+#[derive(Debug)]
+pub struct Linear(nn::Linear);
+
+/// `nn::linear` with default initialisation, in the thread's precision.
+pub fn linear<'a>(vs: impl std::borrow::Borrow<nn::Path<'a>>, input: i64, output: i64) -> Linear {
+    Linear(nn::linear(vs, input, output, Default::default()))
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        product(x, &self.0.ws, self.0.bs.as_ref())
+    }
+}
 
 /// Multi-head self-attention over `[N, L, C]`.
 #[derive(Debug)]
 pub struct SelfAttention {
-    qkv: nn::Linear,
-    out: nn::Linear,
+    qkv: Linear,
+    out: Linear,
     heads: i64,
 }
 
 impl SelfAttention {
     pub fn new(vs: nn::Path, dim: i64, heads: i64) -> Self {
         assert_eq!(dim % heads, 0, "attention width {dim} must be a multiple of its {heads} heads");
-        Self {
-            qkv: nn::linear(&vs / "qkv", dim, 3 * dim, Default::default()),
-            out: nn::linear(&vs / "out", dim, dim, Default::default()),
-            heads,
-        }
+        Self { qkv: linear(&vs / "qkv", dim, 3 * dim), out: linear(&vs / "out", dim, dim), heads }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
@@ -37,28 +51,25 @@ impl SelfAttention {
 /// returned with the heads merged: `[N, Lq, heads·dh]`.
 pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Tensor {
     let (n, heads, lq, dh) = q.size4().expect("[N, heads, L, dh]");
-    let y = Tensor::scaled_dot_product_attention(q, k, v, None::<&Tensor>, 0.0, causal, None, false);
+    let y = in_product_precision(&[q, k, v], |t| {
+        Tensor::scaled_dot_product_attention(&t[0], &t[1], &t[2], None::<&Tensor>, 0.0, causal, None, false)
+    });
     y.transpose(1, 2).contiguous().view([n, lq, heads * dh])
 }
 
 /// Multi-head attention of queries `[N, Lq, C]` over a context `[N, Lk, C]`.
 #[derive(Debug)]
 pub struct CrossAttention {
-    q: nn::Linear,
-    kv: nn::Linear,
-    out: nn::Linear,
+    q: Linear,
+    kv: Linear,
+    out: Linear,
     heads: i64,
 }
 
 impl CrossAttention {
     pub fn new(vs: nn::Path, dim: i64, heads: i64) -> Self {
         assert_eq!(dim % heads, 0, "attention width {dim} must be a multiple of its {heads} heads");
-        Self {
-            q: nn::linear(&vs / "q", dim, dim, Default::default()),
-            kv: nn::linear(&vs / "kv", dim, 2 * dim, Default::default()),
-            out: nn::linear(&vs / "out", dim, dim, Default::default()),
-            heads,
-        }
+        Self { q: linear(&vs / "q", dim, dim), kv: linear(&vs / "kv", dim, 2 * dim), out: linear(&vs / "out", dim, dim), heads }
     }
 
     pub fn forward(&self, x: &Tensor, context: &Tensor) -> Tensor {
@@ -74,8 +85,8 @@ impl CrossAttention {
 /// Linear → activation → Linear.
 #[derive(Debug)]
 pub struct Mlp {
-    a: nn::Linear,
-    b: nn::Linear,
+    a: Linear,
+    b: Linear,
     act: Activation,
 }
 
@@ -96,11 +107,7 @@ impl Activation {
 
 impl Mlp {
     pub fn new(vs: nn::Path, input: i64, hidden: i64, output: i64, act: Activation) -> Self {
-        Self {
-            a: nn::linear(&vs / "a", input, hidden, Default::default()),
-            b: nn::linear(&vs / "b", hidden, output, Default::default()),
-            act,
-        }
+        Self { a: linear(&vs / "a", input, hidden), b: linear(&vs / "b", hidden, output), act }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {

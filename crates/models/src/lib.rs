@@ -4,12 +4,14 @@
 //!   grid of codebook indices and back;
 //! - [`perceiver`]: p_θ1, the Perceiver video denoiser;
 //! - [`gpt2`]: p_θ2, the GPT2 action denoiser fed p_θ1's hidden states;
-//! - [`layers`]: pieces several models share (attention, blocks, embeddings).
+//! - [`layers`]: pieces several models share (attention, blocks, embeddings);
+//! - [`precision`]: bf16 matrix products with f32 weights (mixed precision).
 
 pub mod checkpoint;
 pub mod gpt2;
 pub mod layers;
 pub mod perceiver;
+pub mod precision;
 pub mod vqvae;
 
 pub use gpt2::ActionDenoiser;
@@ -51,6 +53,8 @@ pub mod testing {
         c.action_model.heads = 2;
         c.action_model.inner = 64;
         c.data.future_gap = 3;
+        // Off whatever `tiny` sets: the tests that need proprioception turn it on.
+        c.action_model.proprio = false;
         for t in [&mut c.pretrain, &mut c.finetune] {
             t.batch_size = 4;
             t.lr = 1e-3;

@@ -12,7 +12,7 @@
 //! paper) each future position's input also holds the history code at the
 //! same place, so that "unchanged" is the easy answer.
 
-use crate::layers::{Activation, Block, CrossBlock, LanguageEmbedding, Mlp, TimeEmbedding};
+use crate::layers::{linear, Activation, Block, CrossBlock, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 use vpdd_config::Config;
@@ -27,7 +27,7 @@ pub struct VideoDenoiser {
     future: Mlp,
     /// With `history_skip`: the history code at each future position, added
     /// to that position's input (beyond the paper).
-    skip: Option<nn::Linear>,
+    skip: Option<Linear>,
     position: Tensor,
     ln_in: nn::LayerNorm,
     latents: Tensor,
@@ -35,7 +35,7 @@ pub struct VideoDenoiser {
     blocks: Vec<Block>,
     read_out: CrossBlock,
     ln_out: nn::LayerNorm,
-    head: nn::Linear,
+    head: Linear,
     tokens: i64,
     width: i64,
 }
@@ -68,7 +68,7 @@ impl VideoDenoiser {
             language: LanguageEmbedding::new(vs / "language", language_dim, w),
             history: Mlp::new(vs / "history", d, w, w, Activation::Mish),
             future: Mlp::new(vs / "future", d, w, w, Activation::Mish),
-            skip: m.history_skip.then(|| nn::linear(vs / "history_skip", d, w, Default::default())),
+            skip: m.history_skip.then(|| linear(vs / "history_skip", d, w)),
             position: vs.var("position", &[2 + 2 * tokens, w], init),
             ln_in: nn::layer_norm(vs / "ln_in", vec![w], Default::default()),
             latents: vs.var("latents", &[m.latents as i64, w], init),
@@ -76,7 +76,7 @@ impl VideoDenoiser {
             blocks: (0..m.blocks).map(|i| Block::new(vs / "blocks" / i, w, heads, 4 * w)).collect(),
             read_out: CrossBlock::new(vs / "read_out", w, heads, 4 * w),
             ln_out: nn::layer_norm(vs / "ln_out", vec![w], Default::default()),
-            head: nn::linear(vs / "head", w, j, Default::default()),
+            head: linear(vs / "head", w, j),
             tokens,
             width: w,
         }

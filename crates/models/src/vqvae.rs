@@ -44,11 +44,16 @@ impl Conv3d {
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        if self.transposed {
-            x.conv_transpose3d(&self.weight, self.bias.as_ref(), self.stride, self.padding, [0, 0, 0], 1, [1, 1, 1])
-        } else {
-            x.conv3d(&self.weight, self.bias.as_ref(), self.stride, self.padding, [1, 1, 1], 1)
-        }
+        let mut operands = vec![x, &self.weight];
+        operands.extend(self.bias.as_ref());
+        crate::precision::in_product_precision(&operands, |t| {
+            let bias = t.get(2);
+            if self.transposed {
+                t[0].conv_transpose3d(&t[1], bias, self.stride, self.padding, [0, 0, 0], 1, [1, 1, 1])
+            } else {
+                t[0].conv3d(&t[1], bias, self.stride, self.padding, [1, 1, 1], 1)
+            }
+        })
     }
 }
 

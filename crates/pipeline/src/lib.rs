@@ -261,8 +261,14 @@ pub fn run(opts: &RunOptions) -> Result<()> {
     let robot_tokens = vec![at.tokens.clone()];
     let tokenizer = vpdd_train::finetune::shared_action_tokenizer(&robot_tokens)?;
     let video_inputs = vpdd_train::stage::read_state(&at.pretrain)?.inputs;
-    let fine_inputs =
-        vpdd_train::finetune::finetune_inputs(c, &video_inputs, &vpdd_train::pretrain::token_hashes(&robot_tokens)?, &tokenizer);
+    let proprio_dims = vpdd_train::finetune::proprio_dims_of(c, &vpdd_train::batches::open_tokens(&robot_tokens, None)?)?;
+    let fine_inputs = vpdd_train::finetune::finetune_inputs(
+        c,
+        &video_inputs,
+        &vpdd_train::pretrain::token_hashes(&robot_tokens)?,
+        &tokenizer,
+        proprio_dims,
+    );
     if vpdd_train::stage::is_complete(&at.finetune, &fine_inputs, c.finetune.steps) {
         stages.skip("finetune", format!("{} is trained to step {}", at.finetune.display(), c.finetune.steps))?;
     } else {
@@ -291,7 +297,13 @@ pub fn run(opts: &RunOptions) -> Result<()> {
         stages.skip("offline", format!("{} holds the offline diagnostic of these weights", at.offline.display()))?;
     } else {
         stages.run("offline", || {
-            let policy = vpdd_policy::Policy::load(c, vpdd_train::vqvae::load_vqvae(&at.vqvae, vpdd_models::vqvae::device(c))?, &at.pretrain, &at.finetune, instructions.clone())?;
+            let policy = vpdd_policy::Policy::load(
+                c,
+                vpdd_train::vqvae::load_vqvae(&at.vqvae, vpdd_models::vqvae::device(c))?,
+                &at.pretrain,
+                &at.finetune,
+                instructions.clone(),
+            )?;
             let r = vpdd_policy::offline::evaluate_offline(&policy, &heldout_demos, OFFLINE_SAMPLES, 16, &at.offline)?;
             vpdd_data::atomic::write(&offline_inputs_path, serde_json::to_string_pretty(&offline_inputs)?.as_bytes())?;
             print!("{}", vpdd_policy::offline::markdown(&r));

@@ -114,6 +114,8 @@ struct Running {
     env: MetaWorld,
     seed: u64,
     frames: Vec<u8>,
+    /// The robot's state at the last frame.
+    proprio: Vec<f32>,
     done: Option<EpisodeResult>,
     record: bool,
     /// The imagined future clip behind each executed action.
@@ -159,6 +161,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
                         env,
                         seed,
                         frames: Vec::new(),
+                        proprio: Vec::new(),
                         done: None,
                         record: (slot as usize + i) < opts.gifs,
                         imagined: Vec::new(),
@@ -169,7 +172,9 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
                 .collect();
             in_parallel(&mut running, |r| {
                 r.env.set_spec(spec.clone())?;
-                r.frames = r.env.reset(r.seed)?.frame;
+                let first = r.env.reset(r.seed)?;
+                r.proprio = vpdd_sim::proprio_of(&first.state)?;
+                r.frames = first.frame;
                 Ok(())
             })?;
             for t in 0..opts.max_steps {
@@ -186,8 +191,9 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
                                 .iter()
                                 .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
                                 .collect();
+                            let proprio: Vec<Vec<f32>> = deciding.iter().map(|&i| running[i].proprio.clone()).collect();
                             let start = Instant::now();
-                            let plan = policy.act(&histories, &vec![instruction; deciding.len()])?;
+                            let plan = policy.act(&histories, &proprio, &vec![instruction; deciding.len()])?;
                             decision_ms += start.elapsed().as_secs_f64() * 1e3;
                             decisions += 1;
                             let execute = (policy.config.eval.execute as usize).max(1);
@@ -285,6 +291,7 @@ fn step_all(running: &mut [Running], chosen: &[(usize, Option<Vec<f32>>)]) -> Re
                         None => r.env.step_expert(0.0)?,
                     };
                     r.frames.extend_from_slice(&step.frame);
+                    r.proprio = vpdd_sim::proprio_of(&step.state)?;
                     Ok((i, step.success))
                 }));
             }

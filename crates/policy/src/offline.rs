@@ -101,15 +101,24 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
         let mut acc = Sums::new(dims);
         let mut strip_rows = Vec::new();
         for chunk in probes.chunks(batch) {
-            let (mut histories, mut futures, mut experts) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut histories, mut futures, mut experts, mut proprio) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            let p_dims = policy.proprio_dims();
             for p in chunk {
                 let ep = ds.episode(p.episode)?;
                 let n = ep.frames.len() / fb;
                 histories.push(clip_ending_at(&ep.frames, fb, p.step, f));
                 futures.push(clip_ending_at(&ep.frames, fb, (p.step + gap).min(n - 1), f));
                 experts.push(ep.actions[p.step * dims..(p.step + 1) * dims].to_vec());
+                if p_dims > 0 {
+                    ensure!(
+                        ep.proprio.len() >= (p.step + 1) * p_dims,
+                        "the policy takes proprioception and the held-out demos in {} hold none; collect them again",
+                        ds.dir.display()
+                    );
+                    proprio.push(ep.proprio[p.step * p_dims..(p.step + 1) * p_dims].to_vec());
+                }
             }
-            let decisions = policy.act(&histories, &vec![instruction.as_str(); chunk.len()])?;
+            let decisions = policy.act(&histories, &proprio, &vec![instruction.as_str(); chunk.len()])?;
             let imagined: Vec<u16> = decisions.iter().flat_map(|d| d.imagined.iter().copied()).collect();
             let predicted = vpdd_train::encode::decode_codes(&policy.vqvae, &imagined)?;
             let real_codes = vpdd_train::encode::encode_clips(&policy.vqvae, &futures.concat())?;

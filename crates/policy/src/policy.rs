@@ -103,15 +103,35 @@ impl Policy {
         SeqLayout::new(self.config.tokens_per_clip() as usize, self.config.action_tokens() as usize)
     }
 
-    /// One decision per history clip (`F × S × S × 3` u8 each), in one batched reverse process.
-    pub fn act(&self, histories: &[Vec<u8>], instructions: &[&str]) -> Result<Vec<Decision>> {
+    /// Proprioceptive values per decision the policy takes (0: none).
+    pub fn proprio_dims(&self) -> usize {
+        self.action.proprio_dims() as usize
+    }
+
+    /// One decision per history clip (`F × S × S × 3` u8 each), in one
+    /// batched reverse process. `proprio` holds the robot's state at each
+    /// history's last frame (ignored, and may be empty, for a policy that
+    /// takes none).
+    pub fn act(&self, histories: &[Vec<u8>], proprio: &[Vec<f32>], instructions: &[&str]) -> Result<Vec<Decision>> {
         ensure!(histories.len() == instructions.len() && !histories.is_empty(), "one instruction per history, at least one");
         let _guard = tch::no_grad_guard();
         let dev = self.device();
         let b = histories.len();
+        let p = self.proprio_dims();
+        let proprio = if p > 0 {
+            ensure!(
+                proprio.len() == b && proprio.iter().all(|row| row.len() == p),
+                "this policy takes {p} proprioceptive values per decision; got {} rows for {b} histories",
+                proprio.len()
+            );
+            Some(Tensor::from_slice(&proprio.concat()).view([b as i64, p as i64]).to_device(dev))
+        } else {
+            None
+        };
         let layout = self.layout();
         let (l, a) = (layout.video as i64, layout.action as i64);
         let codes = encode_clips(&self.vqvae, &histories.concat())?;
+        let _precision = vpdd_models::precision::products_in(self.config.precision);
         let history = Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).view([b as i64, l]).to_device(dev);
         let language = self.instructions.batch(instructions, dev)?;
         let d = &self.diffusion;
@@ -121,15 +141,13 @@ impl Policy {
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
             let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
             let video = self.video.forward(&history, &x_k.narrow(1, 0, l), &kt, &language);
-            let action = self.action.forward(&video, &x_k.narrow(1, l, a), &kt, &language);
+            let action = self.action.forward(&video, &x_k.narrow(1, l, a), &kt, &language, proprio.as_ref());
             let log_x0 = d.log_x0_from_logits(&layout, Some(&video.logits), Some(&action));
             last_action_logits = Some(action);
             log_x0
         });
         let x = match (self.config.eval.action_decoding, last_action_logits) {
-            (ActionDecoding::Argmax, Some(logits)) => {
-                Tensor::cat(&[x.narrow(1, 0, l), logits.argmax(-1, false).to_kind(x.kind()) + j], 1)
-            }
+            (ActionDecoding::Argmax, Some(logits)) => Tensor::cat(&[x.narrow(1, 0, l), logits.argmax(-1, false).to_kind(x.kind()) + j], 1),
             _ => x,
         };
         let x = Vec::<i64>::try_from(x.to_device(Device::Cpu).to_kind(Kind::Int64).flatten(0, -1))?;
@@ -181,7 +199,8 @@ impl Policy {
         let video_vs = nn::VarStore::new(dev);
         let video = VideoDenoiser::new(&video_vs.root(), config, &codebook, dim);
         let action_vs = nn::VarStore::new(dev);
-        let action = ActionDenoiser::new(&action_vs.root(), config, video.width(), dim);
+        let proprio_dims = if config.action_model.proprio { vpdd_sim::PROPRIO_DIMS as i64 } else { 0 };
+        let action = ActionDenoiser::new(&action_vs.root(), config, video.width(), dim, proprio_dims);
         let d = config.actions.dims as usize;
         let range: Vec<f32> = [vec![-1.0f32; d], vec![1.0f32; d]].concat();
         let tokenizer = ActionTokenizer::fit(
@@ -230,7 +249,7 @@ mod tests {
     fn executed_bins(p: &Policy) -> Vec<u16> {
         let clip = (p.config.data.clip_frames * p.config.data.frame_size.pow(2) * 3) as usize;
         let histories: Vec<Vec<u8>> = (0..6).map(|i| vec![(i * 40) as u8; clip]).collect();
-        let decisions = p.act(&histories, &["reach the goal"; 6]).unwrap();
+        let decisions = p.act(&histories, &[], &["reach the goal"; 6]).unwrap();
         decisions.iter().flat_map(|d| d.plan.iter().flat_map(|a| p.tokenizer.encode(a).unwrap())).collect()
     }
 

@@ -13,6 +13,8 @@ fn random_policy() -> Policy {
     let mut c: Config = vpdd_models::testing::small_diffusion_config();
     c.actions.dims = 4; // Meta-World's action
     c.eval.sample_steps = 4;
+    // The evaluation loop then feeds the simulator's robot state to p_θ2.
+    c.action_model.proprio = true;
     Policy::random(&c, &[vpdd_sim::tasks::instruction(TASK).unwrap()]).unwrap()
 }
 
@@ -39,7 +41,8 @@ fn decisions_hold_valid_tokens_and_actions_within_bounds() {
     let clip = (c.data.clip_frames * c.data.frame_size * c.data.frame_size * 3) as usize;
     let histories: Vec<Vec<u8>> = (0..3).map(|i| (0..clip).map(|p| ((p * (i + 3)) % 251) as u8).collect()).collect();
     let instruction = vpdd_sim::tasks::instruction(TASK).unwrap();
-    let decisions = policy.act(&histories, &[instruction; 3]).unwrap();
+    let state = vec![vec![0.0f32, 0.6, 0.2, 1.0]; 3];
+    let decisions = policy.act(&histories, &state, &[instruction; 3]).unwrap();
     assert_eq!(decisions.len(), 3);
     let bounds = policy.tokenizer.bounds();
     for d in &decisions {
@@ -54,8 +57,10 @@ fn decisions_hold_valid_tokens_and_actions_within_bounds() {
             }
         }
     }
-    let e = policy.act(&histories, &["an instruction never embedded"; 3]).unwrap_err().to_string();
+    let e = policy.act(&histories, &state, &["an instruction never embedded"; 3]).unwrap_err().to_string();
     assert!(e.contains("no embedding"), "{e}");
+    let e = policy.act(&histories, &[], &[instruction; 3]).unwrap_err().to_string();
+    assert!(e.contains("takes 4 proprioceptive values per decision"), "{e}");
 }
 
 #[test]

@@ -84,6 +84,7 @@ impl CollectOptions {
             camera: self.camera.clone(),
             tasks: tasks::expand(&self.tasks).map_err(anyhow::Error::msg)?,
             action_dims: 4,
+            proprio_dims: crate::PROPRIO_DIMS as u32,
             settings,
         })
     }
@@ -125,12 +126,14 @@ pub fn episode_seed(base: u64, task: &str, slot: u32, attempt: u32) -> u64 {
 /// expert's clean one (`labels`).
 pub fn expert_episode(env: &mut MetaWorld, seed: u64, noise: f64, labels: vpdd_config::ActionLabels) -> Result<Episode, SimError> {
     let first = env.reset(seed)?;
+    let mut proprio = crate::proprio_of(&first.state)?;
     let mut frames = first.frame;
     let mut actions = Vec::new();
     let mut success = false;
     for _ in 0..env.spec.max_steps {
         let step = env.step_expert(noise)?;
         frames.extend_from_slice(&step.frame);
+        proprio.extend(crate::proprio_of(&step.state)?);
         actions.extend_from_slice(match labels {
             vpdd_config::ActionLabels::Expert => &step.expert_action,
             vpdd_config::ActionLabels::Executed => &step.action,
@@ -144,7 +147,7 @@ pub fn expert_episode(env: &mut MetaWorld, seed: u64, noise: f64, labels: vpdd_c
         }
     }
     let task = env.spec.task.clone();
-    Ok(Episode { instruction: tasks::instruction(&task).unwrap_or("").to_string(), task, slot: 0, seed, success, frames, actions })
+    Ok(Episode { instruction: tasks::instruction(&task).unwrap_or("").to_string(), task, slot: 0, seed, success, frames, actions, proprio })
 }
 
 enum Report {

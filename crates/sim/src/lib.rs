@@ -17,3 +17,20 @@ pub use protocol::{read_reply, Reply, SimError};
 
 /// The server script, embedded so the binary needs no source tree at run time.
 pub const SERVER_SCRIPT: &str = include_str!("../../../python/metaworld_server.py");
+
+/// Proprioceptive values per step: the end-effector position (3) and the
+/// gripper opening (1), the first four entries of Meta-World's state vector.
+/// The rest of that vector (object and goal positions) is privileged and is
+/// never given to a policy.
+pub const PROPRIO_DIMS: usize = 4;
+
+/// The proprioception of a Meta-World state vector.
+pub fn proprio_of(state: &[f64]) -> Result<Vec<f32>, SimError> {
+    match state.get(..PROPRIO_DIMS) {
+        Some(p) => Ok(p.iter().map(|&x| x as f32).collect()),
+        None => Err(SimError::Protocol {
+            reason: format!("a state vector of {} values, expected Meta-World's 39", state.len()),
+            stderr: String::new(),
+        }),
+    }
+}

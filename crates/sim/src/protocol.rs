@@ -93,8 +93,7 @@ mod tests {
 
     #[test]
     fn reads_header_and_frame() {
-        let mut data = b"{\"ok\":true,\"frame_bytes\":3}\nabc{\"ok\":true}\n".to_vec();
-        data.extend_from_slice(b"");
+        let data = b"{\"ok\":true,\"frame_bytes\":3}\nabc{\"ok\":true}\n".to_vec();
         let mut c = Cursor::new(data);
         let r = read_reply(&mut c).unwrap();
         assert_eq!(r.frame.as_deref(), Some(&b"abc"[..]));

@@ -2,9 +2,9 @@
 
 use std::path::PathBuf;
 use std::time::Duration;
+use vpdd_config::ActionLabels;
 use vpdd_data::EpisodeDataset;
 use vpdd_sim::collect::{collect_demos, expert_episode, CollectOptions};
-use vpdd_config::ActionLabels;
 use vpdd_sim::{find_python, EnvSpec, MetaWorld, SimError};
 
 fn tmp(name: &str) -> PathBuf {
@@ -123,7 +123,10 @@ fn a_cropped_frame_is_the_centre_of_the_larger_render() {
     assert_eq!(small.len(), 32 * 32 * 3);
     let centre: Vec<u8> = (16..48).flat_map(|y| big[(y * 64 + 16) * 3..(y * 64 + 48) * 3].to_vec()).collect();
     assert_eq!(small, centre);
-    let e = env.set_spec(EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 0.0, max_steps: 5 }).unwrap_err().to_string();
+    let e = env
+        .set_spec(EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 0.0, max_steps: 5 })
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("crop"), "{e}");
 }
 

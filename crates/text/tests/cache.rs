@@ -22,6 +22,7 @@ fn embeddings_are_cached_per_encoder_and_recomputed_for_another() {
         camera: "c".into(),
         tasks: vec!["a".into()],
         action_dims: 0,
+        proprio_dims: 0,
         settings: serde_json::json!({}),
     };
     let mut w = EpisodeWriter::create_or_resume(&ds, spec).unwrap();

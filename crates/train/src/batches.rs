@@ -37,12 +37,14 @@ pub struct Item {
 }
 
 /// A batch on `device`: history and future codes `[B, L]`, instruction
-/// embeddings `[B, D_l]`, and (robot data) action bins `[B, H·D]`.
+/// embeddings `[B, D_l]`, and (robot data) action bins `[B, H·D]` and, where
+/// the datasets hold it, the proprioception at the history's last frame `[B, P]`.
 pub struct Batch {
     pub history: Tensor,
     pub future: Tensor,
     pub language: Tensor,
     pub actions: Option<Tensor>,
+    pub proprio: Option<Tensor>,
 }
 
 /// Every clip of every episode (pre-training: robot and actionless alike).
@@ -97,7 +99,9 @@ pub fn make_batch(
     device: Device,
 ) -> Result<Batch> {
     let l = datasets[0].meta.tokens_per_clip();
-    let (mut history, mut future, mut actions) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut history, mut future, mut actions, mut proprio) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let proprio_dims = datasets.iter().map(|d| d.meta.proprio_dims as usize).min().unwrap_or(0);
+    let with_proprio = horizon > 0 && proprio_dims > 0;
     let mut texts = Vec::new();
     for it in items {
         // Only the two clips (and the actions) an item needs are read from the shard.
@@ -113,6 +117,11 @@ pub fn make_batch(
                 let row = if s < record.steps as usize { &bins[s * d..(s + 1) * d] } else { pad };
                 actions.extend(row.iter().map(|&b| b as i64));
             }
+            if with_proprio {
+                // Acting clip c ends at frame c, where action c is taken.
+                let p = ds.proprio(it.episode)?;
+                proprio.extend_from_slice(&p[it.clip * proprio_dims..(it.clip + 1) * proprio_dims]);
+            }
         }
         texts.push(record.instruction.clone());
     }
@@ -123,6 +132,7 @@ pub fn make_batch(
         future: Tensor::from_slice(&future).view([b, l as i64]).to_device(device),
         language: instructions.batch(&texts, device)?,
         actions: (horizon > 0).then(|| Tensor::from_slice(&actions).view([b, -1]).to_device(device)),
+        proprio: with_proprio.then(|| Tensor::from_slice(&proprio).view([b, proprio_dims as i64]).to_device(device)),
     })
 }
 

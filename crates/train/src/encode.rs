@@ -105,6 +105,8 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
         frame_size: data.frame_size,
         action_dims: ds.meta.spec.action_dims,
         action_bins: tokenizer.as_ref().map_or(0, |t| t.vocab_size() as u32),
+        // Proprioception goes with the actions: the state at each step's frame.
+        proprio_dims: if tokenizer.is_some() { ds.meta.spec.proprio_dims } else { 0 },
         episodes: vec![],
         shards: 0,
     };
@@ -121,12 +123,17 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
             Some(t) => t.encode_episode(&EpisodeActions { name: &ep.record.task, actions: &ep.actions })?,
             None => Vec::new(),
         };
+        let steps = if tokenizer.is_some() { ep.record.length as usize } else { 0 };
+        let proprio_dims = if tokenizer.is_some() { ds.meta.spec.proprio_dims as usize } else { 0 };
+        // Frame s is what the robot saw before action s: its first `steps` rows.
+        let proprio = ep.proprio[..steps * proprio_dims].to_vec();
         writer.push(TokenEpisodeData {
             task: ep.record.task.clone(),
             instruction: ep.record.instruction.clone(),
             source_episode: i as u32,
             video,
             actions,
+            proprio,
         })?;
     }
     bar.finish_and_clear();
@@ -145,6 +152,8 @@ pub fn decode_codes(vqvae: &TrainedVqVae, codes: &[u16]) -> Result<Vec<u8>> {
         bail!("{} codes are not whole clips of {t}×{h}×{w}", codes.len());
     }
     let _guard = tch::no_grad_guard();
+    // Always f32: the codes of a clip must not depend on the precision of the stage that asks.
+    let _f32 = vpdd_models::precision::products_in(vpdd_config::Precision::F32);
     let ids: Vec<i64> = codes.iter().map(|&c| c as i64).collect();
     let codes = Tensor::from_slice(&ids).view([-1, t, h, w]).to_device(vqvae.vs.device());
     let mut frames = Vec::with_capacity(codes.size()[0] as usize * l);
@@ -160,6 +169,7 @@ pub fn encode_clips(vqvae: &TrainedVqVae, clips: &[u8]) -> Result<Vec<u16>> {
     let (f, s) = (d.clip_frames as i64, d.frame_size as i64);
     let n = clips.len() as i64 / (f * s * s * 3);
     let _guard = tch::no_grad_guard();
+    let _f32 = vpdd_models::precision::products_in(vpdd_config::Precision::F32);
     let x = crate::clips_to_tensor(clips, n, f, s).to_device(vqvae.vs.device());
     let z = vqvae.model.encode(&x)?.flatten(0, -1).to_device(tch::Device::Cpu);
     Ok(Vec::<i64>::try_from(&z)?.into_iter().map(|v| v as u16).collect())

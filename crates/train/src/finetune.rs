@@ -2,7 +2,7 @@
 //! next H actions of robot demos, fed at every diffusion step the hidden
 //! states z that the frozen p_θ1 computes on the same noisy sequence.
 
-use crate::batches::{acting_clips, draw, make_batch, open_tokens, zero_action_bins, Instructions};
+use crate::batches::{acting_clips, draw, make_batch, open_tokens, zero_action_bins, Batch, Instructions};
 use crate::pretrain::{diffusion_of, load_video_model, token_hashes};
 use crate::stage::{read_state, StageTrainer, EMA_FILE, MODEL_FILE};
 use anyhow::{bail, Context, Result};
@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::{Device, Tensor};
 use vpdd_config::Config;
+use vpdd_data::tokens::TokenDataset;
 use vpdd_data::ActionTokenizer;
 use vpdd_diffusion::{Diffusion, SeqLayout};
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
@@ -43,24 +44,18 @@ pub fn shared_action_tokenizer(dirs: &[PathBuf]) -> Result<ActionTokenizer> {
     found.map(|f| f.0).context("no token dataset given")
 }
 
-/// One loss evaluation of p_θ2: (per-sequence VLB over the action positions `[B]`, bin accuracy at masked positions).
-#[allow(clippy::too_many_arguments)]
-pub fn action_loss(
-    video: &VideoDenoiser,
-    action: &ActionDenoiser,
-    d: &Diffusion,
-    history: &Tensor,
-    future: &Tensor,
-    bins: &Tensor,
-    language: &Tensor,
-    k: &[usize],
-) -> (Tensor, f64) {
+/// One loss evaluation of p_θ2 on a robot batch: (per-sequence VLB over the
+/// action positions `[B]`, bin accuracy at masked positions).
+pub fn action_loss(video: &VideoDenoiser, action: &ActionDenoiser, d: &Diffusion, batch: &Batch, k: &[usize]) -> (Tensor, f64) {
+    let Batch { history, future, language, .. } = batch;
+    let bins = batch.actions.as_ref().expect("robot batches hold actions");
+    let proprio = if action.proprio_dims() > 0 { batch.proprio.as_ref() } else { None };
     let (l, a) = (future.size()[1], bins.size()[1]);
     let x0 = Tensor::cat(&[future.shallow_clone(), bins + d.vocab.video as i64], 1);
     let x_k = d.q_sample(&x0, k);
     let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(future.device());
     let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language));
-    let logits = action.forward(&z, &x_k.narrow(1, l, a), &kt, language);
+    let logits = action.forward(&z, &x_k.narrow(1, l, a), &kt, language, proprio);
     let layout = SeqLayout::new(0, a as usize);
     let log_x0 = d.log_x0_from_logits(&layout, None, Some(&logits));
     let x0_a = x0.narrow(1, l, a);
@@ -74,13 +69,57 @@ pub fn finetune_inputs(
     video_inputs: &serde_json::Value,
     token_hashes: &[String],
     tokenizer: &ActionTokenizer,
+    proprio_dims: u32,
 ) -> serde_json::Value {
     let f = &config.finetune;
-    json!({
+    let mut inputs = json!({
         "action_model": config.action_model, "actions": config.actions, "video_model_inputs": video_inputs,
         "tokens": token_hashes, "action_tokenizer": tokenizer,
         "train": { "batch_size": f.batch_size, "lr": f.lr, "ema": f.ema, "grad_clip": f.grad_clip }, "seed": config.seed,
-    })
+    });
+    // Only when used, so that checkpoints made before proprioception existed still match.
+    if proprio_dims > 0 {
+        inputs["proprio_dims"] = json!(proprio_dims);
+    }
+    inputs
+}
+
+/// The proprioceptive values per step that p_θ2 of `config` takes from
+/// `datasets`: 0 when `action_model.proprio` is off; an error when it is on
+/// and a dataset has none or they disagree.
+pub fn proprio_dims_of(config: &Config, datasets: &[TokenDataset]) -> Result<u32> {
+    if !config.action_model.proprio {
+        return Ok(0);
+    }
+    let dims = datasets.first().map_or(0, |d| d.meta.proprio_dims);
+    for d in datasets {
+        if d.meta.proprio_dims == 0 {
+            bail!(
+                "action_model.proprio is on, but token dataset {} holds no proprioception; collect the demos again \
+                 with this vpdd (it records the robot's state) and re-encode them",
+                d.dir.display()
+            );
+        }
+        if d.meta.proprio_dims != dims {
+            bail!("token datasets hold {dims} and {} proprioceptive values per step ({})", d.meta.proprio_dims, d.dir.display());
+        }
+    }
+    Ok(dims)
+}
+
+/// Mean and std `[P]` of the proprioception over every action step of `datasets`.
+pub fn proprio_stats(datasets: &[TokenDataset], dims: usize) -> Result<(Tensor, Tensor)> {
+    let mut rows = Vec::new();
+    for d in datasets {
+        for e in 0..d.len() {
+            rows.extend(d.proprio(e)?);
+        }
+    }
+    if rows.is_empty() {
+        bail!("the token datasets hold no proprioceptive row");
+    }
+    let t = Tensor::from_slice(&rows).view([-1, dims as i64]);
+    Ok((t.mean_dim(0, false, tch::Kind::Float), t.std_dim(0, false, false)))
 }
 
 pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
@@ -103,20 +142,27 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
         bail!("the token datasets hold no action step");
     }
     let pad = zero_action_bins(&tokenizer)?;
+    let proprio_dims = proprio_dims_of(c, &datasets)?;
     let mut vs = nn::VarStore::new(dev);
-    let model = ActionDenoiser::new(&vs.root(), c, video.width(), opts.instructions.dim);
-    let inputs = finetune_inputs(c, &video_inputs, &token_hashes(&opts.tokens)?, &tokenizer);
+    let model = ActionDenoiser::new(&vs.root(), c, video.width(), opts.instructions.dim, proprio_dims as i64);
+    if proprio_dims > 0 {
+        // Before the trainer copies the weights into the EMA, which keeps these constants.
+        let (mean, std) = proprio_stats(&datasets, proprio_dims as usize)?;
+        model.set_proprio_stats(&mean.to_device(dev), &std.to_device(dev));
+    }
+    let inputs = finetune_inputs(c, &video_inputs, &token_hashes(&opts.tokens)?, &tokenizer, proprio_dims);
     let mut t = StageTrainer::start("finetune", &mut vs, &opts.out, &c.finetune, inputs, &c.diffusion, opts.resume, opts.progress)?;
     tokenizer.save(&opts.out.join("actions.json"))?;
     let d = diffusion_of(c);
     let b = c.finetune.batch_size as usize;
     let horizon = c.actions.horizon as usize;
+    // Matrix products in the config's precision; weights and optimizer stay f32.
+    let _precision = vpdd_models::precision::products_in(c.precision);
     while !t.done() {
         t.seed_step(c.seed);
         let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, horizon, &pad, dev)?;
-        let bins = batch.actions.as_ref().expect("robot batches hold actions");
         let (k, pk) = t.sampler.sample(b);
-        let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch.history, &batch.future, bins, &batch.language, &k);
+        let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch, &k);
         t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
     }
     t.finish()
@@ -138,8 +184,9 @@ pub fn load_action_model(
         bail!("p_θ2 in {} was trained with another [action_model] or [actions] than this config's", dir.display());
     }
     let dim = state.inputs["video_model_inputs"]["language"]["dim"].as_i64().context("state.json: language dim")?;
+    let proprio_dims = state.inputs["proprio_dims"].as_i64().unwrap_or(0);
     let mut vs = nn::VarStore::new(device);
-    let model = ActionDenoiser::new(&vs.root(), config, video_width, dim);
+    let model = ActionDenoiser::new(&vs.root(), config, video_width, dim, proprio_dims);
     vpdd_models::checkpoint::load(&mut vs, &dir.join(if ema { EMA_FILE } else { MODEL_FILE }))?;
     vs.freeze();
     let tokenizer = ActionTokenizer::load(&dir.join("actions.json"))?;

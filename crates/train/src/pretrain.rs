@@ -99,6 +99,8 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
     let mut t = StageTrainer::start("pretrain", &mut vs, &opts.out, &c.pretrain, inputs, &c.diffusion, opts.resume, opts.progress)?;
     let d = diffusion_of(c);
     let b = c.pretrain.batch_size as usize;
+    // Matrix products in the config's precision; weights and optimizer stay f32.
+    let _precision = vpdd_models::precision::products_in(opts.config.precision);
     while !t.done() {
         t.seed_step(c.seed);
         let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, 0, &[], dev)?;

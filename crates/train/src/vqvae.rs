@@ -118,6 +118,8 @@ fn evaluate(
     dev: tch::Device,
 ) -> Result<(f64, f64)> {
     let _guard = tch::no_grad_guard();
+    // Measured in f32 whatever the training's precision, so that PSNRs compare.
+    let _f32 = vpdd_models::precision::products_in(vpdd_config::Precision::F32);
     let every = clips.len().div_ceil(64).max(1);
     let picked: Vec<ClipRef> = clips.iter().step_by(every).copied().collect();
     let mut sum = 0.0;
@@ -134,6 +136,8 @@ fn evaluate(
 
 pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     let c = &opts.config;
+    // Matrix products in the config's precision; weights and optimizer stay f32.
+    let _precision = vpdd_models::precision::products_in(c.precision);
     let datasets: Vec<EpisodeDataset> = opts.datasets.iter().map(|d| EpisodeDataset::open(d)).collect::<Result<_, _>>()?;
     if datasets.is_empty() {
         bail!("no clip dataset given");

@@ -9,7 +9,7 @@ use vpdd_data::tokens::{ClipLayout, TokenEpisodeData, TokenMeta, TokenWriter, TO
 use vpdd_data::ActionTokenizer;
 use vpdd_models::testing::small_diffusion_config;
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
-use vpdd_train::batches::Instructions;
+use vpdd_train::batches::{Batch, Instructions};
 use vpdd_train::finetune::{action_loss, finetune, FinetuneOptions};
 use vpdd_train::pretrain::{diffusion_of, pretrain_on, video_loss, PretrainOptions};
 
@@ -67,6 +67,58 @@ fn video_denoiser_overfits_one_batch() {
     assert!(last < first / 10.0, "p_θ1 loss {first:.4} → {last:.4}: did not fall 10×");
 }
 
+/// Mixed precision: on the same batch, the same noise and the same weights,
+/// a bf16 step's losses of both denoisers are within 1 % of the f32 step's,
+/// and its gradients point the same way (cosine > 0.99).
+#[test]
+fn bf16_losses_and_gradients_match_f32_on_the_same_batch() {
+    use vpdd_config::Precision;
+    tch::manual_seed(2);
+    let c = small_diffusion_config();
+    let l = c.tokens_per_clip() as i64;
+    let video_vs = nn::VarStore::new(Device::Cpu);
+    let video = VideoDenoiser::new(&video_vs.root(), &c, &codebook(&c), 8);
+    let action_vs = nn::VarStore::new(Device::Cpu);
+    let action = ActionDenoiser::new(&action_vs.root(), &c, video.width(), 8, 0);
+    let d = diffusion_of(&c);
+    let (j, a) = (c.vqvae.codebook_size as i64, (c.actions.horizon * c.actions.dims) as i64);
+    let batch = Batch {
+        history: Tensor::randint(j, [8, l], (Kind::Int64, Device::Cpu)),
+        future: Tensor::randint(j, [8, l], (Kind::Int64, Device::Cpu)),
+        language: Tensor::randn([8, 8], (Kind::Float, Device::Cpu)),
+        actions: Some(Tensor::randint(c.actions.bins as i64, [8, a], (Kind::Int64, Device::Cpu))),
+        proprio: None,
+    };
+    let k = [1usize, 10, 25, 40, 55, 70, 85, 100];
+    let step = |precision: Precision| {
+        let _p = vpdd_models::precision::products_in(precision);
+        tch::manual_seed(11);
+        let lv = video_loss(&video, &d, &batch.history, &batch.future, &batch.language, &k).0.mean(Kind::Float);
+        tch::manual_seed(11);
+        let la = action_loss(&video, &action, &d, &batch, &k).0.mean(Kind::Float);
+        for vs in [&video_vs, &action_vs] {
+            for v in vs.trainable_variables() {
+                let _ = v.grad().defined().then(|| v.grad().zero_());
+            }
+        }
+        (&lv + &la).backward();
+        let grads: Vec<Tensor> =
+            [&video_vs, &action_vs].iter().flat_map(|vs| vs.trainable_variables()).map(|v| v.grad().flatten(0, -1).copy()).collect();
+        (lv.double_value(&[]), la.double_value(&[]), Tensor::cat(&grads, 0))
+    };
+    let (v32, a32, g32) = step(Precision::F32);
+    let (v16, a16, g16) = step(Precision::Bf16);
+    eprintln!("p_θ1 loss f32 {v32:.5} bf16 {v16:.5}; p_θ2 loss f32 {a32:.5} bf16 {a16:.5}");
+    assert!(v16 != v32, "bf16 ran in f32");
+    assert!((v16 - v32).abs() < 0.01 * v32, "p_θ1: bf16 {v16} against f32 {v32}");
+    assert!((a16 - a32).abs() < 0.01 * a32, "p_θ2: bf16 {a16} against f32 {a32}");
+    let cosine = (&g32 * &g16).sum(Kind::Double).double_value(&[]) / (g32.norm().double_value(&[]) * g16.norm().double_value(&[]));
+    assert!(cosine > 0.99, "gradient cosine {cosine}");
+    for vs in [&video_vs, &action_vs] {
+        assert!(vs.trainable_variables().iter().all(|v| v.kind() == Kind::Float), "weights stay f32");
+    }
+}
+
 #[test]
 fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
     tch::manual_seed(1);
@@ -78,7 +130,7 @@ fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
     let before: Vec<(String, Tensor)> =
         vpdd_models::checkpoint::named_variables(&video_vs).into_iter().map(|(n, t)| (n, t.copy())).collect();
     let vs = nn::VarStore::new(Device::Cpu);
-    let action = ActionDenoiser::new(&vs.root(), &c, video.width(), 8);
+    let action = ActionDenoiser::new(&vs.root(), &c, video.width(), 8, 0);
     let d = diffusion_of(&c);
     let j = c.vqvae.codebook_size as i64;
     let a = (c.actions.horizon * c.actions.dims) as i64;
@@ -87,8 +139,9 @@ fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
     let bins = Tensor::randint(c.actions.bins as i64, [4, a], (Kind::Int64, Device::Cpu));
     let lang = Tensor::randn([4, 8], (Kind::Float, Device::Cpu));
     let k = [1usize, 25, 60, 100];
+    let batch = Batch { history, future, language: lang, actions: Some(bins), proprio: None };
     // p_θ2 receives gradient; p_θ1 receives none.
-    let probe = action_loss(&video, &action, &d, &history, &future, &bins, &lang, &k).0.mean(Kind::Float);
+    let probe = action_loss(&video, &action, &d, &batch, &k).0.mean(Kind::Float);
     probe.backward();
     let grad: f64 = vs.trainable_variables().iter().map(|v| v.grad().abs().sum(Kind::Double).double_value(&[])).sum();
     assert!(grad > 0.0, "p_θ2 got no gradient");
@@ -98,12 +151,55 @@ fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
     for v in vs.trainable_variables() {
         let _ = v.grad().zero_();
     }
-    let (first, last) = overfit(&vs, 80, || action_loss(&video, &action, &d, &history, &future, &bins, &lang, &k).0);
+    let (first, last) = overfit(&vs, 80, || action_loss(&video, &action, &d, &batch, &k).0);
     eprintln!("p_θ2 overfit: {first:.4} → {last:.4}");
     assert!(last < first / 10.0, "p_θ2 loss {first:.4} → {last:.4}: did not fall 10×");
     for ((n, a), (_, b)) in before.iter().zip(vpdd_models::checkpoint::named_variables(&video_vs)) {
         assert!(a.equal(&b), "p_θ1 parameter {n} changed during fine-tuning");
     }
+}
+
+/// Two sequences alike in everything (clips, instruction, all-[MASK]
+/// actions at k = T) but the robot's state, with different target actions:
+/// only a model that reads the proprioception can get both right.
+#[test]
+fn action_denoiser_tells_apart_by_proprioception_alone() {
+    tch::manual_seed(3);
+    let c = small_diffusion_config();
+    let l = c.tokens_per_clip() as i64;
+    let mut video_vs = nn::VarStore::new(Device::Cpu);
+    let video = VideoDenoiser::new(&video_vs.root(), &c, &codebook(&c), 8);
+    video_vs.freeze();
+    let d = diffusion_of(&c);
+    let a = (c.actions.horizon * c.actions.dims) as i64;
+    let j = c.vqvae.codebook_size as i64;
+    let one = |t: Tensor| t.repeat([2, 1]);
+    let targets = Tensor::stack(&[Tensor::full([a], 1, (Kind::Int64, Device::Cpu)), Tensor::full([a], 6, (Kind::Int64, Device::Cpu))], 0);
+    let k = [100usize, 100];
+    let accuracy_after_training = |proprio_dims: i64| {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let action = ActionDenoiser::new(&vs.root(), &c, video.width(), 8, proprio_dims);
+        // States far apart in raw units; the standardisation brings them to ±1.
+        let states = Tensor::from_slice(&[0.1f32, 0.5, 0.2, 1.0, 0.3, 0.7, 0.05, 0.0]).view([2, 4]);
+        if proprio_dims > 0 {
+            action.set_proprio_stats(&states.mean_dim(0, false, Kind::Float), &states.std_dim(0, false, false));
+        }
+        let batch = Batch {
+            history: one(Tensor::randint(j, [1, l], (Kind::Int64, Device::Cpu))),
+            future: one(Tensor::randint(j, [1, l], (Kind::Int64, Device::Cpu))),
+            language: one(Tensor::randn([1, 8], (Kind::Float, Device::Cpu))),
+            actions: Some(targets.shallow_clone()),
+            proprio: (proprio_dims > 0).then(|| states.shallow_clone()),
+        };
+        let _ = overfit(&vs, 60, || action_loss(&video, &action, &d, &batch, &k).0);
+        tch::manual_seed(7);
+        action_loss(&video, &action, &d, &batch, &k).1
+    };
+    let with = accuracy_after_training(4);
+    let without = accuracy_after_training(0);
+    eprintln!("masked accuracy with proprioception {with:.2}, without {without:.2}");
+    assert!(with > 0.99, "with proprioception the two targets are learnable: accuracy {with:.2}");
+    assert!(without < 0.75, "without it they are indistinguishable: accuracy {without:.2}");
 }
 
 /// A robot token dataset: 3 episodes of 8 steps (9 clips), 2 action dims.
@@ -120,6 +216,7 @@ fn token_dataset(dir: &Path, c: &Config, hash: &str) {
         frame_size: c.data.frame_size,
         action_dims: 2,
         action_bins: 8,
+        proprio_dims: 4,
         episodes: vec![],
         shards: 0,
     };
@@ -138,6 +235,7 @@ fn token_dataset(dir: &Path, c: &Config, hash: &str) {
             source_episode: e as u32,
             video: (0..9 * l).map(|i| ((i / l) as u16 * 3 + e) % 32).collect(),
             actions: (0..16).map(|i| (i % 8) as u16).collect(),
+            proprio: (0..8 * 4).map(|i| (i as f32 * 0.1 + e as f32).sin()).collect(),
         })
         .unwrap();
     }
@@ -202,6 +300,27 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     other.out = tmp("fine2");
     let e = finetune(&other).unwrap_err().to_string();
     assert!(e.contains("embedded by \"test-encoder\", not by another"), "{e}");
+    // With proprioception: p_θ2 trains on the demos' states and loads back
+    // with their standardisation.
+    let fine_p = tmp("fine-proprio");
+    let mut cp = c.clone();
+    cp.action_model.proprio = true;
+    let with_proprio = FinetuneOptions {
+        tokens: vec![tokens.clone()],
+        video_model: pre.clone(),
+        out: fine_p.clone(),
+        config: cp.clone(),
+        instructions: instructions(8),
+        resume: false,
+        progress: false,
+    };
+    finetune(&with_proprio).unwrap();
+    let (_vs, model, _, inputs) =
+        vpdd_train::finetune::load_action_model(&fine_p, &cp, c.video_model.width as i64, Device::Cpu, true).unwrap();
+    assert_eq!((model.proprio_dims(), inputs["proprio_dims"].as_i64()), (4, Some(4)));
+    let e = vpdd_train::finetune::load_action_model(&fine_p, &c, c.video_model.width as i64, Device::Cpu, true).unwrap_err().to_string();
+    assert!(e.contains("another [action_model]"), "{e}");
+    std::fs::remove_dir_all(fine_p).unwrap();
     // 0 steps: the randomly initialised p_θ1 of the "without pre-training" baseline.
     let pre0 = tmp("pre0");
     let zero = PretrainOptions {

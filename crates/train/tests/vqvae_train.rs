@@ -20,6 +20,7 @@ fn square_dataset(dir: &Path, episodes: u32) {
         camera: "none".into(),
         tasks: vec!["square".into()],
         action_dims: 1,
+        proprio_dims: 0,
         settings: serde_json::json!({}),
     };
     let mut w = EpisodeWriter::create_or_resume(dir, spec).unwrap();

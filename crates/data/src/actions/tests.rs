@@ -54,10 +54,12 @@ fn round_trip_is_within_a_bin_for_both_binnings() {
                 }
             }
         }
-        // the two gripper values come back exactly
-        let g = tok.decode(&tok.encode(&[0.0, 0.0, 0.0, -1.0]).unwrap()).unwrap()[3];
-        if binning == Binning::Quantile {
-            assert_eq!(g, -1.0);
+        // the gripper's two values come back exactly in both binnings: each
+        // sits in a bin that holds only it, and a bin decodes to its mean
+        // (a midpoint decoder fails this)
+        for g in [-1.0f32, 1.0] {
+            let back = tok.decode(&tok.encode(&[0.0, 0.0, 0.0, g]).unwrap()).unwrap()[3];
+            assert_eq!(back, g, "{binning:?}: gripper {g}");
         }
     }
 }

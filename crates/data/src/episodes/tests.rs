@@ -7,6 +7,7 @@ fn spec() -> DatasetSpec {
         camera: "corner2".into(),
         tasks: vec!["a".into(), "b".into()],
         action_dims: 2,
+        proprio_dims: 3,
         settings: serde_json::json!({"noise": 0.0}),
     }
 }
@@ -20,6 +21,7 @@ fn episode(task: &str, slot: u32, len: usize) -> Episode {
         success: true,
         frames: (0..(len + 1) * 4 * 4 * 3).map(|i| (i as u32 * 7 + slot) as u8).collect(),
         actions: (0..len * 2).map(|i| i as f32 * 0.1 - slot as f32).collect(),
+        proprio: (0..(len + 1) * 3).map(|i| i as f32 * 0.01 + slot as f32).collect(),
     }
 }
 
@@ -46,6 +48,7 @@ fn round_trip_across_shards() {
         let v = ds.episode(i).unwrap();
         assert_eq!(v.frames, e.frames, "episode {i} frames");
         assert_eq!(v.actions, e.actions, "episode {i} actions");
+        assert_eq!(v.proprio, e.proprio, "episode {i} proprioception, one row per frame");
         assert_eq!(v.record.task, e.task);
         assert_eq!(v.record.seed, e.seed);
     }
@@ -83,6 +86,16 @@ fn interrupted_writer_leaves_an_incomplete_dataset_that_resumes() {
 }
 
 #[test]
+fn a_spec_without_proprioception_reads_and_writes_as_before_it_existed() {
+    let mut s = spec();
+    s.proprio_dims = 0;
+    let json = serde_json::to_value(&s).unwrap();
+    assert!(json.get("proprio_dims").is_none(), "{json}");
+    let back: DatasetSpec = serde_json::from_value(json).unwrap();
+    assert_eq!(back, s);
+}
+
+#[test]
 fn bad_folders_and_files_are_clear_errors() {
     let e = EpisodeDataset::open(Path::new("/no/such/dataset")).err().unwrap().to_string();
     assert!(e.contains("/no/such/dataset") && e.contains("no such folder"), "{e}");
@@ -116,6 +129,10 @@ fn episode_that_does_not_fit_the_spec_is_refused() {
     let mut e = episode("a", 0, 3);
     e.frames.pop();
     assert!(w.push(e).is_err());
+    let mut e = episode("a", 0, 3);
+    e.proprio.pop();
+    let err = w.push(e).unwrap_err().to_string();
+    assert!(err.contains("3 proprioceptive dims"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }
 
@@ -124,6 +141,7 @@ fn actionless_episodes_round_trip_and_read_frame_ranges() {
     let dir = tmp("actionless");
     let mut s = spec();
     s.action_dims = 0;
+    s.proprio_dims = 0;
     let mut w = EpisodeWriter::create_or_resume(&dir, s).unwrap();
     w.shard_episodes = usize::MAX;
     w.shard_bytes = 2 * 6 * 48; // two 6-frame episodes per shard
