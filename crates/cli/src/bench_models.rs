@@ -151,13 +151,14 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     let mut video_vs = nn::VarStore::new(dev);
     let video = vpdd_models::VideoDenoiser::new(&video_vs.root(), config, &codebook, 8);
     let action_vs = nn::VarStore::new(dev);
-    let action = vpdd_models::ActionDenoiser::new(&action_vs.root(), config, video.width(), 8, 0);
+    let proprio_dims = vpdd_policy::policy::meta_world_proprio_dims(config);
+    let action = vpdd_models::ActionDenoiser::new(&action_vs.root(), config, video.width(), 8, proprio_dims);
     let robot = vpdd_train::batches::Batch {
         history: history.shallow_clone(),
         future: future.shallow_clone(),
         language: lang.shallow_clone(),
         actions: Some(bins.shallow_clone()),
-        proprio: None,
+        proprio: (proprio_dims > 0).then(|| Tensor::randn([batch, proprio_dims], (Kind::Float, dev))),
     };
     let k: Vec<usize> = (0..batch as usize).map(|i| 1 + (i * 37) % d.timesteps()).collect();
     let timed = |vs: &nn::VarStore, loss: &dyn Fn() -> Tensor| -> Result<f64> {
@@ -193,6 +194,7 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     let mut policy = vpdd_policy::Policy::random(config, &["bench"])?;
     let clip = (config.data.clip_frames * config.data.frame_size * config.data.frame_size * 3) as usize;
     let history = vec![vec![128u8; clip]];
+    let state = vec![vec![0.0f32; policy.proprio_dims()]];
     for &steps in latency_steps {
         policy.steps = steps.min(config.diffusion.timesteps as usize);
         // The full sampler at the paper's sizes takes a minute per action: fewer repeats there.
@@ -200,7 +202,7 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
         let mut t = Vec::new();
         for rep in 0..=reps {
             let ms = time_ms(|| {
-                policy.act(&history, &[], &["bench"]).expect("a decision");
+                policy.act(&history, &state, &["bench"]).expect("a decision");
             });
             if rep > 0 {
                 t.push(ms);

@@ -416,25 +416,23 @@ impl EpisodeDataset {
         if dims == 0 {
             return Ok(Vec::new());
         }
-        let (path, map) = (shard_path(&self.dir, record.shard), self.shard(record.shard)?);
-        let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
-        let t = st.tensor("proprio").ok().filter(|a| a.dtype() == Dtype::F32).ok_or_else(|| invalid(&path, "lacks f32 `proprio`"))?;
-        let p0 = self.first_rows[index] * dims * 4;
-        let p1 = p0 + (record.length as usize + 1) * dims * 4;
-        let bytes = t.data().get(p0..p1).ok_or_else(|| invalid(&path, "its `proprio` is shorter than meta.json says"))?;
-        Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+        // One row per frame: it starts at the episode's first frame row.
+        self.f32_rows(record, "proprio", dims, self.first_rows[index], record.length as usize + 1)
     }
 
     /// The actions of episode `index`, `length × dims`, without its frames.
     pub fn actions(&self, index: usize) -> Result<Vec<f32>, DatasetError> {
         let record = self.record(index)?;
-        let dims = self.meta.spec.action_dims as usize;
+        self.f32_rows(record, "actions", self.meta.spec.action_dims as usize, record.offset as usize, record.length as usize)
+    }
+
+    /// Rows `first..first + rows` (of `width` values) of the f32 tensor `name` in `record`'s shard.
+    fn f32_rows(&self, record: &EpisodeRecord, name: &str, width: usize, first: usize, rows: usize) -> Result<Vec<f32>, DatasetError> {
         let (path, map) = (shard_path(&self.dir, record.shard), self.shard(record.shard)?);
         let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
-        let actions = st.tensor("actions").ok().filter(|a| a.dtype() == Dtype::F32).ok_or_else(|| invalid(&path, "lacks f32 `actions`"))?;
-        let a0 = record.offset as usize * dims * 4;
-        let a1 = a0 + record.length as usize * dims * 4;
-        let bytes = actions.data().get(a0..a1).ok_or_else(|| invalid(&path, "is shorter than meta.json says"))?;
+        let t = st.tensor(name).ok().filter(|t| t.dtype() == Dtype::F32).ok_or_else(|| invalid(&path, format!("lacks f32 `{name}`")))?;
+        let (b0, b1) = (first * width * 4, (first + rows) * width * 4);
+        let bytes = t.data().get(b0..b1).ok_or_else(|| invalid(&path, format!("its `{name}` is shorter than meta.json says")))?;
         Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
     }
 

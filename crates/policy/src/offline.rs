@@ -92,6 +92,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
     let (fb, f) = ((size * size * 3) as usize, c.data.clip_frames as usize);
     let gap = c.data.future_gap as usize;
     let dims = c.action_dims() as usize;
+    let p_dims = policy.proprio_dims();
     let mut tasks = Vec::new();
     let mut strips = Vec::new();
     for task in ds.task_stats().iter().map(|s| &s.task) {
@@ -102,7 +103,6 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
         let mut strip_rows = Vec::new();
         for chunk in probes.chunks(batch) {
             let (mut histories, mut futures, mut experts, mut proprio) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-            let p_dims = policy.proprio_dims();
             for p in chunk {
                 let ep = ds.episode(p.episode)?;
                 let n = ep.frames.len() / fb;

@@ -178,6 +178,16 @@ pub fn predict_future(video: &VideoDenoiser, config: &Config, history: &Tensor, 
     })
 }
 
+/// Proprioceptive values a p_θ2 of `config` takes in Meta-World (0 when
+/// `action_model.proprio` is off).
+pub fn meta_world_proprio_dims(config: &Config) -> i64 {
+    if config.action_model.proprio {
+        vpdd_sim::PROPRIO_DIMS as i64
+    } else {
+        0
+    }
+}
+
 impl Policy {
     /// A policy of randomly initialised networks at `config`'s sizes, with
     /// uniform action bins over [-1, 1] and a fixed embedding for each of
@@ -199,8 +209,7 @@ impl Policy {
         let video_vs = nn::VarStore::new(dev);
         let video = VideoDenoiser::new(&video_vs.root(), config, &codebook, dim);
         let action_vs = nn::VarStore::new(dev);
-        let proprio_dims = if config.action_model.proprio { vpdd_sim::PROPRIO_DIMS as i64 } else { 0 };
-        let action = ActionDenoiser::new(&action_vs.root(), config, video.width(), dim, proprio_dims);
+        let action = ActionDenoiser::new(&action_vs.root(), config, video.width(), dim, meta_world_proprio_dims(config));
         let d = config.actions.dims as usize;
         let range: Vec<f32> = [vec![-1.0f32; d], vec![1.0f32; d]].concat();
         let tokenizer = ActionTokenizer::fit(

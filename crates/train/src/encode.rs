@@ -93,6 +93,8 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
     }
     let layout = ClipLayout { clip_frames: data.clip_frames, stride: opts.stride, pad_start: opts.pad_start };
     let tokenizer = fit_actions(opts, &ds)?;
+    // Proprioception goes with the actions: the state at each step's frame.
+    let proprio_dims = if tokenizer.is_some() { ds.meta.spec.proprio_dims } else { 0 };
     let grid = vqvae.config.token_grid();
     let meta = TokenMeta {
         schema: TOKEN_SCHEMA,
@@ -105,8 +107,7 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
         frame_size: data.frame_size,
         action_dims: ds.meta.spec.action_dims,
         action_bins: tokenizer.as_ref().map_or(0, |t| t.vocab_size() as u32),
-        // Proprioception goes with the actions: the state at each step's frame.
-        proprio_dims: if tokenizer.is_some() { ds.meta.spec.proprio_dims } else { 0 },
+        proprio_dims,
         episodes: vec![],
         shards: 0,
     };
@@ -123,10 +124,8 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
             Some(t) => t.encode_episode(&EpisodeActions { name: &ep.record.task, actions: &ep.actions })?,
             None => Vec::new(),
         };
-        let steps = if tokenizer.is_some() { ep.record.length as usize } else { 0 };
-        let proprio_dims = if tokenizer.is_some() { ds.meta.spec.proprio_dims as usize } else { 0 };
-        // Frame s is what the robot saw before action s: its first `steps` rows.
-        let proprio = ep.proprio[..steps * proprio_dims].to_vec();
+        // Frame s is what the robot saw before action s: a row per action step.
+        let proprio = ep.proprio[..ep.record.length as usize * proprio_dims as usize].to_vec();
         writer.push(TokenEpisodeData {
             task: ep.record.task.clone(),
             instruction: ep.record.instruction.clone(),
