@@ -206,6 +206,44 @@ pub struct TrainConfig {
     pub ema: f64,
     pub grad_clip: f64,
     pub checkpoint_every: u64,
+    /// How the learning rate moves over the steps (constant: the paper).
+    #[serde(default, skip_serializing_if = "LrSchedule::is_constant")]
+    pub lr_schedule: LrSchedule,
+    /// Steps over which the learning rate rises linearly from lr/warmup to lr.
+    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    pub warmup_steps: u64,
+}
+
+fn is_zero_u64(v: &u64) -> bool {
+    *v == 0
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    #[default]
+    Constant,
+    /// Half a cosine from lr down to 0 at the last step: the large early
+    /// steps explore, the small late ones settle (what EMA alone only smooths).
+    Cosine,
+}
+
+impl LrSchedule {
+    pub fn is_constant(&self) -> bool {
+        *self == LrSchedule::Constant
+    }
+}
+
+impl TrainConfig {
+    /// The learning rate of optimiser step `step` (0-based) of `steps`.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        let warm = if self.warmup_steps > 0 { ((step + 1) as f64 / self.warmup_steps as f64).min(1.0) } else { 1.0 };
+        let shape = match self.lr_schedule {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::Cosine => 0.5 * (1.0 + (std::f64::consts::PI * step.min(self.steps) as f64 / self.steps.max(1) as f64).cos()),
+        };
+        self.lr * warm * shape
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -114,3 +114,36 @@ fn view_crop_and_action_execution_are_checked() {
         (1.0, ActionDecoding::Sample, 1, false)
     );
 }
+
+#[test]
+fn learning_rate_schedules_follow_their_formulas() {
+    let base = TrainConfig {
+        batch_size: 1,
+        lr: 1e-3,
+        steps: 100,
+        ema: 0.0,
+        grad_clip: 1.0,
+        checkpoint_every: 1,
+        lr_schedule: LrSchedule::Constant,
+        warmup_steps: 0,
+    };
+    assert_eq!([base.lr_at(0), base.lr_at(99)], [1e-3, 1e-3]);
+    let cosine = TrainConfig { lr_schedule: LrSchedule::Cosine, ..base.clone() };
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+    assert!(close(cosine.lr_at(0), 1e-3));
+    assert!(close(cosine.lr_at(50), 0.5e-3), "half way is half the rate");
+    assert!(close(cosine.lr_at(25), 1e-3 * (0.5 + 0.5 * std::f64::consts::FRAC_1_SQRT_2)));
+    assert!(cosine.lr_at(99) < 1e-6 && cosine.lr_at(99) > 0.0, "the last step is near, not at, zero");
+    let warm = TrainConfig { warmup_steps: 10, ..cosine.clone() };
+    assert!(close(warm.lr_at(0), cosine.lr_at(0) / 10.0));
+    assert!(close(warm.lr_at(4), cosine.lr_at(4) / 2.0));
+    assert!(close(warm.lr_at(9), cosine.lr_at(9)), "the ramp ends at step warmup_steps");
+    // in the TOML, validated, and absent from configs written before it existed
+    let c = Config::from_toml_str(&tiny_with("[finetune]\n", "[finetune]\nlr_schedule = \"cosine\"\nwarmup_steps = 50\n"), "x").unwrap();
+    assert_eq!((c.finetune.lr_schedule, c.finetune.warmup_steps), (LrSchedule::Cosine, 50));
+    assert_eq!(Config::from_toml_str(tiny_text(), "x").unwrap().pretrain.lr_schedule, LrSchedule::Constant);
+    let e = err_of(&tiny_with("[finetune]\n", "[finetune]\nwarmup_steps = 99999\n"));
+    assert!(e.contains("finetune.warmup_steps") && e.contains("finetune.steps"), "{e}");
+    let e = err_of(&tiny_with("[finetune]\n", "[finetune]\nlr_schedule = \"linear\"\n"));
+    assert!(e.contains("lr_schedule") && e.contains("linear"), "{e}");
+}

@@ -75,7 +75,7 @@ pub fn finetune_inputs(
     let mut inputs = json!({
         "action_model": config.action_model, "actions": config.actions, "video_model_inputs": video_inputs,
         "tokens": token_hashes, "action_tokenizer": tokenizer,
-        "train": { "batch_size": f.batch_size, "lr": f.lr, "ema": f.ema, "grad_clip": f.grad_clip }, "seed": config.seed,
+        "train": crate::stage::train_inputs(f), "seed": config.seed,
     });
     // Only when used, so that checkpoints made before proprioception existed still match.
     if proprio_dims > 0 {

@@ -32,7 +32,7 @@ pub fn pretrain_inputs(config: &Config, vqvae_hash: &str, token_hashes: &[String
         "video_model": config.video_model, "grid": config.token_grid(), "diffusion": config.diffusion,
         "vocab": config.vocab(), "future_gap": config.data.future_gap, "vqvae": vqvae_hash, "tokens": token_hashes,
         "language": { "encoder": instructions.encoder, "dim": instructions.dim },
-        "train": { "batch_size": p.batch_size, "lr": p.lr, "ema": p.ema, "grad_clip": p.grad_clip }, "seed": config.seed,
+        "train": crate::stage::train_inputs(p), "seed": config.seed,
     })
 }
 

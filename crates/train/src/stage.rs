@@ -59,6 +59,20 @@ fn drop_rows_after(jsonl: &Path, step: u64) -> Result<()> {
     Ok(vpdd_data::atomic::write(jsonl, kept.as_bytes())?)
 }
 
+/// The training settings a checkpoint depends on, as recorded in its inputs
+/// (a resumed run must use the same). The schedule is named only when it is
+/// not the default, so that checkpoints made before it existed still match.
+pub fn train_inputs(t: &TrainConfig) -> serde_json::Value {
+    let mut v = serde_json::json!({ "batch_size": t.batch_size, "lr": t.lr, "ema": t.ema, "grad_clip": t.grad_clip });
+    if !t.lr_schedule.is_constant() {
+        v["lr_schedule"] = serde_json::json!(t.lr_schedule);
+    }
+    if t.warmup_steps > 0 {
+        v["warmup_steps"] = serde_json::json!(t.warmup_steps);
+    }
+    v
+}
+
 pub struct StageTrainer {
     pub out: PathBuf,
     pub step: u64,
@@ -177,6 +191,8 @@ impl StageTrainer {
         self.opt.zero_grad();
         loss.backward();
         let norm = self.clip_gradients();
+        let lr = self.settings.lr_at(self.step);
+        self.opt.set_lr(lr);
         self.opt.step();
         tch::no_grad(|| {
             let d = self.settings.ema;
@@ -189,6 +205,7 @@ impl StageTrainer {
         metrics.insert("step".into(), self.step.into());
         metrics.insert("loss".into(), value.into());
         metrics.insert("grad_norm".into(), norm.into());
+        metrics.insert("lr".into(), lr.into());
         writeln!(self.log, "{}", serde_json::Value::Object(metrics))?;
         self.bar.set_message(format!("loss {value:.4}"));
         self.bar.set_position(self.step);
