@@ -143,6 +143,9 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     }
     let pad = zero_action_bins(&tokenizer)?;
     let proprio_dims = proprio_dims_of(c, &datasets)?;
+    // The initial weights follow from the seed alone, so a run is reproducible
+    // and a resumed run continues the one it resumes.
+    tch::manual_seed(c.seed as i64);
     let mut vs = nn::VarStore::new(dev);
     let model = ActionDenoiser::new(&vs.root(), c, video.width(), opts.instructions.dim, proprio_dims as i64);
     if proprio_dims > 0 {
@@ -187,7 +190,7 @@ pub fn load_action_model(
     let proprio_dims = state.inputs["proprio_dims"].as_i64().unwrap_or(0);
     let mut vs = nn::VarStore::new(device);
     let model = ActionDenoiser::new(&vs.root(), config, video_width, dim, proprio_dims);
-    vpdd_models::checkpoint::load(&mut vs, &dir.join(if ema { EMA_FILE } else { MODEL_FILE }))?;
+    vpdd_models::checkpoint::load(&mut vs, &crate::stage::stage_file(dir, &state, if ema { EMA_FILE } else { MODEL_FILE }))?;
     vs.freeze();
     let tokenizer = ActionTokenizer::load(&dir.join("actions.json"))?;
     Ok((vs, model, tokenizer, state.inputs))

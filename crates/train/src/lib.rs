@@ -1,6 +1,7 @@
 //! The training loops, one per stage: each streams its data, logs JSONL
 //! metrics, writes atomic checkpoints and resumes from the last one.
 
+pub mod adam;
 pub mod batches;
 pub mod curves;
 pub mod encode;

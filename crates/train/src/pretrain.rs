@@ -93,6 +93,9 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
         bail!("the token datasets hold no clip");
     }
     let dev = codebook.device();
+    // The initial weights follow from the seed alone, so a run is reproducible
+    // and a resumed run continues the one it resumes.
+    tch::manual_seed(c.seed as i64);
     let mut vs = nn::VarStore::new(dev);
     let model = VideoDenoiser::new(&vs.root(), c, codebook, opts.instructions.dim);
     let inputs = pretrain_inputs(c, vqvae_hash, &token_hashes(&opts.tokens)?, &opts.instructions);
@@ -130,7 +133,7 @@ pub fn load_video_model(
     let j = config.vqvae.codebook_size as i64;
     let zeros = Tensor::zeros([j, config.vqvae.code_dim as i64], (Kind::Float, device));
     let model = VideoDenoiser::new(&vs.root(), config, &zeros, dim);
-    let file = if ema { dir.join(EMA_FILE) } else { dir.join(crate::stage::MODEL_FILE) };
+    let file = crate::stage::stage_file(dir, &state, if ema { EMA_FILE } else { crate::stage::MODEL_FILE });
     vpdd_models::checkpoint::load(&mut vs, &file)?;
     vs.freeze();
     Ok((vs, model, state.inputs))

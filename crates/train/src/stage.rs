@@ -3,18 +3,29 @@
 //! JSONL metrics with a PNG curve, atomic checkpoints and an exact resume.
 //!
 //! A stage folder holds `model.safetensors` (the trained weights),
-//! `ema.safetensors` (their EMA, what the policy uses), `state.json` (step,
-//! the k-sampler's statistics, the inputs the stage was started with),
+//! `ema.safetensors` (their EMA, what the policy uses),
+//! `optimizer.safetensors` (Adam's moments), `state.json` (step, the
+//! k-sampler's statistics, the inputs the stage was started with),
 //! `metrics.jsonl` and `curves.png`. Each step draws its batch from a
 //! generator seeded with (seed, step), so a resumed run sees the data a
-//! straight run would have seen.
+//! straight run would have seen, and with the moments restored it takes
+//! the same steps bit for bit.
+//!
+//! A checkpoint's tensor files are first written as `NAME.next-STEP`; the
+//! atomic write of `state.json` commits them, and they are then renamed into
+//! place. A run that resumes finishes an interrupted commit or discards an
+//! uncommitted one, and a reader ([`stage_file`]) takes the committed step's
+//! file wherever it is, so the weights, the EMA, the moments and the state
+//! always belong to the same step.
 
+use crate::adam::Adam;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::Tensor;
 use vpdd_config::{DiffusionConfig, TrainConfig};
 use vpdd_diffusion::TimestepSampler;
@@ -23,6 +34,8 @@ use vpdd_models::checkpoint::{self, named_variables};
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const EMA_FILE: &str = "ema.safetensors";
 pub const STATE_FILE: &str = "state.json";
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+const PENDING: &str = ".next-";
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct StageState {
@@ -36,10 +49,42 @@ pub struct StageState {
     pub sampler_counts: Vec<u64>,
 }
 
+/// The committed state of the stage in `dir` (read only: a stage folder may
+/// be read while its run is writing it).
 pub fn read_state(dir: &Path) -> Result<StageState> {
     let path = dir.join(STATE_FILE);
     let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no checkpoint of a training stage there", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: not a stage state", path.display()))
+}
+
+/// Where `file` (e.g. [`EMA_FILE`]) of the committed `state` in `dir` is:
+/// still under its pending name when the run was killed between committing
+/// the state and renaming the files.
+pub fn stage_file(dir: &Path, state: &StageState, file: &str) -> PathBuf {
+    let pending = dir.join(format!("{file}{PENDING}{}", state.step));
+    if pending.is_file() {
+        pending
+    } else {
+        dir.join(file)
+    }
+}
+
+/// Renames the pending files of step `committed` into place and removes
+/// those of any other step (written by a run killed before it committed them).
+fn finish_commit(dir: &Path, committed: u64) -> Result<()> {
+    for entry in std::fs::read_dir(dir).with_context(|| format!("{}: unreadable", dir.display()))? {
+        let path = entry?.path();
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let Some((file, step)) = name.rsplit_once(PENDING) else { continue };
+        let Ok(step) = step.parse::<u64>() else { continue };
+        if step == committed {
+            std::fs::rename(&path, dir.join(file))
+                .with_context(|| format!("{}: cannot complete the checkpoint of step {step}", path.display()))?;
+        } else {
+            std::fs::remove_file(&path).with_context(|| format!("{}: cannot discard an uncommitted checkpoint", path.display()))?;
+        }
+    }
+    Ok(())
 }
 
 /// A stage's output is done when its state says it reached its total with these inputs.
@@ -78,7 +123,7 @@ pub struct StageTrainer {
     pub step: u64,
     pub total: u64,
     pub sampler: TimestepSampler,
-    opt: nn::Optimizer,
+    opt: Adam,
     ema: Vec<(String, Tensor)>,
     params: Vec<(String, Tensor)>,
     settings: TrainConfig,
@@ -106,12 +151,13 @@ impl StageTrainer {
         let mut sampler = TimestepSampler::new(timesteps, diffusion.importance_warmup as u64);
         let mut step = 0;
         let state_path = out.join(STATE_FILE);
-        let mut ema_file = None;
+        let mut resumed_from = None;
         if state_path.exists() {
             if !resume {
                 bail!("{} already holds a {name} checkpoint; pass --resume to continue it or choose another --out", out.display());
             }
             let state = read_state(out)?;
+            finish_commit(out, state.step)?;
             if state.stage != name || state.inputs != inputs {
                 bail!(
                     "the {} checkpoint in {} was made from other inputs ({}); it cannot be resumed with these ({})",
@@ -127,17 +173,23 @@ impl StageTrainer {
                 sampler.counts = state.sampler_counts;
             }
             step = state.step;
-            ema_file = Some(out.join(EMA_FILE));
+            resumed_from = Some(out);
             drop_rows_after(&out.join("metrics.jsonl"), step)?;
         }
         std::fs::create_dir_all(out)?;
         let params = named_variables(vs);
-        let ema: Vec<(String, Tensor)> = match ema_file {
-            Some(path) => {
-                let loaded: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&path)
-                    .with_context(|| format!("{}: unreadable EMA weights", path.display()))?
-                    .into_iter()
-                    .collect();
+        let mut opt = Adam::new(&params);
+        let ema: Vec<(String, Tensor)> = match resumed_from {
+            Some(dir) => {
+                let optimizer = dir.join(OPTIMIZER_FILE);
+                if optimizer.is_file() {
+                    opt.load_state(read_tensors(&optimizer)?)
+                        .with_context(|| format!("{}: not this model's optimizer", optimizer.display()))?;
+                } else {
+                    eprintln!("{}: no optimizer state (a checkpoint of an older vpdd); Adam's moments restart", dir.display());
+                }
+                let path = dir.join(EMA_FILE);
+                let loaded = read_tensors(&path)?;
                 params
                     .iter()
                     .map(|(n, p)| {
@@ -149,9 +201,6 @@ impl StageTrainer {
             }
             None => params.iter().map(|(n, p)| (n.clone(), p.detach().copy())).collect(),
         };
-        let mut opt = nn::Adam::default().build(vs, settings.lr)?;
-        // Adam's moments are not saved (tch does not expose them): a resumed run restarts them.
-        opt.set_lr(settings.lr);
         let log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("metrics.jsonl"))?;
         let total = settings.steps;
         let bar = if progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
@@ -188,12 +237,22 @@ impl StageTrainer {
     /// One optimiser step on `loss`: backward, clip, Adam, EMA; logs
     /// `metrics` (plus step, loss, grad norm) and checkpoints when due.
     pub fn update(&mut self, loss: &Tensor, mut metrics: serde_json::Map<String, serde_json::Value>) -> Result<f64> {
+        let value = loss.double_value(&[]);
+        if !value.is_finite() {
+            bail!("{}: the loss is {value} at step {}; stopped, the checkpoint of an earlier step is kept", self.name, self.step + 1);
+        }
         self.opt.zero_grad();
         loss.backward();
         let norm = self.clip_gradients();
+        if !norm.is_finite() {
+            bail!(
+                "{}: the gradient norm is {norm} at step {}; stopped, the checkpoint of an earlier step is kept",
+                self.name,
+                self.step + 1
+            );
+        }
         let lr = self.settings.lr_at(self.step);
-        self.opt.set_lr(lr);
-        self.opt.step();
+        self.opt.step(lr);
         tch::no_grad(|| {
             let d = self.settings.ema;
             for ((_, e), (_, p)) in self.ema.iter_mut().zip(&self.params) {
@@ -201,7 +260,6 @@ impl StageTrainer {
             }
         });
         self.step += 1;
-        let value = loss.double_value(&[]);
         metrics.insert("step".into(), self.step.into());
         metrics.insert("loss".into(), value.into());
         metrics.insert("grad_norm".into(), norm.into());
@@ -244,8 +302,10 @@ impl StageTrainer {
     }
 
     fn checkpoint(&self) -> Result<()> {
-        checkpoint::save_tensors(&self.params, &self.out.join(MODEL_FILE))?;
-        checkpoint::save_tensors(&self.ema, &self.out.join(EMA_FILE))?;
+        let pending = |file: &str| self.out.join(format!("{file}{PENDING}{}", self.step));
+        checkpoint::save_tensors(&self.params, &pending(MODEL_FILE))?;
+        checkpoint::save_tensors(&self.ema, &pending(EMA_FILE))?;
+        checkpoint::save_tensors(&self.opt.state(), &pending(OPTIMIZER_FILE))?;
         let state = StageState {
             stage: self.name.clone(),
             step: self.step,
@@ -255,6 +315,7 @@ impl StageTrainer {
             sampler_counts: self.sampler.counts.clone(),
         };
         vpdd_data::atomic::write(&self.out.join(STATE_FILE), serde_json::to_string_pretty(&state)?.as_bytes())?;
+        finish_commit(&self.out, self.step)?;
         crate::curves::plot_metrics(
             &self.out.join("metrics.jsonl"),
             &self.out.join("curves.png"),
@@ -287,5 +348,37 @@ pub fn masked_accuracy(logits: &Tensor, target: &Tensor, x_k: &Tensor, mask_id: 
         0.0
     } else {
         right.sum(tch::Kind::Float).double_value(&[]) / n
+    }
+}
+
+fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    Ok(Tensor::read_safetensors(path).with_context(|| format!("{}: unreadable tensors", path.display()))?.into_iter().collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A NaN loss stops training with an error naming it, and the checkpoint
+    /// on disk stays the last good one.
+    #[test]
+    fn a_non_finite_loss_stops_training_and_keeps_the_last_checkpoint() {
+        let out = std::env::temp_dir().join(format!("vpdd-stage-nan-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let c = vpdd_config::Config::preset("tiny").unwrap();
+        let settings = TrainConfig { steps: 10, checkpoint_every: 1, ..c.finetune.clone() };
+        let mut vs = nn::VarStore::new(tch::Device::Cpu);
+        let w = vs.root().var("w", &[3], nn::Init::Const(1.0));
+        let mut t = StageTrainer::start("test", &mut vs, &out, &settings, serde_json::json!({}), &c.diffusion, false, false).unwrap();
+        t.update(&(&w * &w).sum(tch::Kind::Float), serde_json::Map::new()).unwrap();
+        let good = std::fs::read(out.join(MODEL_FILE)).unwrap();
+        for bad in [f64::NAN, f64::INFINITY] {
+            let e = t.update(&((&w * &w).sum(tch::Kind::Float) * bad), serde_json::Map::new()).unwrap_err().to_string();
+            assert!(e.contains("the loss is") && e.contains("at step 2") && e.contains("checkpoint of an earlier step is kept"), "{e}");
+        }
+        assert_eq!(std::fs::read(out.join(MODEL_FILE)).unwrap(), good, "the checkpoint of step 1 was overwritten");
+        assert_eq!(read_state(&out).unwrap().step, 1);
+        assert!(Vec::<f32>::try_from(&w.detach()).unwrap().iter().all(|v| v.is_finite()), "the weights took the bad step");
+        std::fs::remove_dir_all(out).unwrap();
     }
 }

@@ -336,3 +336,117 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
         std::fs::remove_dir_all(d).unwrap();
     }
 }
+
+/// The stage run that [`a_killed_and_resumed_stage_equals_one_run_bit_for_bit`]
+/// kills: started by it in a child process of this test binary (with
+/// `VPDD_RESUME_CHILD` naming its folder), never on its own.
+#[test]
+#[ignore = "a child process of a_killed_and_resumed_stage_equals_one_run_bit_for_bit"]
+fn killed_stage_child() {
+    let dir = PathBuf::from(std::env::var("VPDD_RESUME_CHILD").expect("run by its parent test"));
+    let stage = std::env::var("VPDD_RESUME_STAGE").unwrap();
+    run_resume_stage(&dir, &stage, &dir.join(format!("{stage}-killed")), false);
+}
+
+const RESUME_STEPS: u64 = 60;
+
+/// Trains `stage` of the resume test in `out` on the folder's tokens (and, for
+/// fine-tuning, its reference p_θ1), one thread, a checkpoint every 4 steps.
+fn run_resume_stage(dir: &Path, stage: &str, out: &Path, resume: bool) {
+    tch::set_num_threads(1);
+    let mut c = small_diffusion_config();
+    c.action_model.proprio = true;
+    for t in [&mut c.pretrain, &mut c.finetune] {
+        t.steps = RESUME_STEPS;
+        t.checkpoint_every = 4;
+        t.lr_schedule = vpdd_config::LrSchedule::Cosine;
+        t.warmup_steps = 5;
+    }
+    let tokens = vec![dir.join("tokens")];
+    if stage == "pretrain" {
+        let cb = Tensor::read_safetensors(dir.join("codebook.safetensors")).unwrap().remove(0).1;
+        let opts = PretrainOptions { tokens, out: out.into(), config: c, instructions: instructions(8), resume, progress: false };
+        pretrain_on(&opts, &cb, "vq1", Path::new("vq")).unwrap();
+    } else {
+        let video_model = dir.join("pretrain-straight");
+        finetune(&FinetuneOptions {
+            tokens,
+            video_model,
+            out: out.into(),
+            config: c,
+            instructions: instructions(8),
+            resume,
+            progress: false,
+        })
+        .unwrap();
+    }
+}
+
+fn tensors_of(path: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut named = Tensor::read_safetensors(path).unwrap();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named
+        .into_iter()
+        .map(|(n, t)| {
+            let t = t.contiguous();
+            let mut bytes = vec![0u8; t.numel() * t.kind().elt_size_in_bytes()];
+            t.copy_data_u8(&mut bytes, t.numel());
+            (n, bytes)
+        })
+        .collect()
+}
+
+/// Both diffusion stages: a run SIGKILLed part way and resumed from its last
+/// checkpoint ends with the weights, EMA and Adam moments of a run that was
+/// never interrupted, bit for bit, and logs each step once.
+#[test]
+fn a_killed_and_resumed_stage_equals_one_run_bit_for_bit() {
+    let dir = tmp("resume");
+    let c = small_diffusion_config();
+    std::fs::create_dir_all(&dir).unwrap();
+    token_dataset(&dir.join("tokens"), &c, "vq1");
+    tch::manual_seed(3);
+    Tensor::write_safetensors(&[("codebook", codebook(&c))], dir.join("codebook.safetensors")).unwrap();
+    for stage in ["pretrain", "finetune"] {
+        let straight = dir.join(format!("{stage}-straight"));
+        run_resume_stage(&dir, stage, &straight, false);
+        let killed = dir.join(format!("{stage}-killed"));
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "killed_stage_child", "--ignored", "--nocapture"])
+            .env("VPDD_RESUME_CHILD", &dir)
+            .env("VPDD_RESUME_STAGE", stage)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        // SIGKILL once a few checkpoints are down, wherever the run is then.
+        let started = std::time::Instant::now();
+        while vpdd_train::stage::read_state(&killed).map_or(true, |s| s.step < 8) {
+            assert!(started.elapsed().as_secs() < 300, "{stage}: the child run wrote no checkpoint");
+            assert!(child.try_wait().unwrap().is_none(), "{stage}: the child run ended before it was killed");
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+        let at_kill = vpdd_train::stage::read_state(&killed).unwrap().step;
+        assert!(at_kill < RESUME_STEPS, "{stage}: the run was killed after its end (step {at_kill}); the test saw no resume");
+        run_resume_stage(&dir, stage, &killed, true);
+        for file in ["model.safetensors", "ema.safetensors", "optimizer.safetensors"] {
+            let (a, b) = (tensors_of(&straight.join(file)), tensors_of(&killed.join(file)));
+            assert_eq!(a.len(), b.len(), "{stage} {file}");
+            for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
+                assert_eq!(na, nb);
+                assert!(ta == tb, "{stage} {file}: {na} differs after the kill at step {at_kill} and the resume");
+            }
+        }
+        assert_eq!(steps_logged(&killed), (1..=RESUME_STEPS).collect::<Vec<_>>(), "{stage}: each step logged once");
+        let leftovers: Vec<_> = std::fs::read_dir(&killed)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains(".next-") || n.ends_with(".tmp"))
+            .collect();
+        assert!(leftovers.is_empty(), "{stage}: {leftovers:?} left behind");
+        eprintln!("{stage}: killed at step {at_kill} of {RESUME_STEPS}, resumed bit for bit");
+    }
+    std::fs::remove_dir_all(dir).unwrap();
+}
