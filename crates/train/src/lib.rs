@@ -3,6 +3,7 @@
 
 pub mod adam;
 pub mod batches;
+pub mod commit;
 pub mod curves;
 pub mod encode;
 pub mod finetune;

@@ -19,10 +19,10 @@
 //! always belong to the same step.
 
 use crate::adam::Adam;
+use crate::commit;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::nn;
@@ -35,7 +35,6 @@ pub const MODEL_FILE: &str = "model.safetensors";
 pub const EMA_FILE: &str = "ema.safetensors";
 pub const STATE_FILE: &str = "state.json";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
-const PENDING: &str = ".next-";
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct StageState {
@@ -61,47 +60,12 @@ pub fn read_state(dir: &Path) -> Result<StageState> {
 /// still under its pending name when the run was killed between committing
 /// the state and renaming the files.
 pub fn stage_file(dir: &Path, state: &StageState, file: &str) -> PathBuf {
-    let pending = dir.join(format!("{file}{PENDING}{}", state.step));
-    if pending.is_file() {
-        pending
-    } else {
-        dir.join(file)
-    }
-}
-
-/// Renames the pending files of step `committed` into place and removes
-/// those of any other step (written by a run killed before it committed them).
-fn finish_commit(dir: &Path, committed: u64) -> Result<()> {
-    for entry in std::fs::read_dir(dir).with_context(|| format!("{}: unreadable", dir.display()))? {
-        let path = entry?.path();
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let Some((file, step)) = name.rsplit_once(PENDING) else { continue };
-        let Ok(step) = step.parse::<u64>() else { continue };
-        if step == committed {
-            std::fs::rename(&path, dir.join(file))
-                .with_context(|| format!("{}: cannot complete the checkpoint of step {step}", path.display()))?;
-        } else {
-            std::fs::remove_file(&path).with_context(|| format!("{}: cannot discard an uncommitted checkpoint", path.display()))?;
-        }
-    }
-    Ok(())
+    commit::committed_file(dir, state.step, file)
 }
 
 /// A stage's output is done when its state says it reached its total with these inputs.
 pub fn is_complete(dir: &Path, inputs: &serde_json::Value, total_steps: u64) -> bool {
     read_state(dir).map(|s| &s.inputs == inputs && s.step >= s.total_steps && s.total_steps == total_steps).unwrap_or(false)
-}
-
-/// Removes the metrics logged after `step` (by a run killed after its last
-/// checkpoint), so a resumed run's log has each step once.
-fn drop_rows_after(jsonl: &Path, step: u64) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(jsonl) else { return Ok(()) };
-    let kept: String = text
-        .lines()
-        .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step))
-        .map(|l| format!("{l}\n"))
-        .collect();
-    Ok(vpdd_data::atomic::write(jsonl, kept.as_bytes())?)
 }
 
 /// The training settings a checkpoint depends on, as recorded in its inputs
@@ -157,7 +121,7 @@ impl StageTrainer {
                 bail!("{} already holds a {name} checkpoint; pass --resume to continue it or choose another --out", out.display());
             }
             let state = read_state(out)?;
-            finish_commit(out, state.step)?;
+            commit::finish(out, state.step)?;
             if state.stage != name || state.inputs != inputs {
                 bail!(
                     "the {} checkpoint in {} was made from other inputs ({}); it cannot be resumed with these ({})",
@@ -174,7 +138,7 @@ impl StageTrainer {
             }
             step = state.step;
             resumed_from = Some(out);
-            drop_rows_after(&out.join("metrics.jsonl"), step)?;
+            commit::drop_rows_after(&out.join("metrics.jsonl"), step)?;
         }
         std::fs::create_dir_all(out)?;
         let params = named_variables(vs);
@@ -183,13 +147,13 @@ impl StageTrainer {
             Some(dir) => {
                 let optimizer = dir.join(OPTIMIZER_FILE);
                 if optimizer.is_file() {
-                    opt.load_state(read_tensors(&optimizer)?)
+                    opt.load_state(commit::read_tensors(&optimizer)?)
                         .with_context(|| format!("{}: not this model's optimizer", optimizer.display()))?;
                 } else {
                     eprintln!("{}: no optimizer state (a checkpoint of an older vpdd); Adam's moments restart", dir.display());
                 }
                 let path = dir.join(EMA_FILE);
-                let loaded = read_tensors(&path)?;
+                let loaded = commit::read_tensors(&path)?;
                 params
                     .iter()
                     .map(|(n, p)| {
@@ -302,10 +266,9 @@ impl StageTrainer {
     }
 
     fn checkpoint(&self) -> Result<()> {
-        let pending = |file: &str| self.out.join(format!("{file}{PENDING}{}", self.step));
-        checkpoint::save_tensors(&self.params, &pending(MODEL_FILE))?;
-        checkpoint::save_tensors(&self.ema, &pending(EMA_FILE))?;
-        checkpoint::save_tensors(&self.opt.state(), &pending(OPTIMIZER_FILE))?;
+        commit::write_tensors(&self.out, MODEL_FILE, self.step, &self.params)?;
+        commit::write_tensors(&self.out, EMA_FILE, self.step, &self.ema)?;
+        commit::write_tensors(&self.out, OPTIMIZER_FILE, self.step, &self.opt.state())?;
         let state = StageState {
             stage: self.name.clone(),
             step: self.step,
@@ -314,8 +277,7 @@ impl StageTrainer {
             sampler_loss_sq: self.sampler.loss_sq.clone(),
             sampler_counts: self.sampler.counts.clone(),
         };
-        vpdd_data::atomic::write(&self.out.join(STATE_FILE), serde_json::to_string_pretty(&state)?.as_bytes())?;
-        finish_commit(&self.out, self.step)?;
+        commit::commit(&self.out, self.step, STATE_FILE, serde_json::to_string_pretty(&state)?.as_bytes())?;
         crate::curves::plot_metrics(
             &self.out.join("metrics.jsonl"),
             &self.out.join("curves.png"),
@@ -349,10 +311,6 @@ pub fn masked_accuracy(logits: &Tensor, target: &Tensor, x_k: &Tensor, mask_id: 
     } else {
         right.sum(tch::Kind::Float).double_value(&[]) / n
     }
-}
-
-fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
-    Ok(Tensor::read_safetensors(path).with_context(|| format!("{}: unreadable tensors", path.display()))?.into_iter().collect())
 }
 
 #[cfg(test)]

@@ -1,16 +1,20 @@
 //! `vpdd vqvae train`: the VQ-VAE on one or more clip datasets.
 
+use crate::adam::Adam;
+use crate::commit;
+use crate::stage::OPTIMIZER_FILE;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Kind, Tensor};
 use vpdd_config::{Config, DataConfig, VqVaeConfig};
 use vpdd_data::clips::{load_clip, split_clips, ClipRef};
 use vpdd_data::EpisodeDataset;
-use vpdd_models::vqvae::{device, load_checkpoint, save_checkpoint};
+use vpdd_models::checkpoint::named_variables;
+use vpdd_models::vqvae::{device, load_checkpoint};
 use vpdd_models::VqVae;
 
 #[derive(Debug, Clone)]
@@ -61,12 +65,19 @@ pub fn same_architecture(a: &VqVaeConfig, b: &VqVaeConfig) -> bool {
         == (b.codebook_size, b.code_dim, b.hidden, b.res_blocks, b.downsample)
 }
 
+const WEIGHTS_FILE: &str = "vqvae.safetensors";
+/// The checkpoint's record: its step and the config it was trained with.
+const META_FILE: &str = "vqvae.json";
+
+/// The committed weights of the checkpoint in `out`.
 pub fn weights_path(out: &Path) -> PathBuf {
-    out.join("vqvae.safetensors")
+    let step =
+        std::fs::read_to_string(meta_path(out)).ok().and_then(|t| serde_json::from_str::<VqVaeCheckpoint>(&t).ok()).map_or(0, |m| m.step);
+    commit::committed_file(out, step, WEIGHTS_FILE)
 }
 
 fn meta_path(out: &Path) -> PathBuf {
-    out.join("vqvae.json")
+    out.join(META_FILE)
 }
 
 /// A trained VQ-VAE loaded for encoding and decoding, with the hash of its weights file.
@@ -154,8 +165,11 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
 
     let dev = device(c);
     let mut vs = nn::VarStore::new(dev);
+    // The initial weights follow from the seed alone (see `stage`).
+    tch::manual_seed(c.seed as i64);
     let mut model = VqVae::new(&vs.root(), c);
     let mut step = 0;
+    let mut opt = Adam::new(&named_variables(&vs));
     if meta_path(&opts.out).exists() {
         if !opts.resume {
             bail!("{} already holds a VQ-VAE checkpoint; pass --resume to continue it or choose another --out", opts.out.display());
@@ -172,23 +186,29 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
                 opts.out.display()
             );
         }
+        commit::finish(&opts.out, meta.step)?;
         load_checkpoint(&mut vs, &weights_path(&opts.out))?;
-        // Adam's moments are not in the checkpoint (tch does not expose
-        // them), so a resumed run restarts them; weights, codebook EMA and
-        // the step count continue.
+        let optimizer = opts.out.join(OPTIMIZER_FILE);
+        if optimizer.is_file() {
+            opt.load_state(commit::read_tensors(&optimizer)?)
+                .with_context(|| format!("{}: not this model's optimizer", optimizer.display()))?;
+        } else {
+            eprintln!("{}: no optimizer state (a checkpoint of an older vpdd); Adam's moments restart", opts.out.display());
+        }
         step = meta.step;
+        commit::drop_rows_after(&opts.out.join("metrics.jsonl"), step)?;
     }
     std::fs::create_dir_all(&opts.out)?;
-    let mut opt = nn::Adam::default().build(&vs, c.vqvae.lr)?;
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("metrics.jsonl"))?;
     let total = c.vqvae.steps;
     let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("vqvae [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})")?.progress_chars("=> "));
     bar.set_position(step);
-    let save = |vs: &nn::VarStore, step: u64| -> Result<()> {
-        save_checkpoint(vs, &weights_path(&opts.out))?;
+    let save = |vs: &nn::VarStore, opt: &Adam, step: u64| -> Result<()> {
+        commit::write_tensors(&opts.out, WEIGHTS_FILE, step, &named_variables(vs))?;
+        commit::write_tensors(&opts.out, OPTIMIZER_FILE, step, &opt.state())?;
         let meta = VqVaeCheckpoint { step, data: c.data.clone(), vqvae: c.vqvae.clone() };
-        vpdd_data::atomic::write(&meta_path(&opts.out), serde_json::to_string_pretty(&meta)?.as_bytes())?;
+        commit::commit(&opts.out, step, META_FILE, serde_json::to_string_pretty(&meta)?.as_bytes())?;
         crate::curves::plot_metrics(
             &opts.out.join("metrics.jsonl"),
             &opts.out.join("curves.png"),
@@ -200,16 +220,24 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     let b = c.vqvae.batch_size as i64;
     let mut last = None;
     while step < total {
+        // Each step's draws from (seed, step), so a resumed run draws what a straight one would.
+        tch::manual_seed((c.seed.wrapping_mul(1_000_003) ^ step) as i64);
         let idx = Vec::<i64>::try_from(Tensor::randint(train.len() as i64, [b], (Kind::Int64, tch::Device::Cpu)))?;
         let picked: Vec<ClipRef> = idx.iter().map(|&i| train[i as usize]).collect();
         let x = batch(&datasets, &picked, frames, size)?.to_device(dev);
         let out = model.forward(&x, true)?;
-        opt.backward_step(&out.loss);
+        let loss = out.loss.double_value(&[]);
+        if !loss.is_finite() {
+            bail!("vqvae: the loss is {loss} at step {}; stopped, the checkpoint of an earlier step is kept", step + 1);
+        }
+        opt.zero_grad();
+        out.loss.backward();
+        opt.step(c.vqvae.lr);
         step += 1;
         let mse = out.mse.double_value(&[]);
         let mut m = Metrics {
             step,
-            loss: out.loss.double_value(&[]),
+            loss,
             mse,
             psnr: psnr(mse),
             perplexity: out.perplexity,
@@ -226,7 +254,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
         bar.set_message(format!("loss {:.4} psnr {:.1} dB", m.loss, m.psnr));
         bar.set_position(step);
         if step % opts.checkpoint_every == 0 || step == total {
-            save(&vs, step)?;
+            save(&vs, &opt, step)?;
         }
         last = Some(m);
     }

@@ -1,6 +1,8 @@
 //! p_θ1 and p_θ2 at tiny sizes: each overfits one batch, fine-tuning never
 //! changes p_θ1, and both stages checkpoint and resume their step count.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
@@ -344,8 +346,10 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
 #[ignore = "a child process of a_killed_and_resumed_stage_equals_one_run_bit_for_bit"]
 fn killed_stage_child() {
     let dir = PathBuf::from(std::env::var("VPDD_RESUME_CHILD").expect("run by its parent test"));
-    let stage = std::env::var("VPDD_RESUME_STAGE").unwrap();
-    run_resume_stage(&dir, &stage, &dir.join(format!("{stage}-killed")), false);
+    let (stage, run) = (std::env::var("VPDD_RESUME_STAGE").unwrap(), std::env::var("VPDD_RESUME_RUN").unwrap());
+    // the resumed run continues in the killed run's folder
+    let folder = if run == "straight" { "straight" } else { "killed" };
+    run_resume_stage(&dir, &stage, &dir.join(format!("{stage}-{folder}")), run == "resumed");
 }
 
 const RESUME_STEPS: u64 = 60;
@@ -382,20 +386,6 @@ fn run_resume_stage(dir: &Path, stage: &str, out: &Path, resume: bool) {
     }
 }
 
-fn tensors_of(path: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut named = Tensor::read_safetensors(path).unwrap();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    named
-        .into_iter()
-        .map(|(n, t)| {
-            let t = t.contiguous();
-            let mut bytes = vec![0u8; t.numel() * t.kind().elt_size_in_bytes()];
-            t.copy_data_u8(&mut bytes, t.numel());
-            (n, bytes)
-        })
-        .collect()
-}
-
 /// Both diffusion stages: a run SIGKILLed part way and resumed from its last
 /// checkpoint ends with the weights, EMA and Adam moments of a run that was
 /// never interrupted, bit for bit, and logs each step once.
@@ -408,44 +398,18 @@ fn a_killed_and_resumed_stage_equals_one_run_bit_for_bit() {
     tch::manual_seed(3);
     Tensor::write_safetensors(&[("codebook", codebook(&c))], dir.join("codebook.safetensors")).unwrap();
     for stage in ["pretrain", "finetune"] {
-        let straight = dir.join(format!("{stage}-straight"));
-        run_resume_stage(&dir, stage, &straight, false);
-        let killed = dir.join(format!("{stage}-killed"));
-        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "killed_stage_child", "--ignored", "--nocapture"])
-            .env("VPDD_RESUME_CHILD", &dir)
-            .env("VPDD_RESUME_STAGE", stage)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
-        // SIGKILL once a few checkpoints are down, wherever the run is then.
-        let started = std::time::Instant::now();
-        while vpdd_train::stage::read_state(&killed).map_or(true, |s| s.step < 8) {
-            assert!(started.elapsed().as_secs() < 300, "{stage}: the child run wrote no checkpoint");
-            assert!(child.try_wait().unwrap().is_none(), "{stage}: the child run ended before it was killed");
-            std::thread::sleep(std::time::Duration::from_millis(2));
-        }
-        child.kill().unwrap();
-        child.wait().unwrap();
-        let at_kill = vpdd_train::stage::read_state(&killed).unwrap().step;
-        assert!(at_kill < RESUME_STEPS, "{stage}: the run was killed after its end (step {at_kill}); the test saw no resume");
-        run_resume_stage(&dir, stage, &killed, true);
-        for file in ["model.safetensors", "ema.safetensors", "optimizer.safetensors"] {
-            let (a, b) = (tensors_of(&straight.join(file)), tensors_of(&killed.join(file)));
-            assert_eq!(a.len(), b.len(), "{stage} {file}");
-            for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
-                assert_eq!(na, nb);
-                assert!(ta == tb, "{stage} {file}: {na} differs after the kill at step {at_kill} and the resume");
-            }
-        }
+        let env = |run: &'static str| {
+            [("VPDD_RESUME_CHILD", dir.as_path()), ("VPDD_RESUME_STAGE", Path::new(stage)), ("VPDD_RESUME_RUN", Path::new(run))]
+        };
+        common::run_child("killed_stage_child", &env("straight"));
+        let (straight, killed) = (dir.join(format!("{stage}-straight")), dir.join(format!("{stage}-killed")));
+        let at_kill = common::kill_child_run("killed_stage_child", &env("killed"), 8, RESUME_STEPS, || {
+            vpdd_train::stage::read_state(&killed).ok().map(|s| s.step)
+        });
+        common::run_child("killed_stage_child", &env("resumed"));
+        common::assert_same_tensors(&straight, &killed, &["model.safetensors", "ema.safetensors", "optimizer.safetensors"], stage);
         assert_eq!(steps_logged(&killed), (1..=RESUME_STEPS).collect::<Vec<_>>(), "{stage}: each step logged once");
-        let leftovers: Vec<_> = std::fs::read_dir(&killed)
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .filter(|n| n.contains(".next-") || n.ends_with(".tmp"))
-            .collect();
-        assert!(leftovers.is_empty(), "{stage}: {leftovers:?} left behind");
+        common::assert_no_leftovers(&killed);
         eprintln!("{stage}: killed at step {at_kill} of {RESUME_STEPS}, resumed bit for bit");
     }
     std::fs::remove_dir_all(dir).unwrap();

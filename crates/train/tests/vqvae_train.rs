@@ -1,6 +1,8 @@
 //! `train_vqvae` on a small synthetic clip dataset: the loss falls, the
 //! checkpoint is written, and a resumed run continues the step count.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use vpdd_config::Config;
 use vpdd_data::{DatasetSpec, Episode, EpisodeWriter};
@@ -179,4 +181,56 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
     for d in [data, ckpt, tokens] {
         std::fs::remove_dir_all(d).unwrap();
     }
+}
+
+const RESUME_STEPS: u64 = 80;
+
+fn resume_options(data: &Path, out: &Path, resume: bool) -> VqVaeTrain {
+    VqVaeTrain {
+        datasets: vec![data.to_path_buf()],
+        out: out.to_path_buf(),
+        config: config(RESUME_STEPS),
+        resume,
+        held_out: 0.2,
+        eval_every: 10,
+        checkpoint_every: 4,
+        progress: false,
+    }
+}
+
+/// The run that [`a_killed_and_resumed_vqvae_equals_one_run_bit_for_bit`]
+/// kills, in a child process of this test binary; never on its own.
+#[test]
+#[ignore = "a child process of a_killed_and_resumed_vqvae_equals_one_run_bit_for_bit"]
+fn killed_vqvae_child() {
+    let dir = PathBuf::from(std::env::var("VPDD_RESUME_CHILD").expect("run by its parent test"));
+    let run = std::env::var("VPDD_RESUME_RUN").unwrap();
+    tch::set_num_threads(1);
+    // the resumed run continues in the killed run's folder
+    let folder = if run == "straight" { "straight" } else { "killed" };
+    train_vqvae(&resume_options(&dir.join("data"), &dir.join(folder), run == "resumed")).unwrap();
+}
+
+fn committed_step(out: &Path) -> Option<u64> {
+    let meta: vpdd_train::vqvae::VqVaeCheckpoint = serde_json::from_str(&std::fs::read_to_string(out.join("vqvae.json")).ok()?).ok()?;
+    Some(meta.step)
+}
+
+/// A VQ-VAE run SIGKILLed part way and resumed ends with the weights (codebook
+/// EMA included) and Adam moments of one uninterrupted run, bit for bit.
+#[test]
+fn a_killed_and_resumed_vqvae_equals_one_run_bit_for_bit() {
+    let dir = tmp("resume");
+    square_dataset(&dir.join("data"), 6);
+    let env = |run: &'static str| [("VPDD_RESUME_CHILD", dir.as_path()), ("VPDD_RESUME_RUN", Path::new(run))];
+    common::run_child("killed_vqvae_child", &env("straight"));
+    let (straight, killed) = (dir.join("straight"), dir.join("killed"));
+    let at = common::kill_child_run("killed_vqvae_child", &env("killed"), 8, RESUME_STEPS, || committed_step(&killed));
+    common::run_child("killed_vqvae_child", &env("resumed"));
+    common::assert_same_tensors(&straight, &killed, &["vqvae.safetensors", "optimizer.safetensors"], "vqvae");
+    let steps: Vec<u64> = read_metrics(&killed).iter().map(|l| l["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, (1..=RESUME_STEPS).collect::<Vec<_>>(), "each step logged once");
+    common::assert_no_leftovers(&killed);
+    eprintln!("vqvae: killed at step {at} of {RESUME_STEPS}, resumed bit for bit");
+    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -1,0 +1,77 @@
+//! Checkpoints of several files that must change together (weights, EMA,
+//! optimizer moments and the JSON record that describes them). Each tensor
+//! file is first written as `NAME.next-STEP`; the atomic write of the record
+//! commits them, and they are then renamed into place. The run that resumes
+//! a folder finishes an interrupted commit or discards an uncommitted one
+//! ([`finish`]); a reader takes the committed step's file wherever it is
+//! ([`committed_file`]), so that it never mixes files of two steps.
+
+use anyhow::{Context, Result};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use tch::Tensor;
+use vpdd_models::checkpoint;
+
+const PENDING: &str = ".next-";
+
+fn pending_path(dir: &Path, file: &str, step: u64) -> PathBuf {
+    dir.join(format!("{file}{PENDING}{step}"))
+}
+
+/// Writes `file` of the checkpoint of `step` under its pending name.
+pub fn write_tensors(dir: &Path, file: &str, step: u64, tensors: &[(String, Tensor)]) -> Result<()> {
+    Ok(checkpoint::save_tensors(tensors, &pending_path(dir, file, step))?)
+}
+
+/// Commits the checkpoint of `step`: writes its record atomically, then
+/// renames its pending files into place.
+pub fn commit(dir: &Path, step: u64, record: &str, bytes: &[u8]) -> Result<()> {
+    let path = dir.join(record);
+    vpdd_data::atomic::write(&path, bytes).with_context(|| format!("{}: cannot write the checkpoint record", path.display()))?;
+    finish(dir, step)
+}
+
+/// Where `file` of the checkpoint committed at `step` is: still under its
+/// pending name when the run was killed between the commit and the renames.
+pub fn committed_file(dir: &Path, step: u64, file: &str) -> PathBuf {
+    let pending = pending_path(dir, file, step);
+    if pending.is_file() {
+        pending
+    } else {
+        dir.join(file)
+    }
+}
+
+/// Renames the pending files of step `committed` into place and removes
+/// those of any other step (written by a run killed before it committed them).
+pub fn finish(dir: &Path, committed: u64) -> Result<()> {
+    for entry in std::fs::read_dir(dir).with_context(|| format!("{}: unreadable", dir.display()))? {
+        let path = entry?.path();
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let Some((file, step)) = name.rsplit_once(PENDING) else { continue };
+        let Ok(step) = step.parse::<u64>() else { continue };
+        if step == committed {
+            std::fs::rename(&path, dir.join(file))
+                .with_context(|| format!("{}: cannot complete the checkpoint of step {step}", path.display()))?;
+        } else {
+            std::fs::remove_file(&path).with_context(|| format!("{}: cannot discard an uncommitted checkpoint", path.display()))?;
+        }
+    }
+    Ok(())
+}
+
+/// Removes the metrics logged after `step` (by a run killed after its last
+/// checkpoint), so a resumed run's log has each step once.
+pub fn drop_rows_after(jsonl: &Path, step: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(jsonl) else { return Ok(()) };
+    let kept: String = text
+        .lines()
+        .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= step))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    Ok(vpdd_data::atomic::write(jsonl, kept.as_bytes())?)
+}
+
+pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    Ok(Tensor::read_safetensors(path).with_context(|| format!("{}: unreadable tensors", path.display()))?.into_iter().collect())
+}
