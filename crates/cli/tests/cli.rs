@@ -141,6 +141,34 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     let state: serde_json::Value = serde_json::from_slice(&std::fs::read(&state).unwrap()).unwrap();
     assert_eq!(state["step"], 120);
     assert!(stage_lines(&err, "skipped:").contains(&"vqvae".to_string()), "{err}");
+
+    // A changed input reruns exactly the stages downstream of it; what they
+    // made before is kept beside them.
+    let all = ["collect", "collect held-out", "vqvae", "encode demos", "pretrain", "finetune", "offline", "eval"];
+    let changes = [
+        ("[finetune]\nbatch_size = 2\nlr = 2e-4", "[finetune]\nbatch_size = 2\nlr = 3e-4", &["finetune", "offline", "eval"][..]),
+        ("commitment = 0.25", "commitment = 0.3", &["vqvae", "encode demos", "pretrain", "finetune", "offline", "eval"][..]),
+    ];
+    let mut text = std::fs::read_to_string(&config).unwrap();
+    for (from, to, downstream) in changes {
+        assert!(text.contains(from), "the micro preset has no `{from}`");
+        text = text.replacen(from, to, 1);
+        std::fs::write(&config, &text).unwrap();
+        let (code, _, err) = vpdd(&["--threads", "1", "run", "--config", c, "--out", o, "--parallel", "2"]);
+        assert_eq!(code, 0, "{err}");
+        let ran = stage_lines(&err, "ok:");
+        assert_eq!(ran, downstream.iter().map(|s| s.to_string()).collect::<Vec<_>>(), "after `{to}`: {err}");
+        let skipped = stage_lines(&err, "skipped:");
+        for s in all.iter().filter(|s| !downstream.contains(s)) {
+            assert!(skipped.contains(&s.to_string()), "after `{to}`, {s} was not skipped: {err}");
+        }
+        for s in ["finetune", downstream[0]] {
+            assert!(
+                out.join(format!("{s}.previous/state.json")).is_file() || out.join(format!("{s}.previous/vqvae.json")).is_file(),
+                "{s}.previous"
+            );
+        }
+    }
     std::fs::remove_dir_all(out).unwrap();
 }
 

@@ -499,6 +499,18 @@ fn dataset_spec(opts: &IngestOptions, root: &Path, videos: &[PathBuf], captions_
     }
 }
 
+/// The spec that [`ingest_videos`] would give the dataset it writes from
+/// `opts` now: a dataset on disk with another spec was made from other
+/// videos, captions or settings.
+pub fn planned_spec(opts: &IngestOptions) -> Result<DatasetSpec, IngestError> {
+    let (videos, _) = find_videos(&opts.videos)?;
+    let captions_sha = match &opts.captions {
+        Some(p) => Some(read_captions(p)?.1),
+        None => None,
+    };
+    Ok(dataset_spec(opts, &opts.videos, &videos, captions_sha))
+}
+
 /// Which videos to decode: `(slot, first frame)`, resuming after what an
 /// interrupted run recorded (writes are in slot order, so every slot below
 /// the last recorded one is done, and the last one continues after its last

@@ -167,6 +167,15 @@ fn an_interrupted_ingestion_resumes_to_the_same_dataset() {
     ingest_videos(&o).unwrap();
     let whole = EpisodeDataset::open(&full).unwrap();
     assert!(whole.meta.shards >= 4, "{} shards", whole.meta.shards);
+    // What `vpdd run` compares to tell an up-to-date dataset from a stale one.
+    assert_eq!(vpdd_data::ingest::planned_spec(&o).unwrap(), whole.meta.spec);
+    let fewer = dir.join("fewer");
+    std::fs::create_dir_all(&fewer).unwrap();
+    std::fs::copy(videos.join("carphone_pristine.mp4"), fewer.join("carphone_pristine.mp4")).unwrap();
+    assert_ne!(vpdd_data::ingest::planned_spec(&options(&fewer, &full)).unwrap(), whole.meta.spec, "another set of videos");
+    let mut longer = o.clone();
+    longer.max_episode_clips = 4;
+    assert_ne!(vpdd_data::ingest::planned_spec(&longer).unwrap(), whole.meta.spec, "another setting");
 
     // What a run killed after its second shard leaves: two shards recorded
     // (the second ending inside a video), not complete.

@@ -134,6 +134,24 @@ impl RunLayout {
     }
 }
 
+/// Moves the output of a stage whose inputs changed to `NAME.previous`
+/// (replacing an older one there), so that the stage starts anew without
+/// destroying what the last run made.
+fn set_aside(dir: &Path) -> Result<()> {
+    if !dir.exists() {
+        return Ok(());
+    }
+    let mut name = dir.file_name().unwrap_or_default().to_os_string();
+    name.push(".previous");
+    let to = dir.with_file_name(name);
+    if to.exists() {
+        std::fs::remove_dir_all(&to).with_context(|| format!("{}: cannot remove", to.display()))?;
+    }
+    std::fs::rename(dir, &to).with_context(|| format!("{}: cannot move it to {}", dir.display(), to.display()))?;
+    eprintln!("  {} was made from other inputs: moved to {}", dir.display(), to.display());
+    Ok(())
+}
+
 pub fn run(opts: &RunOptions) -> Result<()> {
     let c = &opts.config;
     let out = &opts.out;
@@ -148,7 +166,10 @@ pub fn run(opts: &RunOptions) -> Result<()> {
         Ok(ds) if ds.meta.spec == collect.dataset_spec()? => {
             stages.skip("collect", format!("{} holds {} demos", at.demos.display(), ds.len()))?
         }
-        _ => stages.run("collect", || {
+        other => stages.run("collect", || {
+            if other.is_ok() {
+                set_aside(&at.demos)?;
+            }
             let summary = vpdd_sim::collect_demos(&collect)?;
             println!("{}", vpdd_sim::collect::summary_table(&summary));
             Ok(format!("{} demos in {}", summary.iter().map(|t| t.kept).sum::<u32>(), at.demos.display()))
@@ -173,29 +194,38 @@ pub fn run(opts: &RunOptions) -> Result<()> {
     match &opts.videos {
         None => stages.skip("ingest", "no actionless videos given (--videos DIR)".into())?,
         Some(videos) => {
-            if EpisodeDataset::open(&at.human).is_ok() {
-                stages.skip("ingest", format!("{} is complete", at.human.display()))?;
-            } else {
-                stages.run("ingest", || {
-                    let mut o = vpdd_data::ingest::IngestOptions::from_config(c, videos.clone(), at.human.clone());
-                    o.progress = opts.progress;
+            let mut o = vpdd_data::ingest::IngestOptions::from_config(c, videos.clone(), at.human.clone());
+            o.progress = opts.progress;
+            let planned = vpdd_data::ingest::planned_spec(&o)?;
+            match EpisodeDataset::open(&at.human) {
+                Ok(ds) if ds.meta.spec == planned => {
+                    stages.skip("ingest", format!("{} holds these videos, complete", at.human.display()))?
+                }
+                other => stages.run("ingest", || {
+                    if other.is_ok() {
+                        set_aside(&at.human)?;
+                    }
                     Ok(vpdd_data::ingest::ingest_videos(&o)?.report())
-                })?;
+                })?,
             }
             clip_sets.push(at.human.clone());
         }
     }
 
-    if vpdd_train::vqvae::is_complete(&at.vqvae, c) {
+    let vqvae_inputs = vpdd_train::vqvae::vqvae_inputs(c, &clip_sets, VQVAE_HELD_OUT)?;
+    if vpdd_train::vqvae::is_complete(&at.vqvae, c, &vqvae_inputs) {
         stages.skip("vqvae", format!("{} is trained to step {}", at.vqvae.display(), c.vqvae.steps))?;
     } else {
         stages.run("vqvae", || {
+            if vpdd_train::vqvae::is_stale(&at.vqvae, &vqvae_inputs) {
+                set_aside(&at.vqvae)?;
+            }
             let train = vpdd_train::vqvae::VqVaeTrain {
                 datasets: clip_sets.clone(),
                 out: at.vqvae.clone(),
                 config: c.clone(),
                 resume: true,
-                held_out: 0.1,
+                held_out: VQVAE_HELD_OUT,
                 eval_every: (c.vqvae.steps / 10).max(1),
                 checkpoint_every: (c.vqvae.steps / 10).max(1),
                 progress: opts.progress,
@@ -245,6 +275,9 @@ pub fn run(opts: &RunOptions) -> Result<()> {
         stages.skip("pretrain", format!("{} is trained to step {}", at.pretrain.display(), c.pretrain.steps))?;
     } else {
         stages.run("pretrain", || {
+            if vpdd_train::stage::is_stale(&at.pretrain, &pre_inputs) {
+                set_aside(&at.pretrain)?;
+            }
             let po = vpdd_train::pretrain::PretrainOptions {
                 tokens: all_tokens.clone(),
                 out: at.pretrain.clone(),
@@ -273,6 +306,9 @@ pub fn run(opts: &RunOptions) -> Result<()> {
         stages.skip("finetune", format!("{} is trained to step {}", at.finetune.display(), c.finetune.steps))?;
     } else {
         stages.run("finetune", || {
+            if vpdd_train::stage::is_stale(&at.finetune, &fine_inputs) {
+                set_aside(&at.finetune)?;
+            }
             let fo = vpdd_train::finetune::FinetuneOptions {
                 tokens: robot_tokens.clone(),
                 video_model: at.pretrain.clone(),
@@ -362,6 +398,8 @@ pub const HELDOUT_SEED_OFFSET: u64 = 2_000_029;
 /// Held-out demos per task, and the steps of them that the offline diagnostic decides.
 pub const HELDOUT_DEMOS: u32 = 2;
 pub const OFFLINE_SAMPLES: usize = 32;
+/// Fraction of the clip episodes the VQ-VAE holds out for its PSNR.
+pub const VQVAE_HELD_OUT: f64 = 0.1;
 
 fn read_json(path: &Path) -> Option<serde_json::Value> {
     std::fs::read(path).ok().and_then(|b| serde_json::from_slice(&b).ok())

@@ -199,7 +199,12 @@ impl Policy {
         let vqvae = TrainedVqVae {
             model,
             vs: vq_vs,
-            meta: vpdd_train::vqvae::VqVaeCheckpoint { step: 0, data: config.data.clone(), vqvae: config.vqvae.clone() },
+            meta: vpdd_train::vqvae::VqVaeCheckpoint {
+                step: 0,
+                data: config.data.clone(),
+                vqvae: config.vqvae.clone(),
+                inputs: serde_json::Value::Null,
+            },
             config: config.clone(),
             hash: "random".into(),
             weights: "(random)".into(),

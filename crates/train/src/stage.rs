@@ -63,6 +63,12 @@ pub fn stage_file(dir: &Path, state: &StageState, file: &str) -> PathBuf {
     commit::committed_file(dir, state.step, file)
 }
 
+/// Whether `dir` holds a checkpoint that a run from `inputs` could not
+/// continue (a stage of other inputs, or an unreadable state).
+pub fn is_stale(dir: &Path, inputs: &serde_json::Value) -> bool {
+    dir.join(STATE_FILE).exists() && read_state(dir).map_or(true, |s| &s.inputs != inputs)
+}
+
 /// A stage's output is done when its state says it reached its total with these inputs.
 pub fn is_complete(dir: &Path, inputs: &serde_json::Value, total_steps: u64) -> bool {
     read_state(dir).map(|s| &s.inputs == inputs && s.step >= s.total_steps && s.total_steps == total_steps).unwrap_or(false)

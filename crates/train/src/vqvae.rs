@@ -37,6 +37,24 @@ pub struct VqVaeCheckpoint {
     pub step: u64,
     pub data: DataConfig,
     pub vqvae: VqVaeConfig,
+    /// What the weights depend on ([`vqvae_inputs`]); null in checkpoints of
+    /// an older vpdd, which are then never taken as up to date.
+    #[serde(default)]
+    pub inputs: serde_json::Value,
+}
+
+/// What a VQ-VAE's weights depend on: the clip datasets (hashes of their
+/// meta.json, which lists every episode), the [vqvae] settings but the step
+/// count, the clip shape, the held-out fraction and the seed. A checkpoint is
+/// resumed, or taken as done, only with the same.
+pub fn vqvae_inputs(config: &Config, datasets: &[PathBuf], held_out: f64) -> Result<serde_json::Value> {
+    let hashes = datasets.iter().map(|d| crate::encode::source_hash(d)).collect::<Result<Vec<_>>>()?;
+    let mut vqvae = serde_json::to_value(&config.vqvae)?;
+    vqvae.as_object_mut().map(|o| o.remove("steps"));
+    Ok(serde_json::json!({
+        "datasets": hashes, "vqvae": vqvae, "frame_size": config.data.frame_size, "clip_frames": config.data.clip_frames,
+        "held_out": held_out, "seed": config.seed, "precision": config.precision,
+    }))
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -71,9 +89,7 @@ const META_FILE: &str = "vqvae.json";
 
 /// The committed weights of the checkpoint in `out`.
 pub fn weights_path(out: &Path) -> PathBuf {
-    let step =
-        std::fs::read_to_string(meta_path(out)).ok().and_then(|t| serde_json::from_str::<VqVaeCheckpoint>(&t).ok()).map_or(0, |m| m.step);
-    commit::committed_file(out, step, WEIGHTS_FILE)
+    commit::committed_file(out, read_meta(out).map_or(0, |m| m.step), WEIGHTS_FILE)
 }
 
 fn meta_path(out: &Path) -> PathBuf {
@@ -170,6 +186,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     let mut model = VqVae::new(&vs.root(), c);
     let mut step = 0;
     let mut opt = Adam::new(&named_variables(&vs));
+    let inputs = vqvae_inputs(c, &opts.datasets, opts.held_out)?;
     if meta_path(&opts.out).exists() {
         if !opts.resume {
             bail!("{} already holds a VQ-VAE checkpoint; pass --resume to continue it or choose another --out", opts.out.display());
@@ -184,6 +201,13 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
             bail!(
                 "the checkpoint in {} was made with another [vqvae] / frame size config; it cannot be resumed with this one",
                 opts.out.display()
+            );
+        }
+        if meta.inputs != inputs {
+            bail!(
+                "the checkpoint in {} was trained on other clips or settings ({}); it cannot be resumed with these ({inputs})",
+                opts.out.display(),
+                meta.inputs
             );
         }
         commit::finish(&opts.out, meta.step)?;
@@ -207,7 +231,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     let save = |vs: &nn::VarStore, opt: &Adam, step: u64| -> Result<()> {
         commit::write_tensors(&opts.out, WEIGHTS_FILE, step, &named_variables(vs))?;
         commit::write_tensors(&opts.out, OPTIMIZER_FILE, step, &opt.state())?;
-        let meta = VqVaeCheckpoint { step, data: c.data.clone(), vqvae: c.vqvae.clone() };
+        let meta = VqVaeCheckpoint { step, data: c.data.clone(), vqvae: c.vqvae.clone(), inputs: inputs.clone() };
         commit::commit(&opts.out, step, META_FILE, serde_json::to_string_pretty(&meta)?.as_bytes())?;
         crate::curves::plot_metrics(
             &opts.out.join("metrics.jsonl"),
@@ -262,13 +286,18 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     last.ok_or_else(|| anyhow::anyhow!("the checkpoint in {} is already at step {step} of {total}", opts.out.display()))
 }
 
-/// Whether `dir` holds a VQ-VAE trained to `config.vqvae.steps` with this config's model and clips.
-pub fn is_complete(dir: &Path, config: &Config) -> bool {
-    let Ok(text) = std::fs::read_to_string(meta_path(dir)) else { return false };
-    let Ok(meta) = serde_json::from_str::<VqVaeCheckpoint>(&text) else { return false };
-    meta.step >= config.vqvae.steps
-        && same_architecture(&meta.vqvae, &config.vqvae)
-        && meta.data.frame_size == config.data.frame_size
-        && meta.data.clip_frames == config.data.clip_frames
-        && weights_path(dir).is_file()
+/// The checkpoint record in `dir`, if it holds one.
+fn read_meta(dir: &Path) -> Option<VqVaeCheckpoint> {
+    serde_json::from_str(&std::fs::read_to_string(meta_path(dir)).ok()?).ok()
+}
+
+/// Whether `dir` holds a VQ-VAE trained to `config.vqvae.steps` from `inputs` ([`vqvae_inputs`]).
+pub fn is_complete(dir: &Path, config: &Config, inputs: &serde_json::Value) -> bool {
+    read_meta(dir).is_some_and(|m| m.step >= config.vqvae.steps && &m.inputs == inputs) && weights_path(dir).is_file()
+}
+
+/// Whether `dir` holds a VQ-VAE checkpoint that training from `inputs` could
+/// not continue (made from other clips or settings).
+pub fn is_stale(dir: &Path, inputs: &serde_json::Value) -> bool {
+    meta_path(dir).exists() && read_meta(dir).is_none_or(|m| &m.inputs != inputs)
 }
