@@ -6,6 +6,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
 cargo build --release --locked -p vpdd-cli
-# One libtorch thread: faster than two at the tiny sizes on 2 cores (BENCHMARKS.md),
-# and the other core runs the simulators.
-exec target/release/vpdd --threads 1 run "$@"
+# libtorch on every core: on an idle 2-core machine two threads make the tiny
+# training steps 1.4-1.8x faster than one (BENCHMARKS.md); the simulators wait
+# while the policy decides, so evaluation gains too.
+exec target/release/vpdd run "$@"

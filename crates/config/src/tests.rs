@@ -139,11 +139,63 @@ fn learning_rate_schedules_follow_their_formulas() {
     assert!(close(warm.lr_at(4), cosine.lr_at(4) / 2.0));
     assert!(close(warm.lr_at(9), cosine.lr_at(9)), "the ramp ends at step warmup_steps");
     // in the TOML, validated, and absent from configs written before it existed
-    let c = Config::from_toml_str(&tiny_with("[finetune]\n", "[finetune]\nlr_schedule = \"cosine\"\nwarmup_steps = 50\n"), "x").unwrap();
-    assert_eq!((c.finetune.lr_schedule, c.finetune.warmup_steps), (LrSchedule::Cosine, 50));
-    assert_eq!(Config::from_toml_str(tiny_text(), "x").unwrap().pretrain.lr_schedule, LrSchedule::Constant);
-    let e = err_of(&tiny_with("[finetune]\n", "[finetune]\nwarmup_steps = 99999\n"));
-    assert!(e.contains("finetune.warmup_steps") && e.contains("finetune.steps"), "{e}");
-    let e = err_of(&tiny_with("[finetune]\n", "[finetune]\nlr_schedule = \"linear\"\n"));
+    let c = Config::from_toml_str(&tiny_with("[pretrain]\n", "[pretrain]\nlr_schedule = \"cosine\"\nwarmup_steps = 50\n"), "x").unwrap();
+    assert_eq!((c.pretrain.lr_schedule, c.pretrain.warmup_steps), (LrSchedule::Cosine, 50));
+    let paper = Config::preset("paper").unwrap();
+    assert_eq!((paper.pretrain.lr_schedule, paper.finetune.lr_schedule), (LrSchedule::Constant, LrSchedule::Constant), "the paper's");
+    let e = err_of(&tiny_with("[pretrain]\n", "[pretrain]\nwarmup_steps = 99999\n"));
+    assert!(e.contains("pretrain.warmup_steps") && e.contains("pretrain.steps"), "{e}");
+    let e = err_of(&tiny_with("[pretrain]\n", "[pretrain]\nlr_schedule = \"linear\"\n"));
     assert!(e.contains("lr_schedule") && e.contains("linear"), "{e}");
+}
+
+/// Every number in the `tiny` preset, set in turn to a value no key accepts
+/// (a negative number; for reals also NaN), is refused with one line that
+/// names its key.
+#[test]
+fn every_numeric_key_out_of_range_is_named() {
+    fn numbers(v: &toml::Value, path: &str, out: &mut Vec<(String, bool)>) {
+        match v {
+            toml::Value::Table(t) => {
+                t.iter().for_each(|(k, v)| numbers(v, &if path.is_empty() { k.clone() } else { format!("{path}.{k}") }, out))
+            }
+            toml::Value::Array(a) => a.iter().enumerate().for_each(|(i, v)| numbers(v, &format!("{path}[{i}]"), out)),
+            toml::Value::Integer(_) => out.push((path.to_string(), false)),
+            toml::Value::Float(_) => out.push((path.to_string(), true)),
+            _ => {}
+        }
+    }
+    fn set(v: &mut toml::Value, path: &str, to: toml::Value) {
+        let (head, rest) = path.split_once('.').map_or((path, None), |(h, r)| (h, Some(r)));
+        let (name, index) = match head.split_once('[') {
+            Some((n, i)) => (n, Some(i.trim_end_matches(']').parse::<usize>().unwrap())),
+            None => (head, None),
+        };
+        let mut slot = v.get_mut(name).unwrap();
+        if let Some(i) = index {
+            slot = &mut slot.as_array_mut().unwrap()[i];
+        }
+        match rest {
+            Some(r) => set(slot, r, to),
+            None => *slot = to,
+        }
+    }
+    let base: toml::Value = toml::from_str(tiny_text()).unwrap();
+    let mut keys = Vec::new();
+    numbers(&base, "", &mut keys);
+    assert!(keys.len() > 40, "{} numeric keys", keys.len());
+    let mut tried = 0;
+    for (key, real) in &keys {
+        let bad: Vec<toml::Value> =
+            if *real { vec![toml::Value::Float(-1.0), toml::Value::Float(f64::NAN)] } else { vec![toml::Value::Integer(-1)] };
+        for b in bad {
+            let mut v = base.clone();
+            set(&mut v, key, b.clone());
+            let e = err_of(&toml::to_string(&v).unwrap());
+            let named = key.split('[').next().unwrap();
+            assert!(e.contains(named), "{key} = {b}: the error does not name it: {e}");
+            tried += 1;
+        }
+    }
+    eprintln!("{tried} out-of-range values over {} numeric keys, each refused naming its key", keys.len());
 }

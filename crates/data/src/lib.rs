@@ -9,6 +9,7 @@
 pub mod actions;
 pub mod atomic;
 pub mod clips;
+pub mod damage;
 pub mod episodes;
 pub mod ingest;
 pub mod locate;

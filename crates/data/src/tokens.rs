@@ -466,6 +466,56 @@ mod tests {
         assert!(err.contains("not a vpdd token dataset"), "{err}");
     }
 
+    /// Every damaged copy of a token shard or of tokens.json is refused when
+    /// the dataset is opened, with one line naming the file, and left as it was.
+    #[test]
+    fn every_damaged_token_file_is_a_one_line_error_naming_it() {
+        use crate::damage::{damaged_copies, safetensors_header_len};
+        let dir = std::env::temp_dir().join(format!("vpdd-tokens-damaged-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut w = TokenWriter::create(&dir, meta(2)).unwrap();
+        for e in 0..3u16 {
+            w.push(TokenEpisodeData {
+                task: format!("t{e}"),
+                instruction: "i".into(),
+                source_episode: e as u32,
+                video: (0..4 * (e + 2)).collect(),
+                actions: (0..2 * (e + 1)).collect(),
+                proprio: (0..3 * (e + 1)).map(|x| x as f32).collect(),
+            })
+            .unwrap();
+        }
+        w.finish(&[]).unwrap();
+        TokenDataset::open(&dir).unwrap();
+        let shard = shard_path(&dir, 0);
+        let record = meta_path(&dir);
+        let (shard_bytes, record_bytes) = (std::fs::read(&shard).unwrap(), std::fs::read(&record).unwrap());
+        let mut tried = 0;
+        for (file, good, copies) in [
+            (&shard, &shard_bytes, damaged_copies(&shard_bytes, safetensors_header_len(&shard_bytes))),
+            (&record, &record_bytes, damaged_copies(&record_bytes, 0)),
+        ] {
+            let name = file.file_name().unwrap().to_string_lossy().into_owned();
+            for (what, bad) in copies {
+                std::fs::write(file, &bad).unwrap();
+                let e = TokenDataset::open(&dir).err().unwrap_or_else(|| panic!("{name} {what} was read as whole")).to_string();
+                assert!(e.contains(&name) && e.lines().count() == 1, "{name} {what}: {e}");
+                assert_eq!(std::fs::read(file).unwrap(), bad, "reading {name} changed it");
+                tried += 1;
+            }
+            std::fs::write(file, good).unwrap();
+        }
+        // tokens.json of a longer dataset than the shard holds
+        let mut m: serde_json::Value = serde_json::from_slice(&record_bytes).unwrap();
+        m["episodes"][2]["clips"] = 40.into();
+        std::fs::write(&record, serde_json::to_vec(&m).unwrap()).unwrap();
+        let e = TokenDataset::open(&dir).err().unwrap().to_string();
+        assert!(e.contains(&shard.file_name().unwrap().to_string_lossy().into_owned()) && e.lines().count() == 1, "{e}");
+        tried += 1;
+        eprintln!("{tried} damaged token files, each a one-line error naming the file");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn clips_end_at_each_stride_and_are_zero_filled_before_the_start() {
         let frames: Vec<u8> = (1..=6).collect(); // 6 frames of 1 byte

@@ -34,6 +34,19 @@ fn instructions(dim: i64) -> Instructions {
     Instructions { encoder: "test-encoder".into(), dim, table }
 }
 
+/// Fine-tuning of p_θ2 on `tokens` over the p_θ1 in `video_model`, fresh (no resume).
+fn finetune_options(tokens: &Path, video_model: &Path, out: &Path, config: &Config) -> FinetuneOptions {
+    FinetuneOptions {
+        tokens: vec![tokens.to_path_buf()],
+        video_model: video_model.to_path_buf(),
+        out: out.to_path_buf(),
+        config: config.clone(),
+        instructions: instructions(8),
+        resume: false,
+        progress: false,
+    }
+}
+
 /// `(per-sequence loss, accuracy)` of a fixed batch at fixed k with fixed noise.
 fn overfit(vs: &nn::VarStore, steps: usize, mut loss: impl FnMut() -> Tensor) -> (f64, f64) {
     let mut opt = nn::Adam::default().build(vs, 3e-3).unwrap();
@@ -285,15 +298,7 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     let p1_bytes = std::fs::read(pre.join("ema.safetensors")).unwrap();
     let fine = tmp("fine");
     c.finetune.steps = 4;
-    let fopts = FinetuneOptions {
-        tokens: vec![tokens.clone()],
-        video_model: pre.clone(),
-        out: fine.clone(),
-        config: c.clone(),
-        instructions: instructions(8),
-        resume: false,
-        progress: false,
-    };
+    let fopts = finetune_options(&tokens, &pre, &fine, &c);
     finetune(&fopts).unwrap();
     assert_eq!(steps_logged(&fine), (1..=4).collect::<Vec<_>>());
     assert_eq!(std::fs::read(pre.join("ema.safetensors")).unwrap(), p1_bytes, "fine-tuning rewrote p_θ1");
@@ -307,15 +312,7 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     let fine_p = tmp("fine-proprio");
     let mut cp = c.clone();
     cp.action_model.proprio = true;
-    let with_proprio = FinetuneOptions {
-        tokens: vec![tokens.clone()],
-        video_model: pre.clone(),
-        out: fine_p.clone(),
-        config: cp.clone(),
-        instructions: instructions(8),
-        resume: false,
-        progress: false,
-    };
+    let with_proprio = finetune_options(&tokens, &pre, &fine_p, &cp);
     finetune(&with_proprio).unwrap();
     let (_vs, model, _, inputs) =
         vpdd_train::finetune::load_action_model(&fine_p, &cp, c.video_model.width as i64, Device::Cpu, true).unwrap();
@@ -372,17 +369,7 @@ fn run_resume_stage(dir: &Path, stage: &str, out: &Path, resume: bool) {
         let opts = PretrainOptions { tokens, out: out.into(), config: c, instructions: instructions(8), resume, progress: false };
         pretrain_on(&opts, &cb, "vq1", Path::new("vq")).unwrap();
     } else {
-        let video_model = dir.join("pretrain-straight");
-        finetune(&FinetuneOptions {
-            tokens,
-            video_model,
-            out: out.into(),
-            config: c,
-            instructions: instructions(8),
-            resume,
-            progress: false,
-        })
-        .unwrap();
+        finetune(&FinetuneOptions { resume, ..finetune_options(&tokens[0], &dir.join("pretrain-straight"), out, &c) }).unwrap();
     }
 }
 
@@ -412,5 +399,68 @@ fn a_killed_and_resumed_stage_equals_one_run_bit_for_bit() {
         common::assert_no_leftovers(&killed);
         eprintln!("{stage}: killed at step {at_kill} of {RESUME_STEPS}, resumed bit for bit");
     }
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// Every damaged copy of a checkpoint file (weights, EMA, state, the action
+/// tokenizer), and a weights file of another model, is refused by the loader
+/// with one line naming the file, and left as it was.
+#[test]
+fn every_damaged_checkpoint_file_is_a_one_line_error_naming_it() {
+    use vpdd_data::damage::{damaged_copies, safetensors_header_len};
+    let mut c = small_diffusion_config();
+    c.pretrain.steps = 2;
+    c.finetune.steps = 2;
+    let dir = tmp("damaged");
+    token_dataset(&dir.join("tokens"), &c, "vq1");
+    let (pre, fine) = (dir.join("pre"), dir.join("fine"));
+    let opts = PretrainOptions {
+        tokens: vec![dir.join("tokens")],
+        out: pre.clone(),
+        config: c.clone(),
+        instructions: instructions(8),
+        resume: false,
+        progress: false,
+    };
+    pretrain_on(&opts, &codebook(&c), "vq1", Path::new("vq")).unwrap();
+    finetune(&finetune_options(&dir.join("tokens"), &pre, &fine, &c)).unwrap();
+    let width = c.video_model.width as i64;
+    let load_pre = || vpdd_train::pretrain::load_video_model(&pre, &c, Device::Cpu, true).map(|_| ());
+    let load_fine = || vpdd_train::finetune::load_action_model(&fine, &c, width, Device::Cpu, true).map(|_| ());
+    load_pre().unwrap();
+    load_fine().unwrap();
+    let damage = |path: &Path| {
+        let bytes = std::fs::read(path).unwrap();
+        let header = if path.extension().is_some_and(|e| e == "safetensors") { safetensors_header_len(&bytes) } else { 0 };
+        (bytes.clone(), damaged_copies(&bytes, header))
+    };
+    let mut tried = 0;
+    for (file, load) in [
+        (pre.join("ema.safetensors"), &load_pre as &dyn Fn() -> anyhow::Result<()>),
+        (pre.join("state.json"), &load_pre),
+        (fine.join("ema.safetensors"), &load_fine),
+        (fine.join("state.json"), &load_fine),
+        (fine.join("actions.json"), &load_fine),
+    ] {
+        let name = file.file_name().unwrap().to_string_lossy().into_owned();
+        let (good, copies) = damage(&file);
+        for (what, bad) in copies {
+            std::fs::write(&file, &bad).unwrap();
+            let e = load().err().unwrap_or_else(|| panic!("{} {what} was loaded", file.display())).to_string();
+            assert!(e.contains(&name) && e.lines().count() == 1, "{} {what}: {e}", file.display());
+            assert_eq!(std::fs::read(&file).unwrap(), bad, "loading {name} changed it");
+            tried += 1;
+        }
+        std::fs::write(&file, good).unwrap();
+    }
+    // p_θ1's weights where p_θ2's belong: a file of another model
+    let own = std::fs::read(fine.join("ema.safetensors")).unwrap();
+    std::fs::copy(pre.join("ema.safetensors"), fine.join("ema.safetensors")).unwrap();
+    let e = load_fine().unwrap_err().to_string();
+    assert!(e.contains("ema.safetensors") && e.contains("another model"), "{e}");
+    std::fs::write(fine.join("ema.safetensors"), own).unwrap();
+    tried += 1;
+    load_fine().unwrap();
+    eprintln!("{tried} damaged checkpoint files, each a one-line error naming the file");
     std::fs::remove_dir_all(dir).unwrap();
 }

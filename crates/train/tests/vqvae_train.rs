@@ -234,3 +234,35 @@ fn a_killed_and_resumed_vqvae_equals_one_run_bit_for_bit() {
     eprintln!("vqvae: killed at step {at} of {RESUME_STEPS}, resumed bit for bit");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// Every damaged copy of the VQ-VAE's weights or record is refused by
+/// `load_vqvae` with one line naming the file, and left as it was.
+#[test]
+fn every_damaged_vqvae_file_is_a_one_line_error_naming_it() {
+    use vpdd_data::damage::{damaged_copies, safetensors_header_len};
+    let dir = tmp("damaged");
+    square_dataset(&dir.join("data"), 3);
+    let out = dir.join("vq");
+    let mut opts = resume_options(&dir.join("data"), &out, false);
+    opts.config = config(2);
+    train_vqvae(&opts).unwrap();
+    let load = || vpdd_train::vqvae::load_vqvae(&out, tch::Device::Cpu).map(|_| ());
+    load().unwrap();
+    let mut tried = 0;
+    for file in ["vqvae.safetensors", "vqvae.json"] {
+        let path = out.join(file);
+        let good = std::fs::read(&path).unwrap();
+        let header = if file.ends_with(".safetensors") { safetensors_header_len(&good) } else { 0 };
+        for (what, bad) in damaged_copies(&good, header) {
+            std::fs::write(&path, &bad).unwrap();
+            let e = load().err().unwrap_or_else(|| panic!("{file} {what} was loaded")).to_string();
+            assert!(e.contains(file) && e.lines().count() == 1, "{file} {what}: {e}");
+            assert_eq!(std::fs::read(&path).unwrap(), bad, "loading {file} changed it");
+            tried += 1;
+        }
+        std::fs::write(&path, good).unwrap();
+    }
+    load().unwrap();
+    eprintln!("{tried} damaged VQ-VAE files, each a one-line error naming the file");
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -176,3 +176,62 @@ fn actionless_episodes_round_trip_and_read_frame_ranges() {
     assert!(err.contains("has 6 frames"), "{err}");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// Every damaged copy of a shard or of meta.json is refused with one line
+/// naming the file, and reading leaves the file as it was.
+#[test]
+fn every_damaged_dataset_file_is_a_one_line_error_naming_it() {
+    use crate::damage::{damaged_copies, safetensors_header_len};
+    let dir = tmp("damaged");
+    let mut w = EpisodeWriter::create_or_resume(&dir, spec()).unwrap();
+    w.push(episode("a", 0, 3)).unwrap();
+    w.push(episode("b", 1, 5)).unwrap();
+    w.finish().unwrap();
+    let read_all = |dir: &Path| -> Result<(), DatasetError> {
+        let ds = EpisodeDataset::open(dir)?;
+        (0..ds.len()).try_for_each(|i| ds.episode(i).map(|_| ()))
+    };
+    read_all(&dir).unwrap();
+    let shard = dir.join("shard-00000.safetensors");
+    let meta = dir.join("meta.json");
+    let (shard_bytes, meta_bytes) = (std::fs::read(&shard).unwrap(), std::fs::read(&meta).unwrap());
+    // A JSON record is damaged by truncation; a flip inside one of its strings would be a valid other file.
+    let cases = [
+        (&shard, &shard_bytes, damaged_copies(&shard_bytes, safetensors_header_len(&shard_bytes))),
+        (&meta, &meta_bytes, damaged_copies(&meta_bytes, 0)),
+    ];
+    let mut tried = 0;
+    for (file, good, copies) in cases {
+        let name = file.file_name().unwrap().to_string_lossy().into_owned();
+        for (what, bad) in copies {
+            std::fs::write(file, &bad).unwrap();
+            let e = read_all(&dir).expect_err(&format!("{name} {what} was read as whole")).to_string();
+            assert!(e.contains(&name) && e.lines().count() == 1, "{name} {what}: {e}");
+            assert_eq!(std::fs::read(file).unwrap(), bad, "reading {name} changed it");
+            tried += 1;
+        }
+        std::fs::write(file, good).unwrap();
+    }
+    // a shard of the right layout whose frames have another dtype
+    let st = safetensors::SafeTensors::deserialize(&shard_bytes).unwrap();
+    let tensors: Vec<(String, safetensors::tensor::TensorView)> = st.tensors();
+    let frames = st.tensor("frames").unwrap();
+    let as_f32: Vec<u8> = frames.data().iter().flat_map(|&b| (b as f32).to_le_bytes()).collect();
+    let mut swapped: Vec<(String, safetensors::tensor::TensorView)> = tensors.into_iter().filter(|(n, _)| n != "frames").collect();
+    swapped
+        .push(("frames".into(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, frames.shape().to_vec(), &as_f32).unwrap()));
+    std::fs::write(&shard, safetensors::serialize(swapped, &None).unwrap()).unwrap();
+    let e = read_all(&dir).unwrap_err().to_string();
+    assert!(e.contains("shard-00000.safetensors") && e.contains("u8 `frames`"), "{e}");
+    tried += 1;
+    // a meta.json of another dataset (longer episodes than its shard holds)
+    std::fs::write(&shard, &shard_bytes).unwrap();
+    let mut m: serde_json::Value = serde_json::from_slice(&meta_bytes).unwrap();
+    m["episodes"][1]["length"] = 50.into();
+    std::fs::write(&meta, serde_json::to_vec(&m).unwrap()).unwrap();
+    let e = read_all(&dir).unwrap_err().to_string();
+    assert!(e.contains("shard-00000.safetensors") && e.contains("shorter than meta.json says"), "{e}");
+    tried += 1;
+    eprintln!("{tried} damaged dataset files, each a one-line error naming the file");
+    std::fs::remove_dir_all(dir).unwrap();
+}
