@@ -41,6 +41,12 @@ pub struct CollectArgs {
     /// Keep failed episodes too (one attempt per demo).
     #[arg(long)]
     keep_failures: bool,
+    /// Actionless robot video: the expert's episodes with frames and instructions only (no
+    /// actions, no robot state), for `vpdd pretrain --actionless` beside human clips (encode it
+    /// with `vpdd vqvae encode`). Goals are drawn from the seed plus 3 000 017 unless --seed is
+    /// given, apart from the demos', the held-out demos' and the evaluation's.
+    #[arg(long)]
+    actionless: bool,
     /// Attempts per demo before giving up on it.
     #[arg(long, default_value_t = 5)]
     max_attempts: u32,
@@ -65,7 +71,8 @@ impl CollectArgs {
                 other => anyhow::bail!("--labels is `executed` or `expert`, not `{other}`"),
             };
         }
-        opts.seed = self.seed.unwrap_or(opts.seed);
+        opts.seed = self.seed.unwrap_or(if self.actionless { opts.seed + vpdd_sim::collect::ACTIONLESS_SEED_OFFSET } else { opts.seed });
+        opts.actionless = self.actionless;
         opts.processes = self.processes.unwrap_or(opts.processes);
         opts.keep_failures = self.keep_failures;
         opts.max_attempts = self.max_attempts;

@@ -45,6 +45,25 @@ pub struct StageArgs {
     training: TrainingArgs,
     #[command(flatten)]
     encoder: EncoderArgs,
+    /// Labelled demos per task to train on: the first N of each task's (default: the stage's
+    /// `demos_per_task` in the config, else all). Actionless clips are all used.
+    #[arg(long)]
+    demos_per_task: Option<u32>,
+}
+
+impl StageArgs {
+    /// The config with --steps and --demos-per-task applied to the stage `pick` selects.
+    fn config(&self, pick: fn(&mut Config) -> &mut vpdd_config::TrainConfig) -> Result<Config> {
+        let mut config = Config::load(&self.training.config)?;
+        if let Some(steps) = self.training.steps {
+            pick(&mut config).steps = steps;
+        }
+        if let Some(n) = self.demos_per_task {
+            anyhow::ensure!(n >= 1, "--demos-per-task must be at least 1");
+            pick(&mut config).demos_per_task = Some(n);
+        }
+        Ok(config)
+    }
 }
 
 #[derive(Args, Debug)]
@@ -67,7 +86,7 @@ pub struct PretrainArgs {
 
 impl PretrainArgs {
     pub fn run(self) -> Result<()> {
-        let config = self.stage.training.config(|c| &mut c.pretrain.steps)?;
+        let config = self.stage.config(|c| &mut c.pretrain)?;
         let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
         let mut tokens = self.tokens;
         if !self.no_actionless {
@@ -103,7 +122,7 @@ pub struct FinetuneArgs {
 
 impl FinetuneArgs {
     pub fn run(self) -> Result<()> {
-        let config = self.stage.training.config(|c| &mut c.finetune.steps)?;
+        let config = self.stage.config(|c| &mut c.finetune)?;
         let instructions = instructions_of(&self.stage.encoder.load()?, &self.tokens, &[])?;
         let opts = vpdd_train::finetune::FinetuneOptions {
             tokens: self.tokens,

@@ -212,6 +212,12 @@ pub struct TrainConfig {
     /// Steps over which the learning rate rises linearly from lr/warmup to lr.
     #[serde(default, skip_serializing_if = "is_zero_u64")]
     pub warmup_steps: u64,
+    /// Labelled demos per task this stage trains on, the first n of each
+    /// task's (by their index in the demo dataset, so that smaller sets nest
+    /// in larger ones); all when absent. Clips without actions (human or
+    /// actionless robot video) are always all used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demos_per_task: Option<u32>,
 }
 
 fn is_zero_u64(v: &u64) -> bool {

@@ -126,6 +126,7 @@ fn learning_rate_schedules_follow_their_formulas() {
         checkpoint_every: 1,
         lr_schedule: LrSchedule::Constant,
         warmup_steps: 0,
+        demos_per_task: None,
     };
     assert_eq!([base.lr_at(0), base.lr_at(99)], [1e-3, 1e-3]);
     let cosine = TrainConfig { lr_schedule: LrSchedule::Cosine, ..base.clone() };

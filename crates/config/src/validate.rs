@@ -37,6 +37,9 @@ fn train(section: &str, t: &TrainConfig) -> Check {
     in_range(&key("ema"), t.ema, 0.0, 0.999999, "in [0, 1)")?;
     in_range(&key("grad_clip"), t.grad_clip, f64::MIN_POSITIVE, f64::MAX, "positive")?;
     at_least(&key("checkpoint_every"), t.checkpoint_every, 1)?;
+    if let Some(n) = t.demos_per_task {
+        at_least(&key("demos_per_task"), n.into(), 1)?;
+    }
     if t.warmup_steps >= t.steps {
         return fail(&key("warmup_steps"), format!("is {}, must be below {} = {}", t.warmup_steps, key("steps"), t.steps));
     }

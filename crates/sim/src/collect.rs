@@ -12,6 +12,11 @@ use std::sync::{mpsc, Arc, Mutex};
 use std::time::Duration;
 use vpdd_data::{DatasetSpec, Episode, EpisodeWriter};
 
+/// Actionless robot video's goals are drawn from seeds offset by this from
+/// the config's (the demos use the seed, evaluation +1 000 003, held-out
+/// demos +2 000 029), so that its episodes are not the labelled demos'.
+pub const ACTIONLESS_SEED_OFFSET: u64 = 3_000_017;
+
 #[derive(Debug, Clone)]
 pub struct CollectOptions {
     pub out: PathBuf,
@@ -31,6 +36,9 @@ pub struct CollectOptions {
     /// Keep failed episodes too (one attempt per demo); by default a demo is
     /// retried with new seeds until it succeeds.
     pub keep_failures: bool,
+    /// Keep only the frames and instructions (actionless robot video, for
+    /// pre-training p_θ1 beside human clips): no actions, no robot state.
+    pub actionless: bool,
     /// Attempts per demo before giving up on it.
     pub max_attempts: u32,
     pub python: PathBuf,
@@ -57,6 +65,7 @@ impl CollectOptions {
             seed: config.seed,
             processes: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
             keep_failures: false,
+            actionless: false,
             max_attempts: 5,
             python: crate::client::find_python(),
             sim_env: vec![],
@@ -78,13 +87,16 @@ impl CollectOptions {
         if self.labels != vpdd_config::ActionLabels::Executed {
             settings["labels"] = serde_json::json!(self.labels);
         }
+        if self.actionless {
+            settings["actionless"] = serde_json::json!(true);
+        }
         Ok(DatasetSpec {
             producer: "vpdd collect metaworld".into(),
             frame_size: self.frame_size,
             camera: self.camera.clone(),
             tasks: tasks::expand(&self.tasks).map_err(anyhow::Error::msg)?,
-            action_dims: 4,
-            proprio_dims: crate::PROPRIO_DIMS as u32,
+            action_dims: if self.actionless { 0 } else { 4 },
+            proprio_dims: if self.actionless { 0 } else { crate::PROPRIO_DIMS as u32 },
             settings,
         })
     }
@@ -217,6 +229,10 @@ pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> 
                             let _ = tx.send(Report::Attempt { task: task.clone(), success: ep.success, steps });
                             if ep.success || opts.keep_failures {
                                 ep.slot = slot;
+                                if opts.actionless {
+                                    ep.actions.clear();
+                                    ep.proprio.clear();
+                                }
                                 let _ = tx.send(Report::Kept(ep));
                                 break;
                             }

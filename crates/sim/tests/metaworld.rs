@@ -27,6 +27,7 @@ fn options(out: PathBuf) -> CollectOptions {
         seed: 0,
         processes: 2,
         keep_failures: false,
+        actionless: false,
         max_attempts: 4,
         python: find_python(),
         sim_env: vec![],
@@ -150,4 +151,34 @@ fn noisy_demos_can_record_the_experts_clean_actions() {
         frames.extend(env.step(a).unwrap().frame);
     }
     assert_eq!(frames, executed.frames, "the executed actions replay the rollout");
+}
+
+/// `--actionless`: the expert's successful episodes with frames and
+/// instructions only, on other goals than the labelled demos' of the same seed.
+#[test]
+fn actionless_robot_video_keeps_frames_and_instructions_only() {
+    let out = tmp("actionless");
+    let mut opts = options(out.clone());
+    opts.tasks = vec!["reach-v3".into()];
+    opts.demos_per_task = 1;
+    opts.actionless = true;
+    opts.seed = vpdd_sim::collect::ACTIONLESS_SEED_OFFSET;
+    collect_demos(&opts).unwrap();
+    let ds = EpisodeDataset::open(&out).unwrap();
+    assert_eq!((ds.meta.spec.action_dims, ds.meta.spec.proprio_dims, ds.len()), (0, 0, 1));
+    assert_eq!(ds.meta.spec.settings["actionless"], true);
+    let ep = ds.episode(0).unwrap();
+    assert!(ep.record.success && ep.record.length > 5, "a successful expert episode of {} steps", ep.record.length);
+    assert!(ep.actions.is_empty() && ep.proprio.is_empty());
+    assert_eq!(ep.frames.len(), (ep.record.length as usize + 1) * 32 * 32 * 3);
+    assert_eq!(ep.record.instruction, vpdd_sim::tasks::instruction("reach-v3").unwrap());
+    // the same episode as the expert plays it from that seed, frame for frame
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 1.0, max_steps: 150 };
+    let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
+    let played = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed).unwrap();
+    assert_eq!(played.frames, ep.frames);
+    // a labelled demo from the config's own seed starts elsewhere
+    let demo = expert_episode(&mut env, vpdd_sim::collect::episode_seed(0, "reach-v3", 0, 0), 0.0, ActionLabels::Executed).unwrap();
+    assert_ne!(demo.frames, ep.frames, "the actionless episode replays the demo of the same slot");
+    std::fs::remove_dir_all(out).unwrap();
 }

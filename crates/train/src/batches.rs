@@ -48,19 +48,45 @@ pub struct Batch {
 }
 
 /// Every clip of every episode (pre-training: robot and actionless alike).
-pub fn all_clips(datasets: &[TokenDataset]) -> Vec<Item> {
+pub fn all_clips(datasets: &[TokenDataset], demos_per_task: Option<u32>) -> Result<Vec<Item>> {
     let mut items = Vec::new();
     for (d, ds) in datasets.iter().enumerate() {
-        for (e, rec) in ds.meta.episodes.iter().enumerate() {
-            items.extend((0..rec.clips as usize).map(|clip| Item { dataset: d, episode: e, clip }));
+        for e in used_episodes(ds, demos_per_task)? {
+            items.extend((0..ds.meta.episodes[e].clips as usize).map(|clip| Item { dataset: d, episode: e, clip }));
         }
     }
-    items
+    Ok(items)
+}
+
+/// The episodes of `ds` a stage trains on: of a dataset with actions, the
+/// first `demos_per_task` of each task by their index in the source demo
+/// dataset (so that n = 1 ⊂ 5 ⊂ 20); every episode otherwise.
+pub fn used_episodes(ds: &TokenDataset, demos_per_task: Option<u32>) -> Result<Vec<usize>> {
+    let all: Vec<usize> = (0..ds.meta.episodes.len()).collect();
+    let Some(n) = demos_per_task.filter(|_| ds.meta.action_dims > 0) else { return Ok(all) };
+    let mut by_task: std::collections::BTreeMap<&str, Vec<usize>> = Default::default();
+    for e in all {
+        by_task.entry(&ds.meta.episodes[e].task).or_default().push(e);
+    }
+    let mut used = Vec::new();
+    for (task, mut episodes) in by_task {
+        if episodes.len() < n as usize {
+            bail!(
+                "token dataset {} holds {} demos of {task}, fewer than the {n} per task asked for (demos_per_task)",
+                ds.dir.display(),
+                episodes.len()
+            );
+        }
+        episodes.sort_by_key(|&e| ds.meta.episodes[e].source_episode);
+        used.extend_from_slice(&episodes[..n as usize]);
+    }
+    used.sort_unstable();
+    Ok(used)
 }
 
 /// The clips at which the robot acts (fine-tuning): clip c must end at frame
 /// c (stride 1, zero-filled start) so that action c is the one taken there.
-pub fn acting_clips(datasets: &[TokenDataset]) -> Result<Vec<Item>> {
+pub fn acting_clips(datasets: &[TokenDataset], demos_per_task: Option<u32>) -> Result<Vec<Item>> {
     let mut items = Vec::new();
     for (d, ds) in datasets.iter().enumerate() {
         let l = ds.meta.layout;
@@ -73,7 +99,8 @@ pub fn acting_clips(datasets: &[TokenDataset]) -> Result<Vec<Item>> {
                 ds.dir.display()
             );
         }
-        for (e, rec) in ds.meta.episodes.iter().enumerate() {
+        for e in used_episodes(ds, demos_per_task)? {
+            let rec = &ds.meta.episodes[e];
             items.extend((0..(rec.steps as usize).min(rec.clips as usize)).map(|clip| Item { dataset: d, episode: e, clip }));
         }
     }

@@ -107,11 +107,12 @@ pub fn proprio_dims_of(config: &Config, datasets: &[TokenDataset]) -> Result<u32
     Ok(dims)
 }
 
-/// Mean and std `[P]` of the proprioception over every action step of `datasets`.
-pub fn proprio_stats(datasets: &[TokenDataset], dims: usize) -> Result<(Tensor, Tensor)> {
+/// Mean and std `[P]` of the proprioception over every action step of the
+/// episodes of `datasets` that fine-tuning uses (`demos_per_task`).
+pub fn proprio_stats(datasets: &[TokenDataset], dims: usize, demos_per_task: Option<u32>) -> Result<(Tensor, Tensor)> {
     let mut rows = Vec::new();
     for d in datasets {
-        for e in 0..d.len() {
+        for e in crate::batches::used_episodes(d, demos_per_task)? {
             rows.extend(d.proprio(e)?);
         }
     }
@@ -137,7 +138,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
         );
     }
     let tokenizer = shared_action_tokenizer(&opts.tokens)?;
-    let items = acting_clips(&datasets)?;
+    let items = acting_clips(&datasets, c.finetune.demos_per_task)?;
     if items.is_empty() {
         bail!("the token datasets hold no action step");
     }
@@ -150,7 +151,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     let model = ActionDenoiser::new(&vs.root(), c, video.width(), opts.instructions.dim, proprio_dims as i64);
     if proprio_dims > 0 {
         // Before the trainer copies the weights into the EMA, which keeps these constants.
-        let (mean, std) = proprio_stats(&datasets, proprio_dims as usize)?;
+        let (mean, std) = proprio_stats(&datasets, proprio_dims as usize, c.finetune.demos_per_task)?;
         model.set_proprio_stats(&mean.to_device(dev), &std.to_device(dev));
     }
     let inputs = finetune_inputs(c, &video_inputs, &token_hashes(&opts.tokens)?, &tokenizer, proprio_dims);

@@ -88,7 +88,7 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
             c.vqvae.codebook_size
         );
     }
-    let items = all_clips(&datasets);
+    let items = all_clips(&datasets, c.pretrain.demos_per_task)?;
     if items.is_empty() {
         bail!("the token datasets hold no clip");
     }

@@ -85,6 +85,9 @@ pub fn train_inputs(t: &TrainConfig) -> serde_json::Value {
     if t.warmup_steps > 0 {
         v["warmup_steps"] = serde_json::json!(t.warmup_steps);
     }
+    if let Some(n) = t.demos_per_task {
+        v["demos_per_task"] = serde_json::json!(n);
+    }
     v
 }
 

@@ -245,9 +245,10 @@ fn token_dataset(dir: &Path, c: &Config, hash: &str) {
     let mut w = TokenWriter::create(dir, meta).unwrap();
     for e in 0..3u16 {
         w.push(TokenEpisodeData {
-            task: "t".into(),
+            // tasks t, u, t; listed in the reverse order of the source demos
+            task: if e == 1 { "u" } else { "t" }.into(),
             instruction: if e == 0 { "push the button" } else { "open the drawer" }.into(),
-            source_episode: e as u32,
+            source_episode: 2 - e as u32,
             video: (0..9 * l).map(|i| ((i / l) as u16 * 3 + e) % 32).collect(),
             actions: (0..16).map(|i| (i % 8) as u16).collect(),
             proprio: (0..8 * 4).map(|i| (i as f32 * 0.1 + e as f32).sin()).collect(),
@@ -462,5 +463,25 @@ fn every_damaged_checkpoint_file_is_a_one_line_error_naming_it() {
     tried += 1;
     load_fine().unwrap();
     eprintln!("{tried} damaged checkpoint files, each a one-line error naming the file");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// `demos_per_task`: the first n demos of each task by their index in the
+/// demo dataset, whatever order the token dataset lists them in.
+#[test]
+fn demos_per_task_takes_the_first_demos_of_each_task() {
+    use vpdd_train::batches::{acting_clips, used_episodes};
+    let c = small_diffusion_config();
+    let dir = tmp("demos-per-task");
+    token_dataset(&dir, &c, "vq1");
+    let ds = vpdd_data::tokens::TokenDataset::open(&dir).unwrap();
+    assert_eq!(used_episodes(&ds, None).unwrap(), vec![0, 1, 2]);
+    // task t: episodes 0 (demo 2) and 2 (demo 0); task u: episode 1 (demo 1)
+    assert_eq!(used_episodes(&ds, Some(1)).unwrap(), vec![1, 2]);
+    let e = used_episodes(&ds, Some(2)).unwrap_err().to_string();
+    assert!(e.contains("holds 1 demos of u, fewer than the 2 per task"), "{e}");
+    let items = acting_clips(std::slice::from_ref(&ds), Some(1)).unwrap();
+    assert_eq!(items.len(), 2 * 8, "8 acting clips of each of the two demos");
+    assert!(items.iter().all(|i| i.episode != 0));
     std::fs::remove_dir_all(dir).unwrap();
 }
