@@ -348,4 +348,44 @@ mod tests {
         assert!(Vec::<f32>::try_from(&w.detach()).unwrap().iter().all(|v| v.is_finite()), "the weights took the bad step");
         std::fs::remove_dir_all(out).unwrap();
     }
+
+    /// A checkpoint write that fails (here: a folder squats the temporary
+    /// file's name, which stops root as well as anyone) ends training with an
+    /// error naming the file; the previous checkpoint stays committed, intact
+    /// and resumable.
+    #[test]
+    fn a_failed_checkpoint_write_keeps_the_previous_checkpoint() {
+        let out = std::env::temp_dir().join(format!("vpdd-stage-write-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let c = vpdd_config::Config::preset("tiny").unwrap();
+        let settings = TrainConfig { steps: 10, checkpoint_every: 1, ..c.finetune.clone() };
+        let start = |vs: &mut nn::VarStore, resume: bool| {
+            StageTrainer::start("test", vs, &out, &settings, serde_json::json!({}), &c.diffusion, resume, false).unwrap()
+        };
+        let mut vs = nn::VarStore::new(tch::Device::Cpu);
+        let w = vs.root().var("w", &[3], nn::Init::Const(1.0));
+        let mut t = start(&mut vs, false);
+        let loss = |w: &Tensor| (w * w).sum(tch::Kind::Float);
+        t.update(&loss(&w), serde_json::Map::new()).unwrap();
+        let good: Vec<Vec<u8>> =
+            [MODEL_FILE, EMA_FILE, OPTIMIZER_FILE, STATE_FILE].iter().map(|f| std::fs::read(out.join(f)).unwrap()).collect();
+        let squat = out.join(format!(".{MODEL_FILE}.next-2.{}.tmp", std::process::id()));
+        std::fs::create_dir_all(squat.join("x")).unwrap();
+        let e = format!("{:#}", t.update(&loss(&w), serde_json::Map::new()).unwrap_err());
+        assert!(e.contains("model.safetensors.next-2"), "{e}");
+        drop(t);
+        let now: Vec<Vec<u8>> =
+            [MODEL_FILE, EMA_FILE, OPTIMIZER_FILE, STATE_FILE].iter().map(|f| std::fs::read(out.join(f)).unwrap()).collect();
+        assert!(now == good, "the checkpoint of step 1 changed");
+        std::fs::remove_dir_all(&squat).unwrap();
+        let mut vs = nn::VarStore::new(tch::Device::Cpu);
+        let w = vs.root().var("w", &[3], nn::Init::Const(0.0));
+        let mut t = start(&mut vs, true);
+        assert_eq!(t.step, 1, "resumed from the last committed checkpoint");
+        t.update(&loss(&w), serde_json::Map::new()).unwrap();
+        assert_eq!(read_state(&out).unwrap().step, 2);
+        let left: Vec<_> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        assert!(left.iter().all(|n| !n.contains(".next-") && !n.ends_with(".tmp")), "{left:?}");
+        std::fs::remove_dir_all(out).unwrap();
+    }
 }
