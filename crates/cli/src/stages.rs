@@ -29,7 +29,7 @@ pub struct TrainingArgs {
 
 impl TrainingArgs {
     /// The config, with --steps applied to the stage `pick` selects.
-    pub fn config(&self, pick: fn(&mut Config) -> &mut u64) -> Result<Config> {
+    pub fn config(&self, pick: impl Fn(&mut Config) -> &mut u64) -> Result<Config> {
         let mut config = Config::load(&self.config)?;
         if let Some(s) = self.steps {
             *pick(&mut config) = s;
@@ -54,10 +54,7 @@ pub struct StageArgs {
 impl StageArgs {
     /// The config with --steps and --demos-per-task applied to the stage `pick` selects.
     fn config(&self, pick: fn(&mut Config) -> &mut vpdd_config::TrainConfig) -> Result<Config> {
-        let mut config = Config::load(&self.training.config)?;
-        if let Some(steps) = self.training.steps {
-            pick(&mut config).steps = steps;
-        }
+        let mut config = self.training.config(|c| &mut pick(c).steps)?;
         if let Some(n) = self.demos_per_task {
             anyhow::ensure!(n >= 1, "--demos-per-task must be at least 1");
             pick(&mut config).demos_per_task = Some(n);

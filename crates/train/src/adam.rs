@@ -5,6 +5,7 @@
 
 use anyhow::{bail, Context, Result};
 use std::collections::HashMap;
+use std::path::Path;
 use tch::{Kind, Tensor};
 
 pub const BETA1: f64 = 0.9;
@@ -68,6 +69,16 @@ impl Adam {
         }
         out.push(("steps".into(), Tensor::from_slice(&[self.steps as i64])));
         out
+    }
+
+    /// Restores the state saved in `file` by a checkpoint; a checkpoint of an
+    /// older vpdd has none, and then the moments restart (with a note).
+    pub fn restore_or_restart(&mut self, file: &Path) -> Result<()> {
+        if !file.is_file() {
+            eprintln!("{}: no optimizer state (a checkpoint of an older vpdd); Adam's moments restart", file.display());
+            return Ok(());
+        }
+        self.load_state(crate::commit::read_tensors(file)?).with_context(|| format!("{}: not this model's optimizer", file.display()))
     }
 
     /// Restores [`Adam::state`] of an optimizer over the same parameters.

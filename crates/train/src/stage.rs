@@ -91,6 +91,21 @@ pub fn train_inputs(t: &TrainConfig) -> serde_json::Value {
     v
 }
 
+/// Seeds torch's generator for the draws of step `step` from (seed, step)
+/// alone, so that a resumed run draws what a straight one would.
+pub fn seed_step(seed: u64, step: u64) {
+    tch::manual_seed((seed.wrapping_mul(1_000_003) ^ step) as i64);
+}
+
+/// Stops training when `what` (a loss, a gradient norm) of step `step` is
+/// NaN or infinite, before anything of that step is applied or saved.
+pub fn ensure_finite(stage: &str, what: &str, value: f64, step: u64) -> Result<()> {
+    if !value.is_finite() {
+        bail!("{stage}: the {what} is {value} at step {step}; stopped, the checkpoint of an earlier step is kept");
+    }
+    Ok(())
+}
+
 pub struct StageTrainer {
     pub out: PathBuf,
     pub step: u64,
@@ -154,13 +169,7 @@ impl StageTrainer {
         let mut opt = Adam::new(&params);
         let ema: Vec<(String, Tensor)> = match resumed_from {
             Some(dir) => {
-                let optimizer = dir.join(OPTIMIZER_FILE);
-                if optimizer.is_file() {
-                    opt.load_state(commit::read_tensors(&optimizer)?)
-                        .with_context(|| format!("{}: not this model's optimizer", optimizer.display()))?;
-                } else {
-                    eprintln!("{}: no optimizer state (a checkpoint of an older vpdd); Adam's moments restart", dir.display());
-                }
+                opt.restore_or_restart(&dir.join(OPTIMIZER_FILE))?;
                 let path = dir.join(EMA_FILE);
                 let loaded = commit::read_tensors(&path)?;
                 params
@@ -204,26 +213,18 @@ impl StageTrainer {
 
     /// Seeds torch's generator for this step's draws (batch, k, noise).
     pub fn seed_step(&self, seed: u64) {
-        tch::manual_seed((seed.wrapping_mul(1_000_003) ^ self.step) as i64);
+        seed_step(seed, self.step);
     }
 
     /// One optimiser step on `loss`: backward, clip, Adam, EMA; logs
     /// `metrics` (plus step, loss, grad norm) and checkpoints when due.
     pub fn update(&mut self, loss: &Tensor, mut metrics: serde_json::Map<String, serde_json::Value>) -> Result<f64> {
         let value = loss.double_value(&[]);
-        if !value.is_finite() {
-            bail!("{}: the loss is {value} at step {}; stopped, the checkpoint of an earlier step is kept", self.name, self.step + 1);
-        }
+        ensure_finite(&self.name, "loss", value, self.step + 1)?;
         self.opt.zero_grad();
         loss.backward();
         let norm = self.clip_gradients();
-        if !norm.is_finite() {
-            bail!(
-                "{}: the gradient norm is {norm} at step {}; stopped, the checkpoint of an earlier step is kept",
-                self.name,
-                self.step + 1
-            );
-        }
+        ensure_finite(&self.name, "gradient norm", norm, self.step + 1)?;
         let lr = self.settings.lr_at(self.step);
         self.opt.step(lr);
         tch::no_grad(|| {

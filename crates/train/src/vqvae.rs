@@ -117,7 +117,7 @@ pub fn load_vqvae(dir: &Path, device: tch::Device) -> Result<TrainedVqVae> {
     let mut config = Config::load(vpdd_config::DEFAULT_PRESET)?;
     config.data = meta.data.clone();
     config.vqvae = meta.vqvae.clone();
-    let weights = weights_path(dir);
+    let weights = commit::committed_file(dir, meta.step, WEIGHTS_FILE);
     let bytes = std::fs::read(&weights).with_context(|| format!("{}: cannot read the VQ-VAE weights", weights.display()))?;
     let hash = vpdd_config::hash_bytes(&bytes);
     drop(bytes);
@@ -212,13 +212,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
         }
         commit::finish(&opts.out, meta.step)?;
         load_checkpoint(&mut vs, &weights_path(&opts.out))?;
-        let optimizer = opts.out.join(OPTIMIZER_FILE);
-        if optimizer.is_file() {
-            opt.load_state(commit::read_tensors(&optimizer)?)
-                .with_context(|| format!("{}: not this model's optimizer", optimizer.display()))?;
-        } else {
-            eprintln!("{}: no optimizer state (a checkpoint of an older vpdd); Adam's moments restart", opts.out.display());
-        }
+        opt.restore_or_restart(&opts.out.join(OPTIMIZER_FILE))?;
         step = meta.step;
         commit::drop_rows_after(&opts.out.join("metrics.jsonl"), step)?;
     }
@@ -244,16 +238,13 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     let b = c.vqvae.batch_size as i64;
     let mut last = None;
     while step < total {
-        // Each step's draws from (seed, step), so a resumed run draws what a straight one would.
-        tch::manual_seed((c.seed.wrapping_mul(1_000_003) ^ step) as i64);
+        crate::stage::seed_step(c.seed, step);
         let idx = Vec::<i64>::try_from(Tensor::randint(train.len() as i64, [b], (Kind::Int64, tch::Device::Cpu)))?;
         let picked: Vec<ClipRef> = idx.iter().map(|&i| train[i as usize]).collect();
         let x = batch(&datasets, &picked, frames, size)?.to_device(dev);
         let out = model.forward(&x, true)?;
         let loss = out.loss.double_value(&[]);
-        if !loss.is_finite() {
-            bail!("vqvae: the loss is {loss} at step {}; stopped, the checkpoint of an earlier step is kept", step + 1);
-        }
+        crate::stage::ensure_finite("vqvae", "loss", loss, step + 1)?;
         opt.zero_grad();
         out.loss.backward();
         opt.step(c.vqvae.lr);
@@ -293,7 +284,8 @@ fn read_meta(dir: &Path) -> Option<VqVaeCheckpoint> {
 
 /// Whether `dir` holds a VQ-VAE trained to `config.vqvae.steps` from `inputs` ([`vqvae_inputs`]).
 pub fn is_complete(dir: &Path, config: &Config, inputs: &serde_json::Value) -> bool {
-    read_meta(dir).is_some_and(|m| m.step >= config.vqvae.steps && &m.inputs == inputs) && weights_path(dir).is_file()
+    read_meta(dir)
+        .is_some_and(|m| m.step >= config.vqvae.steps && &m.inputs == inputs && commit::committed_file(dir, m.step, WEIGHTS_FILE).is_file())
 }
 
 /// Whether `dir` holds a VQ-VAE checkpoint that training from `inputs` could
