@@ -84,12 +84,16 @@ pub struct EncodeArgs {
     /// Reuse this action tokenizer (actions.json) instead of fitting one on the dataset.
     #[arg(long)]
     action_tokenizer: Option<PathBuf>,
+    /// Leave out the shifted copies that the config's data.shift_augment asks for.
+    #[arg(long)]
+    no_shift_augment: bool,
 }
 
 impl EncodeArgs {
     pub fn run(self) -> Result<()> {
         let config = Config::load(&self.config)?;
         let vqvae = load_vqvae(&self.checkpoint, device(&config))?;
+        let has_actions = vpdd_data::EpisodeDataset::open(&self.data)?.meta.spec.action_dims > 0;
         let opts = EncodeOptions {
             source: self.data,
             out: self.out,
@@ -98,6 +102,8 @@ impl EncodeArgs {
             batch: self.batch,
             actions: config.actions.clone(),
             action_tokenizer: self.action_tokenizer,
+            // Robot demos only: a dataset without actions takes no copies.
+            shift_augment: vpdd_train::encode::shift_record(&config).filter(|_| !self.no_shift_augment && has_actions),
             progress: true,
         };
         let start = std::time::Instant::now();

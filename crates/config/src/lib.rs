@@ -81,6 +81,22 @@ pub struct DataConfig {
     pub max_episode_steps: u32,
     /// The paper's h: the target clip starts this many steps after the history clip.
     pub future_gap: u32,
+    /// Beyond the paper: random-shift augmentation of the demos, made when
+    /// they are encoded (the tokens are fixed afterwards, so a shift cannot
+    /// be drawn per batch). Off when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shift_augment: Option<ShiftAugment>,
+}
+
+/// Each robot demo is also encoded `copies` more times, every frame of a
+/// copy shifted by one offset drawn in [-pixels, pixels]² (edges repeated),
+/// as image policies are trained on random crops. Fine-tuning trains on the
+/// originals and their copies; pre-training on the originals only.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShiftAugment {
+    pub copies: u32,
+    pub pixels: u32,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

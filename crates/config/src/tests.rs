@@ -200,3 +200,24 @@ fn every_numeric_key_out_of_range_is_named() {
     }
     eprintln!("{tried} out-of-range values over {} numeric keys, each refused naming its key", keys.len());
 }
+
+#[test]
+fn shift_augmentation_is_off_unless_asked_and_checked() {
+    assert_eq!(Config::preset("paper").unwrap().data.shift_augment, None);
+    let with = |table: &str| tiny_with("future_gap = 20\n", &format!("future_gap = 20\n\n[data.shift_augment]\n{table}\n"));
+    let c = Config::from_toml_str(&with("copies = 3\npixels = 4"), "x").unwrap();
+    assert_eq!(c.data.shift_augment, Some(ShiftAugment { copies: 3, pixels: 4 }));
+    assert_eq!(Config::from_toml_str(&c.to_toml(), "x").unwrap(), c, "it round-trips");
+    let plain = Config::preset("paper").unwrap();
+    assert!(!plain.to_toml().contains("shift_augment"), "left out when off, so older configs keep their hash");
+    for (table, key, says) in [
+        ("copies = 0\npixels = 4", "data.shift_augment.copies", "at least 1"),
+        ("copies = 2\npixels = 0", "data.shift_augment.pixels", "at least 1"),
+        ("copies = 2\npixels = 16", "data.shift_augment.pixels", "below a quarter of data.frame_size (64)"),
+    ] {
+        let e = err_of(&with(table));
+        assert!(e.contains(key) && e.contains(says), "{table}: {e}");
+    }
+    let e = err_of(&with("copies = 2"));
+    assert!(e.contains("pixels"), "{e}");
+}

@@ -65,6 +65,16 @@ impl Config {
         in_range("data.action_noise", d.action_noise, 0.0, 10.0, "in [0, 10]")?;
         at_least("data.max_episode_steps", d.max_episode_steps.into(), 1)?;
         at_least("data.future_gap", d.future_gap.into(), 1)?;
+        if let Some(a) = d.shift_augment {
+            at_least("data.shift_augment.copies", a.copies.into(), 1)?;
+            at_least("data.shift_augment.pixels", a.pixels.into(), 1)?;
+            if a.pixels >= d.frame_size / 4 {
+                return fail(
+                    "data.shift_augment.pixels",
+                    format!("is {}, must be below a quarter of data.frame_size ({})", a.pixels, d.frame_size),
+                );
+            }
+        }
 
         let a = &self.actions;
         if a.layout == ActionLayout::Bins {

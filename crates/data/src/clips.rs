@@ -118,3 +118,90 @@ mod tests {
         std::fs::remove_dir_all(dir).unwrap();
     }
 }
+
+/// Frames `n × size × size × 3` moved by (`dx`, `dy`) pixels: output pixel
+/// (x, y) is input pixel (x + dx, y + dy), the nearest edge pixel where that
+/// falls outside the frame (as random-shift augmentation pads by repeating
+/// the border and crops). All-zero frames (a clip's padding) stay zero.
+pub fn shift_frames(frames: &[u8], size: usize, dx: i32, dy: i32) -> Vec<u8> {
+    let frame_bytes = size * size * 3;
+    let mut out = vec![0u8; frames.len()];
+    let at = |v: usize, d: i32| (v as i64 + d as i64).clamp(0, size as i64 - 1) as usize;
+    for (src, dst) in frames.chunks_exact(frame_bytes).zip(out.chunks_exact_mut(frame_bytes)) {
+        for y in 0..size {
+            let sy = at(y, dy);
+            for x in 0..size {
+                let (s, d) = ((sy * size + at(x, dx)) * 3, (y * size + x) * 3);
+                dst[d..d + 3].copy_from_slice(&src[s..s + 3]);
+            }
+        }
+    }
+    out
+}
+
+/// The offset of shifted copy `copy` (1-based) of episode `episode`, in
+/// [-pixels, pixels]², a pure function of its arguments so that encoding
+/// twice gives the same copies.
+pub fn shift_offset(seed: u64, episode: u64, copy: u64, pixels: u32) -> (i32, i32) {
+    let mut h = seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ copy.wrapping_mul(0xd1b5_4a32_d192_ed03);
+    let mut next = || {
+        h = h.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = h;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    };
+    let span = 2 * pixels as u64 + 1;
+    let dx = (next() % span) as i32 - pixels as i32;
+    let dy = (next() % span) as i32 - pixels as i32;
+    (dx, dy)
+}
+
+#[cfg(test)]
+mod shift_tests {
+    use super::*;
+
+    /// A frame whose every pixel differs: (x, y) holds (x, y, 7).
+    fn ramp(size: usize) -> Vec<u8> {
+        (0..size * size).flat_map(|i| [(i % size) as u8, (i / size) as u8, 7]).collect()
+    }
+
+    #[test]
+    fn shifted_frames_match_the_pad_and_crop_formula() {
+        let size = 8;
+        let two: Vec<u8> = [ramp(size), ramp(size).iter().map(|v| v / 2).collect()].concat();
+        assert_eq!(shift_frames(&two, size, 0, 0), two);
+        for (dx, dy) in [(1, 0), (0, -2), (3, 2), (-3, -1)] {
+            let out = shift_frames(&two, size, dx, dy);
+            for f in 0..2 {
+                for y in 0..size {
+                    for x in 0..size {
+                        let (sx, sy) = ((x as i32 + dx).clamp(0, 7) as usize, (y as i32 + dy).clamp(0, 7) as usize);
+                        let i = f * size * size * 3;
+                        assert_eq!(
+                            out[i + (y * size + x) * 3..][..3],
+                            two[i + (sy * size + sx) * 3..][..3],
+                            "shift ({dx}, {dy}) frame {f} pixel ({x}, {y})"
+                        );
+                    }
+                }
+            }
+        }
+        assert!(shift_frames(&vec![0u8; size * size * 3], size, 2, -3).iter().all(|&v| v == 0));
+    }
+
+    #[test]
+    fn shift_offsets_are_reproducible_bounded_and_cover_the_square() {
+        let mut seen = std::collections::BTreeSet::new();
+        for e in 0..200 {
+            for c in 1..=4 {
+                let (dx, dy) = shift_offset(5, e, c, 2);
+                assert_eq!((dx, dy), shift_offset(5, e, c, 2));
+                assert!(dx.abs() <= 2 && dy.abs() <= 2, "({dx}, {dy})");
+                seen.insert((dx, dy));
+            }
+        }
+        assert_eq!(seen.len(), 25, "every offset of [-2, 2]² is drawn");
+        assert_ne!(shift_offset(5, 0, 1, 4), shift_offset(6, 0, 1, 4));
+    }
+}

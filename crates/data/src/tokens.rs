@@ -84,6 +84,10 @@ pub struct TokenEpisode {
     pub shard: u32,
     pub clip_offset: u64,
     pub step_offset: u64,
+    /// A shifted copy of the source episode (random-shift augmentation): the
+    /// (dx, dy) its frames were moved by. Absent for the episode itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shift: Option<[i32; 2]>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -108,8 +112,20 @@ pub struct TokenMeta {
     // Left out when 0, so that datasets made before it existed keep their description.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub proprio_dims: u32,
+    /// The random-shift copies made of every episode, when any were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shift_augment: Option<ShiftRecord>,
     pub episodes: Vec<TokenEpisode>,
     pub shards: u32,
+}
+
+/// How a token dataset's shifted copies were drawn (`clips::shift_offset`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShiftRecord {
+    pub copies: u32,
+    pub pixels: u32,
+    pub seed: u64,
 }
 
 fn is_zero(x: &u32) -> bool {
@@ -134,6 +150,8 @@ pub struct TokenEpisodeData {
     pub actions: Vec<u16>,
     /// `steps × proprio_dims`.
     pub proprio: Vec<f32>,
+    /// For a shifted copy, the (dx, dy) of its frames.
+    pub shift: Option<[i32; 2]>,
 }
 
 fn meta_path(dir: &Path) -> PathBuf {
@@ -214,6 +232,7 @@ impl TokenWriter {
                 shard,
                 clip_offset: (video.len() / l) as u64,
                 step_offset: if d == 0 { 0 } else { (actions.len() / d) as u64 },
+                shift: e.shift,
             });
             video.extend(e.video);
             actions.extend(e.actions);
@@ -415,6 +434,7 @@ mod tests {
             action_dims: dims,
             action_bins: if dims == 0 { 0 } else { 5 },
             proprio_dims: if dims == 0 { 0 } else { 3 },
+            shift_augment: None,
             episodes: vec![],
             shards: 0,
         }
@@ -435,6 +455,7 @@ mod tests {
                     video: (0..4 * (e + 1)).map(|x| x * 10 + e).collect(),
                     actions: if dims == 0 { vec![] } else { (0..2 * e).collect() },
                     proprio: if dims == 0 { vec![] } else { (0..3 * e).map(|x| x as f32 * 0.5 + e as f32).collect() },
+                    shift: (e == 3).then_some([2, -1]),
                 })
                 .collect();
             for e in &eps {
@@ -456,6 +477,7 @@ mod tests {
                 assert_eq!((&v.video, &v.actions, &v.record.task), (&e.video, &e.actions, &e.task));
                 assert_eq!(v.proprio, e.proprio, "episode {i}: a proprioceptive row per action step");
                 assert_eq!(v.record.clips as usize, i + 1);
+                assert_eq!(v.record.shift, e.shift, "episode {i}: a shifted copy is recorded as one");
             }
             ds.require_vqvae("abc", Path::new("x")).unwrap();
             let err = ds.require_vqvae("def", Path::new("ckpt")).unwrap_err().to_string();
@@ -482,6 +504,7 @@ mod tests {
                 video: (0..4 * (e + 2)).collect(),
                 actions: (0..2 * (e + 1)).collect(),
                 proprio: (0..3 * (e + 1)).map(|x| x as f32).collect(),
+                shift: None,
             })
             .unwrap();
         }

@@ -236,12 +236,12 @@ pub fn run(opts: &RunOptions) -> Result<()> {
     }
     let vqvae = vpdd_train::vqvae::load_vqvae(&at.vqvae, vpdd_models::vqvae::device(c))?;
 
-    let mut encodes = vec![(at.demos.clone(), at.tokens.clone(), 1, true)];
+    let mut encodes = vec![(at.demos.clone(), at.tokens.clone(), 1, true, vpdd_train::encode::shift_record(c))];
     if opts.videos.is_some() {
         // Human clips every 8 frames, as the paper cuts Ego4D.
-        encodes.push((at.human.clone(), at.human_tokens.clone(), 8, false));
+        encodes.push((at.human.clone(), at.human_tokens.clone(), 8, false, None));
     }
-    for (source, tokens, stride, pad_start) in &encodes {
+    for (source, tokens, stride, pad_start, shift_augment) in &encodes {
         let eo = vpdd_train::encode::EncodeOptions {
             source: source.clone(),
             out: tokens.clone(),
@@ -250,6 +250,7 @@ pub fn run(opts: &RunOptions) -> Result<()> {
             batch: 64,
             actions: c.actions.clone(),
             action_tokenizer: None,
+            shift_augment: *shift_augment,
             progress: opts.progress,
         };
         let name = format!("encode {}", source.file_name().unwrap_or_default().to_string_lossy());

@@ -47,11 +47,13 @@ pub struct Batch {
     pub proprio: Option<Tensor>,
 }
 
-/// Every clip of every episode (pre-training: robot and actionless alike).
+/// Every clip of every episode (pre-training: robot and actionless alike),
+/// leaving out shifted copies: p_θ1 learns the camera's own view, the
+/// augmentation is for the policy.
 pub fn all_clips(datasets: &[TokenDataset], demos_per_task: Option<u32>) -> Result<Vec<Item>> {
     let mut items = Vec::new();
     for (d, ds) in datasets.iter().enumerate() {
-        for e in used_episodes(ds, demos_per_task)? {
+        for e in used_episodes(ds, demos_per_task)?.into_iter().filter(|&e| ds.meta.episodes[e].shift.is_none()) {
             items.extend((0..ds.meta.episodes[e].clips as usize).map(|clip| Item { dataset: d, episode: e, clip }));
         }
     }
@@ -59,29 +61,28 @@ pub fn all_clips(datasets: &[TokenDataset], demos_per_task: Option<u32>) -> Resu
 }
 
 /// The episodes of `ds` a stage trains on: of a dataset with actions, the
-/// first `demos_per_task` of each task by their index in the source demo
-/// dataset (so that n = 1 ⊂ 5 ⊂ 20); every episode otherwise.
+/// first `demos_per_task` demos of each task by their index in the source
+/// demo dataset (so that n = 1 ⊂ 5 ⊂ 20), each with its shifted copies;
+/// every episode otherwise.
 pub fn used_episodes(ds: &TokenDataset, demos_per_task: Option<u32>) -> Result<Vec<usize>> {
     let all: Vec<usize> = (0..ds.meta.episodes.len()).collect();
     let Some(n) = demos_per_task.filter(|_| ds.meta.action_dims > 0) else { return Ok(all) };
-    let mut by_task: std::collections::BTreeMap<&str, Vec<usize>> = Default::default();
-    for e in all {
-        by_task.entry(&ds.meta.episodes[e].task).or_default().push(e);
+    let mut by_task: BTreeMap<&str, std::collections::BTreeSet<u32>> = Default::default();
+    for r in &ds.meta.episodes {
+        by_task.entry(&r.task).or_default().insert(r.source_episode);
     }
-    let mut used = Vec::new();
-    for (task, mut episodes) in by_task {
-        if episodes.len() < n as usize {
+    let mut kept = std::collections::BTreeSet::new();
+    for (task, demos) in by_task {
+        if demos.len() < n as usize {
             bail!(
                 "token dataset {} holds {} demos of {task}, fewer than the {n} per task asked for (demos_per_task)",
                 ds.dir.display(),
-                episodes.len()
+                demos.len()
             );
         }
-        episodes.sort_by_key(|&e| ds.meta.episodes[e].source_episode);
-        used.extend_from_slice(&episodes[..n as usize]);
+        kept.extend(demos.into_iter().take(n as usize));
     }
-    used.sort_unstable();
-    Ok(used)
+    Ok(all.into_iter().filter(|&e| kept.contains(&ds.meta.episodes[e].source_episode)).collect())
 }
 
 /// The clips at which the robot acts (fine-tuning): clip c must end at frame

@@ -9,9 +9,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use tch::Tensor;
 use vpdd_config::ActionConfig;
-use vpdd_data::tokens::{clip_ending_at, ClipLayout, TokenDataset, TokenEpisodeData, TokenMeta, TokenWriter, TOKEN_SCHEMA};
+use vpdd_data::clips::{shift_frames, shift_offset};
+use vpdd_data::tokens::{clip_ending_at, ClipLayout, ShiftRecord, TokenDataset, TokenEpisodeData, TokenMeta, TokenWriter, TOKEN_SCHEMA};
 use vpdd_data::{ActionTokenizer, EpisodeActions, EpisodeDataset};
 
+#[derive(Debug, Clone)]
 pub struct EncodeOptions {
     pub source: PathBuf,
     pub out: PathBuf,
@@ -24,7 +26,14 @@ pub struct EncodeOptions {
     /// How actions are binned; an existing tokenizer to reuse instead of fitting one.
     pub actions: ActionConfig,
     pub action_tokenizer: Option<PathBuf>,
+    /// Shifted copies of every episode to encode beside it (robot demos only).
+    pub shift_augment: Option<ShiftRecord>,
     pub progress: bool,
+}
+
+/// The shifted copies that `config` asks of robot demos, drawn from its seed.
+pub fn shift_record(config: &vpdd_config::Config) -> Option<ShiftRecord> {
+    config.data.shift_augment.map(|a| ShiftRecord { copies: a.copies, pixels: a.pixels, seed: config.seed })
 }
 
 pub fn source_hash(source: &Path) -> Result<String> {
@@ -40,6 +49,7 @@ pub fn is_up_to_date(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> bool {
                 && ds.meta.source_hash == h
                 && ds.meta.layout
                     == ClipLayout { clip_frames: vqvae.config.data.clip_frames, stride: opts.stride, pad_start: opts.pad_start }
+                && ds.meta.shift_augment == opts.shift_augment
         }
         _ => false,
     }
@@ -93,6 +103,13 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
     }
     let layout = ClipLayout { clip_frames: data.clip_frames, stride: opts.stride, pad_start: opts.pad_start };
     let tokenizer = fit_actions(opts, &ds)?;
+    if opts.shift_augment.is_some() && tokenizer.is_none() {
+        bail!("{}: shifted copies (data.shift_augment) are made of robot demos only, and it has no actions", opts.source.display());
+    }
+    if let Some(a) = opts.shift_augment.filter(|a| a.pixels >= data.frame_size / 4) {
+        bail!("a shift of {} px is not below a quarter of the {}-px frames", a.pixels, data.frame_size);
+    }
+    let copies = opts.shift_augment.map_or(0, |a| a.copies as u64);
     // Proprioception goes with the actions: the state at each step's frame.
     let proprio_dims = if tokenizer.is_some() { ds.meta.spec.proprio_dims } else { 0 };
     let grid = vqvae.config.token_grid();
@@ -108,32 +125,48 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
         action_dims: ds.meta.spec.action_dims,
         action_bins: tokenizer.as_ref().map_or(0, |t| t.vocab_size() as u32),
         proprio_dims,
+        shift_augment: opts.shift_augment,
         episodes: vec![],
         shards: 0,
     };
     let frame_bytes = (data.frame_size as usize).pow(2) * 3;
-    let total: u64 = (0..ds.len()).map(|i| layout.clip_ends(ds.meta.episodes[i].length as usize + 1).count() as u64).sum();
+    let total: u64 =
+        (0..ds.len()).map(|i| layout.clip_ends(ds.meta.episodes[i].length as usize + 1).count() as u64).sum::<u64>() * (1 + copies);
     let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("encode [{bar:30}] {pos}/{len} clips ({per_sec}, eta {eta})")?.progress_chars("=> "));
     let mut writer = TokenWriter::create(&opts.out, meta)?;
     for i in 0..ds.len() {
         let ep = ds.episode(i)?;
         debug_assert_eq!(ep.frames.len() % frame_bytes, 0);
-        let video = encode_episode(vqvae, &ep.frames, layout, opts.batch, &bar)?;
         let actions = match &tokenizer {
             Some(t) => t.encode_episode(&EpisodeActions { name: &ep.record.task, actions: &ep.actions })?,
             None => Vec::new(),
         };
         // Frame s is what the robot saw before action s: a row per action step.
         let proprio = ep.proprio[..ep.record.length as usize * proprio_dims as usize].to_vec();
-        writer.push(TokenEpisodeData {
-            task: ep.record.task.clone(),
-            instruction: ep.record.instruction.clone(),
-            source_episode: i as u32,
-            video,
-            actions,
-            proprio,
-        })?;
+        // The episode itself, then its shifted copies: same actions and state, moved frames.
+        for copy in 0..=copies {
+            let shift = opts.shift_augment.filter(|_| copy > 0).map(|a| {
+                let (dx, dy) = shift_offset(a.seed, i as u64, copy, a.pixels);
+                [dx, dy]
+            });
+            let video = match shift {
+                None => encode_episode(vqvae, &ep.frames, layout, opts.batch, &bar)?,
+                Some([dx, dy]) => {
+                    let moved = shift_frames(&ep.frames, data.frame_size as usize, dx, dy);
+                    encode_episode(vqvae, &moved, layout, opts.batch, &bar)?
+                }
+            };
+            writer.push(TokenEpisodeData {
+                task: ep.record.task.clone(),
+                instruction: ep.record.instruction.clone(),
+                source_episode: i as u32,
+                video,
+                actions: actions.clone(),
+                proprio: proprio.clone(),
+                shift,
+            })?;
+        }
     }
     bar.finish_and_clear();
     let extra = match &tokenizer {

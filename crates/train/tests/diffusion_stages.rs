@@ -232,6 +232,7 @@ fn token_dataset(dir: &Path, c: &Config, hash: &str) {
         action_dims: 2,
         action_bins: 8,
         proprio_dims: 4,
+        shift_augment: None,
         episodes: vec![],
         shards: 0,
     };
@@ -252,6 +253,7 @@ fn token_dataset(dir: &Path, c: &Config, hash: &str) {
             video: (0..9 * l).map(|i| ((i / l) as u16 * 3 + e) % 32).collect(),
             actions: (0..16).map(|i| (i % 8) as u16).collect(),
             proprio: (0..8 * 4).map(|i| (i as f32 * 0.1 + e as f32).sin()).collect(),
+            shift: None,
         })
         .unwrap();
     }

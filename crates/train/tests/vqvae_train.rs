@@ -16,12 +16,21 @@ fn tmp(name: &str) -> PathBuf {
 
 /// Episodes of a square moving across a 16×16 frame.
 fn square_dataset(dir: &Path, episodes: u32) {
+    square_episodes(dir, episodes, 1)
+}
+
+/// The same episodes without actions, as ingested videos are.
+fn actionless_dataset(dir: &Path, episodes: u32) {
+    square_episodes(dir, episodes, 0)
+}
+
+fn square_episodes(dir: &Path, episodes: u32, action_dims: u32) {
     let spec = DatasetSpec {
         producer: "test".into(),
         frame_size: 16,
         camera: "none".into(),
         tasks: vec!["square".into()],
-        action_dims: 1,
+        action_dims,
         proprio_dims: 0,
         settings: serde_json::json!({}),
     };
@@ -44,7 +53,7 @@ fn square_dataset(dir: &Path, episodes: u32) {
             seed: e as u64,
             success: true,
             frames,
-            actions: vec![0.0; steps],
+            actions: vec![0.0; steps * action_dims as usize],
             ..Default::default()
         })
         .unwrap();
@@ -138,6 +147,7 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
         batch: 5,
         actions: vpdd_config::Config::preset("micro").unwrap().actions,
         action_tokenizer: None,
+        shift_augment: None,
         progress: false,
     };
     opts.actions.dims = 1;
@@ -166,6 +176,49 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
         assert_eq!(vpdd_train::tensor_to_clips(&x), decoded, "u8 → tensor → u8 is exact");
     }
     assert!(tokens.join("actions.json").is_file());
+
+    // Shifted copies: each demo, then 2 copies whose codes are those of its
+    // frames moved by the recorded offset, with the demo's own actions.
+    // Pre-training leaves the copies out; fine-tuning and demos_per_task keep
+    // them with their demo.
+    let shifted = tmp("enc-shifted");
+    let mut with_copies = EncodeOptions { out: shifted.clone(), ..opts.clone() };
+    with_copies.shift_augment = Some(vpdd_data::tokens::ShiftRecord { copies: 2, pixels: 2, seed: 9 });
+    assert!(!is_up_to_date(&with_copies, &vq), "the plain dataset is not the augmented one");
+    let m = encode_dataset(&with_copies, &vq).unwrap();
+    assert!(is_up_to_date(&with_copies, &vq));
+    let aug = TokenDataset::open(&shifted).unwrap();
+    assert_eq!((aug.len(), m.shift_augment), (9, with_copies.shift_augment));
+    for e in 0..3 {
+        let frames = source.episode(e).unwrap().frames;
+        let original = ds.episode(e).unwrap();
+        let own = aug.episode(3 * e).unwrap();
+        assert_eq!((own.record.shift, &own.video), (None, &original.video), "demo {e} itself comes first, unshifted");
+        for copy in 1..=2 {
+            let ep = aug.episode(3 * e + copy).unwrap();
+            let (dx, dy) = vpdd_data::clips::shift_offset(9, e as u64, copy as u64, 2);
+            assert_eq!(ep.record.shift, Some([dx, dy]));
+            assert_eq!((ep.record.source_episode, &ep.actions, &ep.record.task), (e as u32, &original.actions, &original.record.task));
+            let moved = vpdd_data::clips::shift_frames(&frames, 16, dx, dy);
+            for c in [0usize, 7] {
+                let clip = clip_ending_at(&moved, frame_bytes, c, 4);
+                assert_eq!(encode_clips(&vq, &clip).unwrap(), ep.video[c * l..(c + 1) * l], "demo {e} copy {copy} clip {c}");
+            }
+        }
+    }
+    let sets = std::slice::from_ref(&aug);
+    use vpdd_train::batches::{acting_clips, all_clips, used_episodes};
+    assert_eq!(all_clips(sets, None).unwrap().len(), 3 * 13, "pre-training sees the demos only");
+    assert_eq!(acting_clips(sets, None).unwrap().len(), 9 * 12, "fine-tuning sees the demos and their copies");
+    let one = used_episodes(&aug, Some(1)).unwrap();
+    assert!(one.len() % 3 == 0 && one.iter().all(|&e| aug.meta.episodes[e].source_episode == aug.meta.episodes[one[0]].source_episode));
+    let mut foreign = with_copies.clone();
+    foreign.source = tmp("enc-no-actions");
+    actionless_dataset(&foreign.source, 1);
+    let e = encode_dataset(&foreign, &vq).unwrap_err().to_string();
+    assert!(e.contains("robot demos only"), "{e}");
+    std::fs::remove_dir_all(&foreign.source).unwrap();
+    std::fs::remove_dir_all(shifted).unwrap();
 
     // Another checkpoint: its hash differs, and the old tokens are refused by name.
     train.resume = true;
