@@ -33,6 +33,11 @@ pub enum Command {
         #[command(flatten)]
         encoder: crate::embed::EncoderArgs,
     },
+    /// The paper's experiments as grids of runs, resumable, with a table, JSON and plot.
+    Experiment {
+        #[command(subcommand)]
+        what: ExperimentCommand,
+    },
     /// Check a config and print it with every default filled in.
     Config {
         /// A config file, or a preset name.
@@ -90,6 +95,13 @@ pub enum Command {
     Predict(crate::stages::PredictArgs),
     /// Embed instructions with the language encoder (MiniLM, or CLIP given its weights): vectors and cosine similarities.
     Embed(crate::embed::EmbedArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum ExperimentCommand {
+    /// Success against labelled demos per task for p_θ1 without pre-training, pre-trained on the
+    /// demos' videos, and on actionless video too (issue 13, A; configs/experiment-few-demos.toml).
+    FewDemos(crate::stages::FewDemosArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -168,6 +180,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let opts = vpdd_pipeline::RunOptions { config, config_arg, out, videos, encoder: encoder.choice(), parallel, progress: true };
             vpdd_pipeline::run(&opts)
         }
+        Command::Experiment { what: ExperimentCommand::FewDemos(args) } => args.run(),
         Command::Config { config } => {
             let c = Config::load(&config)?;
             print!("{}", c.to_toml());

@@ -376,3 +376,68 @@ impl OfflineEvalArgs {
         Ok(())
     }
 }
+
+#[derive(Args, Debug)]
+pub struct FewDemosArgs {
+    /// The experiment file: base config, demos per task, variants, actionless video.
+    #[arg(long, default_value = "configs/experiment-few-demos.toml")]
+    spec: PathBuf,
+    /// The experiment's folder (default: runs/few-demos-<config name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Demos per task, comma-separated (default: the file's).
+    #[arg(long, value_delimiter = ',')]
+    demos: Option<Vec<u32>>,
+    /// Variants, comma-separated, of none, demos, actionless (default: the file's).
+    #[arg(long, value_delimiter = ',')]
+    variants: Option<Vec<String>>,
+    /// Evaluation episodes per task of every cell (default: the file's).
+    #[arg(long)]
+    episodes: Option<u32>,
+    /// Human videos for the actionless variant (default: the samples scripts/setup.sh installs).
+    #[arg(long)]
+    videos: Option<PathBuf>,
+    /// Evaluation episodes run side by side (default: eval.processes).
+    #[arg(long)]
+    parallel: Option<usize>,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+}
+
+impl FewDemosArgs {
+    pub fn run(self) -> Result<()> {
+        use vpdd_pipeline::experiment::{run_few_demos, ExperimentOptions, FewDemosSpec, Variant};
+        let mut spec = FewDemosSpec::load(&self.spec)?;
+        if let Some(d) = self.demos {
+            spec.demos = d;
+        }
+        if let Some(v) = self.variants {
+            spec.variants = v
+                .iter()
+                .map(|name| {
+                    serde_json::from_value::<Variant>(serde_json::json!(name))
+                        .map_err(|_| anyhow::anyhow!("--variants: `{name}` is not one of none, demos, actionless"))
+                })
+                .collect::<Result<_>>()?;
+        }
+        if let Some(e) = self.episodes {
+            spec.episodes_per_task = e;
+        }
+        spec.check().context("the experiment with the command line's changes")?;
+        let base = spec.base_config(&self.spec)?;
+        crate::bench::diffusion_self_check(&base)?;
+        let out = self.out.unwrap_or_else(|| PathBuf::from("runs").join(format!("few-demos-{}", base.name)));
+        let opts = ExperimentOptions {
+            spec,
+            base,
+            out,
+            videos: self.videos,
+            encoder: self.encoder.choice(),
+            parallel: self.parallel,
+            progress: true,
+        };
+        let r = run_few_demos(&opts)?;
+        print!("{}", vpdd_pipeline::experiment::markdown(&r));
+        Ok(())
+    }
+}

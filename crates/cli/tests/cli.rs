@@ -211,3 +211,74 @@ fn ingest_videos_writes_a_dataset_and_names_unreadable_files() {
     assert!(stdout.contains("1 instructions embedded, cache written"), "{stdout}");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// `vpdd experiment few-demos` on `micro`: every cell of a 2 × 3 grid is
+/// trained and evaluated in the real simulator, each variant's p_θ1 on what
+/// it should see, the tables and the plot are written, and a second run
+/// skips everything.
+#[test]
+fn few_demos_experiment_runs_every_cell_and_skips_them_the_second_time() {
+    let out = std::env::temp_dir().join(format!("vpdd-experiment-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).unwrap();
+    let spec = out.join("spec.toml");
+    std::fs::write(
+        &spec,
+        "config = \"micro\"\ndemos = [1, 2]\nvariants = [\"none\", \"demos\", \"actionless\"]\nepisodes_per_task = 1\n\n\
+         [actionless]\nper_task = 1\nother_tasks = [\"drawer-close-v3\", \"reach-v3\"]\nother_per_task = 1\nhuman = true\n",
+    )
+    .unwrap();
+    let grid = out.join("grid");
+    let args =
+        ["--threads", "1", "experiment", "few-demos", "--spec", spec.to_str().unwrap(), "--out", grid.to_str().unwrap(), "--parallel", "2"];
+    let (code, stdout, err) = vpdd(&args);
+    assert_eq!(code, 0, "{err}");
+    let results: serde_json::Value = serde_json::from_slice(&std::fs::read(grid.join("results.json")).unwrap()).unwrap();
+    let cells = results["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 6, "{results}");
+    for c in cells {
+        assert_eq!(c["eval"]["mean"]["episodes"], 2, "one episode of each of micro's two tasks: {c}");
+    }
+    assert!(grid.join("success.png").is_file() && grid.join("results.md").is_file());
+    let md = std::fs::read_to_string(grid.join("results.md")).unwrap();
+    assert!(md.contains("| 1 demo / task | 2 demos / task |") && md.contains("no pre-training"), "{md}");
+    assert!(stdout.contains("# Experiment: few demos"), "{stdout}");
+
+    // What each p_θ1 and p_θ2 was trained on.
+    let inputs = |cell: &str, stage: &str| -> serde_json::Value {
+        let p = grid.join("cells").join(cell).join(stage).join("state.json");
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
+            ["inputs"]
+            .clone()
+    };
+    assert!(!grid.join("cells/none-n1/pretrain").exists(), "the random p_θ1 is shared");
+    let random: serde_json::Value = serde_json::from_slice(&std::fs::read(grid.join("pretrain-none/state.json")).unwrap()).unwrap();
+    assert_eq!(random["step"], 0, "no pre-training steps: {random}");
+    assert_eq!(inputs("demos-n1", "pretrain")["tokens"].as_array().unwrap().len(), 1, "demos: the demos' videos only");
+    // actionless: demos + same-task robot video + other-task robot video + human clips
+    assert_eq!(inputs("actionless-n2", "pretrain")["tokens"].as_array().unwrap().len(), 4);
+    for n in [1, 2] {
+        for v in ["none", "demos", "actionless"] {
+            assert_eq!(inputs(&format!("{v}-n{n}"), "finetune")["train"]["demos_per_task"], n, "{v}-n{n}");
+        }
+        assert_eq!(inputs(&format!("demos-n{n}"), "pretrain")["train"]["demos_per_task"], n);
+    }
+    let own = vpdd_data::EpisodeDataset::open(&grid.join("actionless")).unwrap();
+    assert_eq!((own.len(), own.meta.spec.action_dims), (2, 0), "one actionless episode of each own task, no actions");
+    let other = vpdd_data::EpisodeDataset::open(&grid.join("actionless-other")).unwrap();
+    assert_eq!(other.meta.spec.tasks, vec!["drawer-close-v3".to_string()], "the own tasks are left out of the others");
+
+    let (code, _, err) = vpdd(&args);
+    assert_eq!(code, 0, "{err}");
+    assert!(stage_lines(&err, "ok:").is_empty(), "a stage ran again: {err}");
+
+    // Bad grids are one line naming what is wrong, before anything runs.
+    let (code, _, err) = vpdd(&[&args[..], &["--demos", "0"]].concat());
+    assert!(code != 0 && err.contains("at least 1"), "{err}");
+    let (code, _, err) = vpdd(&[&args[..], &["--variants", "demos,oracle"]].concat());
+    assert!(code != 0 && err.contains("`oracle` is not one of none, demos, actionless"), "{err}");
+    std::fs::write(&spec, "config = \"micro\"\ndemos = [1]\n").unwrap();
+    let (code, _, err) = vpdd(&args);
+    assert!(code != 0 && err.contains("spec.toml") && err.contains("missing field"), "{err}");
+    std::fs::remove_dir_all(out).unwrap();
+}

@@ -45,7 +45,7 @@ pub struct EvalOptions {
     pub progress: bool,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct EpisodeResult {
     pub task: String,
     pub seed: u64,
@@ -54,7 +54,7 @@ pub struct EpisodeResult {
     pub steps: u32,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct TaskResult {
     pub task: String,
     pub episodes: u32,
@@ -65,7 +65,7 @@ pub struct TaskResult {
     pub mean_steps: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct EvalReport {
     pub tasks: Vec<TaskResult>,
     pub mean: TaskResult,

@@ -107,6 +107,78 @@ fn draw_panel(panel: &Panel, points: &[(f64, f64)], field: &str, log: bool, text
     Ok(())
 }
 
+/// One line of a [`plot_bands`] chart: points (x, y) with a band [lo, hi] around each.
+pub struct BandSeries {
+    pub name: String,
+    pub points: Vec<(f64, f64, f64, f64)>,
+}
+
+/// Matplotlib's first colours: blue, red, green, then orange and purple.
+fn band_colour(i: usize) -> RGBAColor {
+    const C: [(u8, u8, u8); 5] = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (255, 127, 14), (148, 103, 189)];
+    let (r, g, b) = C[i % C.len()];
+    RGBAColor(r, g, b, 1.0)
+}
+
+/// Lines with shaded bands (say success rates with their 95 % intervals)
+/// against an x drawn on a log scale and labelled at the points' own x
+/// values (numbers of demos), into `png`.
+pub fn plot_bands(png: &Path, title: &str, x_label: &str, y_label: &str, series: &[BandSeries]) -> Result<()> {
+    let text = have_font();
+    let (w, h) = (640u32, 420u32);
+    let mut xs: Vec<f64> = series.iter().flat_map(|s| s.points.iter().map(|p| p.0)).filter(|x| *x > 0.0).collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    anyhow::ensure!(!xs.is_empty(), "nothing to plot: no point with x > 0");
+    let (x0, x1) = (xs[0].log10(), xs[xs.len() - 1].log10());
+    let pad = ((x1 - x0) * 0.08).max(0.1);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let mut chart = ChartBuilder::on(&root);
+        chart.margin(14);
+        if text {
+            chart.caption(title, ("sans-serif", 18)).x_label_area_size(36).y_label_area_size(50);
+        }
+        let mut c = chart.build_cartesian_2d(x0 - pad..x1 + pad, 0.0..1.0)?;
+        if text {
+            let ticks = xs.clone();
+            c.configure_mesh()
+                .x_desc(x_label)
+                .y_desc(y_label)
+                .disable_x_mesh()
+                .max_light_lines(1)
+                .y_labels(11)
+                .x_labels(ticks.len().max(2) * 8)
+                .x_label_formatter(&|x| ticks.iter().find(|t| (t.log10() - x).abs() < 0.02).map(|t| format!("{t}")).unwrap_or_default())
+                .y_label_formatter(&|y| format!("{:.0} %", 100.0 * y))
+                .draw()?;
+        }
+        for (i, s) in series.iter().enumerate() {
+            let color = band_colour(i);
+            let pts: Vec<(f64, f64, f64, f64)> = s.points.iter().copied().filter(|p| p.0 > 0.0).collect();
+            let band: Vec<(f64, f64)> =
+                pts.iter().map(|p| (p.0.log10(), p.3)).chain(pts.iter().rev().map(|p| (p.0.log10(), p.2))).collect();
+            c.draw_series(std::iter::once(Polygon::new(band, color.mix(0.18).filled())))?;
+            let line = c.draw_series(LineSeries::new(pts.iter().map(|p| (p.0.log10(), p.1)), color.stroke_width(2)))?;
+            if text {
+                line.label(s.name.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+            }
+            c.draw_series(pts.iter().map(|p| Circle::new((p.0.log10(), p.1), 4, color.filled())))?;
+        }
+        if text {
+            c.configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()?;
+        }
+        root.present()?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).expect("buffer size");
+    vpdd_data::visual::save_png(&img, png).with_context(|| format!("{}: cannot write", png.display()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -135,6 +207,31 @@ mod tests {
         assert_eq!(img.dimensions(), (840, 340));
         let blue = img.pixels().filter(|p| p[2] > 200 && p[0] < 80 && p[1] < 80).count();
         assert!(blue > 200, "the curves are drawn ({blue} blue pixels)");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn bands_are_drawn_around_each_line() {
+        let dir = std::env::temp_dir().join(format!("vpdd-bands-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let png = dir.join("b.png");
+        let s = |name: &str, y: f64| BandSeries {
+            name: name.into(),
+            points: [1.0, 5.0, 20.0].iter().map(|&x| (x, y, y - 0.1, y + 0.1)).collect(),
+        };
+        plot_bands(&png, "success", "demos per task", "success", &[s("a", 0.3), s("b", 0.7)]).unwrap();
+        let img = image::open(&png).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (640, 420));
+        // each line is drawn in its own colour, and its band paler than it
+        for i in 0..2 {
+            let RGBAColor(r, g, b, _) = band_colour(i);
+            let line = img.pixels().filter(|p| p.0 == [r, g, b]).count();
+            assert!(line > 100, "series {i}: {line} pixels of its colour");
+            let pale = img.pixels().filter(|p| p.0 != [255; 3] && p.0.iter().zip([r, g, b]).all(|(&v, c)| v > c || c == 255)).count();
+            assert!(pale > 1000, "series {i}: {pale} pixels paler than the line (its band)");
+        }
+        let e = plot_bands(&png, "t", "x", "y", &[BandSeries { name: "a".into(), points: vec![] }]).unwrap_err();
+        assert!(e.to_string().contains("nothing to plot"), "{e}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 }
