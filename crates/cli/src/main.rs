@@ -14,6 +14,12 @@ use clap::Parser;
 
 fn main() {
     tune_allocator();
+    // A write past a file-size limit (`ulimit -f`) must be an error that names
+    // the file, like a full disk, not a signal that kills the process mid-stage.
+    // SAFETY: setting a signal's disposition to ignore, before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
     let cli = commands::Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("VPDD_LOG").unwrap_or_else(|_| "info".into()))

@@ -169,6 +169,63 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
             );
         }
     }
+
+    // The simulator dies in the middle of an evaluation: the run stops with an
+    // error naming it, the last complete evaluation stays as it was and is not
+    // taken for the new one, and the next run evaluates in full.
+    let eval_files = ["eval/eval.json", "eval/inputs.json"].map(|f| std::fs::read(out.join(f)).unwrap());
+    text = text.replacen("max_steps = 5", "max_steps = 6", 1);
+    std::fs::write(&config, &text).unwrap();
+    let args = ["--threads", "1", "run", "--config", c, "--out", o, "--parallel", "2"];
+    let dying = Command::new(env!("CARGO_BIN_EXE_vpdd")).args(args).env("VPDD_SIM_DIE_AFTER_STEPS", "3").output().unwrap();
+    let err = String::from_utf8_lossy(&dying.stderr);
+    assert!(!dying.status.success(), "{err}");
+    assert!(err.contains("stage eval") && err.contains("simulator process exited"), "{err}");
+    assert!(!err.contains("panicked") && !err.contains("mean success"), "{err}");
+    for (f, before) in ["eval/eval.json", "eval/inputs.json"].iter().zip(&eval_files) {
+        assert_eq!(&std::fs::read(out.join(f)).unwrap(), before, "{f} changed by the failed evaluation");
+    }
+    let (code, _, err) = vpdd(&args);
+    assert_eq!(code, 0, "{err}");
+    // (the offline diagnostic samples as the evaluation does, so it reran with the change)
+    assert_eq!(stage_lines(&err, "ok:"), vec!["eval".to_string()], "only the evaluation was left: {err}");
+
+    // A write that the disk refuses (a file-size limit, as a full disk would):
+    // fine-tuning resumed to more steps stops at its next checkpoint with an
+    // error naming the file; the committed checkpoint stays byte for byte and
+    // the next run resumes from it.
+    let finetune_files = || -> Vec<(String, Vec<u8>)> {
+        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(out.join("finetune"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "safetensors") || p.ends_with("state.json"))
+            .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()))
+            .collect();
+        v.sort();
+        v
+    };
+    let committed = finetune_files();
+    let largest = committed.iter().map(|(_, b)| b.len()).max().unwrap();
+    text = text.replacen("[finetune]\nbatch_size = 2\nlr = 3e-4\nsteps = 4", "[finetune]\nbatch_size = 2\nlr = 3e-4\nsteps = 8", 1);
+    assert!(text.contains("steps = 8"), "the micro preset's [finetune] changed shape");
+    std::fs::write(&config, &text).unwrap();
+    // `ulimit -f` counts 1024-byte blocks: the checkpoint files cannot be written whole.
+    let limit = format!("ulimit -f {}; exec \"$0\" \"$@\"", largest / 2048);
+    let full = Command::new("bash").arg("-c").arg(&limit).arg(env!("CARGO_BIN_EXE_vpdd")).args(args).output().unwrap();
+    let err = String::from_utf8_lossy(&full.stderr);
+    assert_eq!(full.status.code(), Some(1), "an error exit, not a signal: {err}");
+    assert!(err.contains("stage finetune") && err.contains("File too large") && err.contains("finetune/"), "{err}");
+    assert_eq!(finetune_files(), committed, "the committed fine-tuning checkpoint changed");
+    let temps: Vec<_> = std::fs::read_dir(out.join("finetune"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .filter(|n| n.to_string_lossy().ends_with(".tmp"))
+        .collect();
+    assert!(temps.is_empty(), "temporary files left: {temps:?}");
+    let (code, _, err) = vpdd(&args);
+    assert_eq!(code, 0, "{err}");
+    let state: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("finetune/state.json")).unwrap()).unwrap();
+    assert_eq!(state["step"], 8, "resumed to the new step count");
     std::fs::remove_dir_all(out).unwrap();
 }
 

@@ -19,16 +19,19 @@ fn error(path: &Path) -> impl Fn(String) -> CheckpointError + '_ {
 /// Writes named tensors to `path` atomically.
 pub fn save_tensors(named: &[(String, Tensor)], path: &Path) -> Result<(), CheckpointError> {
     let err = error(path);
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{}.{}.tmp", name, std::process::id()));
+    let tmp = vpdd_data::atomic::temp_path(path);
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
     }
-    Tensor::write_safetensors(named, &tmp).map_err(|e| err(e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
+    // A failed write (a full disk, a file-size limit) leaves no temporary file behind.
+    let written = Tensor::write_safetensors(named, &tmp)
+        .map_err(|e| e.to_string())
+        .and_then(|()| std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| e.to_string()))
+        .and_then(|()| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
+    if written.is_err() {
         let _ = std::fs::remove_file(&tmp);
-        err(e.to_string())
-    })
+    }
+    written.map_err(err)
 }
 
 /// Every variable of `vs` (trainable or not), by name.
