@@ -43,11 +43,17 @@ pub fn committed_file(dir: &Path, step: u64, file: &str) -> PathBuf {
 }
 
 /// Renames the pending files of step `committed` into place and removes
-/// those of any other step (written by a run killed before it committed them).
+/// those of any other step (written by a run killed before it committed
+/// them), and the temporary files of writes that a killed run left half done
+/// (one run at a time trains in a folder, so none of them is being written).
 pub fn finish(dir: &Path, committed: u64) -> Result<()> {
     for entry in std::fs::read_dir(dir).with_context(|| format!("{}: unreadable", dir.display()))? {
         let path = entry?.path();
         let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        if name.starts_with('.') && name.ends_with(".tmp") {
+            std::fs::remove_file(&path).with_context(|| format!("{}: cannot remove a half-written file", path.display()))?;
+            continue;
+        }
         let Some((file, step)) = name.rsplit_once(PENDING) else { continue };
         let Ok(step) = step.parse::<u64>() else { continue };
         if step == committed {

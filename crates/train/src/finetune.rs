@@ -165,7 +165,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     while !t.done() {
         t.seed_step(c.seed);
         let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, horizon, &pad, dev)?;
-        let (k, pk) = t.sampler.sample(b);
+        let (k, pk) = t.sample_k(b);
         let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch, &k);
         t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
     }

@@ -1,6 +1,7 @@
-//! What the two diffusion stages (pre-training p_θ1, fine-tuning p_θ2) share:
-//! Adam, an EMA of the weights, gradient clipping, importance-sampled k,
-//! JSONL metrics with a PNG curve, atomic checkpoints and an exact resume.
+//! The one training loop of the three stages (VQ-VAE, pre-training p_θ1,
+//! fine-tuning p_θ2): Adam, gradient clipping, for the diffusion stages an
+//! EMA of the weights and importance-sampled k, JSONL metrics with a PNG
+//! curve, atomic checkpoints and an exact resume.
 //!
 //! A stage folder holds `model.safetensors` (the trained weights),
 //! `ema.safetensors` (their EMA, what the policy uses),
@@ -106,24 +107,60 @@ pub fn ensure_finite(stage: &str, what: &str, value: f64, step: u64) -> Result<(
     Ok(())
 }
 
+/// The record that commits a checkpoint of a stage: its file name, and its
+/// bytes at a step (given the k-sampler of a diffusion stage).
+pub struct StageRecordFile {
+    pub file: &'static str,
+    pub write: Box<dyn Fn(u64, Option<&TimestepSampler>) -> Result<Vec<u8>>>,
+}
+
+/// What one training loop needs to know of a stage beside its model: the
+/// same loop trains the VQ-VAE and both diffusion stages.
+pub struct LoopSpec {
+    pub name: String,
+    pub settings: TrainConfig,
+    /// The weights' file (`model.safetensors`, `vqvae.safetensors`).
+    pub model_file: &'static str,
+    /// Keep an EMA of the weights in [`EMA_FILE`] (the diffusion stages: the policy uses it).
+    pub ema: bool,
+    /// The importance sampler of k (diffusion stages), restored on resume.
+    pub sampler: Option<TimestepSampler>,
+    pub record: StageRecordFile,
+    /// The curves' title, fields, and the fields drawn on a log scale.
+    pub curves: (String, Vec<&'static str>, Vec<&'static str>),
+}
+
+/// Where a resumed stage continues: its committed step (the caller has read
+/// and checked its record) and, for a diffusion stage, the k-sampler's statistics.
+pub struct ResumePoint {
+    pub step: u64,
+    pub sampler: Option<(Vec<f64>, Vec<u64>)>,
+}
+
+/// What an optimiser step did.
+#[derive(Debug, Clone, Copy)]
+pub struct Applied {
+    pub loss: f64,
+    pub grad_norm: f64,
+    pub lr: f64,
+}
+
 pub struct StageTrainer {
     pub out: PathBuf,
     pub step: u64,
     pub total: u64,
-    pub sampler: TimestepSampler,
+    sampler: Option<TimestepSampler>,
     opt: Adam,
-    ema: Vec<(String, Tensor)>,
+    ema: Option<Vec<(String, Tensor)>>,
     params: Vec<(String, Tensor)>,
-    settings: TrainConfig,
-    inputs: serde_json::Value,
-    name: String,
+    spec: LoopSpec,
     log: std::fs::File,
     bar: ProgressBar,
 }
 
 impl StageTrainer {
-    /// Starts stage `name` in `out` over the model in `vs`, or continues the
-    /// checkpoint there with `resume` (refused when its inputs differ).
+    /// Starts diffusion stage `name` in `out` over the model in `vs`, or
+    /// continues the checkpoint there with `resume` (refused when its inputs differ).
     #[allow(clippy::too_many_arguments)]
     pub fn start(
         name: &str,
@@ -136,16 +173,12 @@ impl StageTrainer {
         progress: bool,
     ) -> Result<Self> {
         let timesteps = diffusion.timesteps as usize;
-        let mut sampler = TimestepSampler::new(timesteps, diffusion.importance_warmup as u64);
-        let mut step = 0;
-        let state_path = out.join(STATE_FILE);
-        let mut resumed_from = None;
-        if state_path.exists() {
+        let mut resume_at = None;
+        if out.join(STATE_FILE).exists() {
             if !resume {
                 bail!("{} already holds a {name} checkpoint; pass --resume to continue it or choose another --out", out.display());
             }
             let state = read_state(out)?;
-            commit::finish(out, state.step)?;
             if state.stage != name || state.inputs != inputs {
                 bail!(
                     "the {} checkpoint in {} was made from other inputs ({}); it cannot be resumed with these ({})",
@@ -155,56 +188,83 @@ impl StageTrainer {
                     inputs
                 );
             }
-            checkpoint::load(vs, &out.join(MODEL_FILE))?;
-            if state.sampler_counts.len() == timesteps {
-                sampler.loss_sq = state.sampler_loss_sq;
-                sampler.counts = state.sampler_counts;
+            let sampler = (state.sampler_counts.len() == timesteps).then_some((state.sampler_loss_sq, state.sampler_counts));
+            resume_at = Some(ResumePoint { step: state.step, sampler });
+        }
+        let (stage, total) = (name.to_string(), settings.steps);
+        let spec = LoopSpec {
+            name: name.into(),
+            settings: settings.clone(),
+            model_file: MODEL_FILE,
+            ema: true,
+            sampler: Some(TimestepSampler::new(timesteps, diffusion.importance_warmup as u64)),
+            record: StageRecordFile {
+                file: STATE_FILE,
+                write: Box::new(move |step, sampler| {
+                    let sampler = sampler.expect("a diffusion stage samples k");
+                    let state = StageState {
+                        stage: stage.clone(),
+                        step,
+                        total_steps: total,
+                        inputs: inputs.clone(),
+                        sampler_loss_sq: sampler.loss_sq.clone(),
+                        sampler_counts: sampler.counts.clone(),
+                    };
+                    Ok(serde_json::to_string_pretty(&state)?.into_bytes())
+                }),
+            },
+            curves: (name.into(), vec!["loss", "vlb", "masked_accuracy"], vec!["loss", "vlb"]),
+        };
+        Self::open(spec, vs, out, resume_at, progress)
+    }
+
+    /// The training loop of `spec` over the model in `vs`, in `out`: from
+    /// the initial weights, or continuing the committed checkpoint at `resume`.
+    pub fn open(mut spec: LoopSpec, vs: &mut nn::VarStore, out: &Path, resume: Option<ResumePoint>, progress: bool) -> Result<Self> {
+        let mut step = 0;
+        if let Some(r) = &resume {
+            commit::finish(out, r.step)?;
+            checkpoint::load(vs, &out.join(spec.model_file))?;
+            if let (Some(s), Some((loss_sq, counts))) = (spec.sampler.as_mut(), r.sampler.clone()) {
+                s.loss_sq = loss_sq;
+                s.counts = counts;
             }
-            step = state.step;
-            resumed_from = Some(out);
+            step = r.step;
             commit::drop_rows_after(&out.join("metrics.jsonl"), step)?;
         }
         std::fs::create_dir_all(out)?;
         let params = named_variables(vs);
         let mut opt = Adam::new(&params);
-        let ema: Vec<(String, Tensor)> = match resumed_from {
-            Some(dir) => {
-                opt.restore_or_restart(&dir.join(OPTIMIZER_FILE))?;
-                let path = dir.join(EMA_FILE);
+        let ema = match (spec.ema, resume.is_some()) {
+            (false, _) => None,
+            (true, true) => {
+                let path = out.join(EMA_FILE);
                 let loaded = commit::read_tensors(&path)?;
-                params
-                    .iter()
-                    .map(|(n, p)| {
-                        let e = loaded.get(n).with_context(|| format!("{}: lacks {n}", path.display()))?;
-                        anyhow::ensure!(e.size() == p.size(), "{}: {n} has another shape", path.display());
-                        Ok((n.clone(), e.to_device(p.device())))
-                    })
-                    .collect::<Result<_>>()?
+                Some(
+                    params
+                        .iter()
+                        .map(|(n, p)| {
+                            let e = loaded.get(n).with_context(|| format!("{}: lacks {n}", path.display()))?;
+                            anyhow::ensure!(e.size() == p.size(), "{}: {n} has another shape", path.display());
+                            Ok((n.clone(), e.to_device(p.device())))
+                        })
+                        .collect::<Result<_>>()?,
+                )
             }
-            None => params.iter().map(|(n, p)| (n.clone(), p.detach().copy())).collect(),
+            (true, false) => Some(params.iter().map(|(n, p)| (n.clone(), p.detach().copy())).collect()),
         };
+        if resume.is_some() {
+            opt.restore_or_restart(&out.join(OPTIMIZER_FILE))?;
+        }
         let log = std::fs::OpenOptions::new().create(true).append(true).open(out.join("metrics.jsonl"))?;
-        let total = settings.steps;
+        let total = spec.settings.steps;
         let bar = if progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
         bar.set_style(
-            ProgressStyle::with_template(&format!("{name} [{{bar:30}}] {{pos}}/{{len}} {{msg}} ({{elapsed}}, eta {{eta}})"))?
+            ProgressStyle::with_template(&format!("{} [{{bar:30}}] {{pos}}/{{len}} {{msg}} ({{elapsed}}, eta {{eta}})", spec.name))?
                 .progress_chars("=> "),
         );
         bar.set_position(step);
-        Ok(Self {
-            out: out.to_path_buf(),
-            step,
-            total,
-            sampler,
-            opt,
-            ema,
-            params,
-            settings: settings.clone(),
-            inputs,
-            name: name.into(),
-            log,
-            bar,
-        })
+        Ok(Self { out: out.to_path_buf(), step, total, sampler: spec.sampler.take(), opt, ema, params, spec, log, bar })
     }
 
     pub fn done(&self) -> bool {
@@ -216,35 +276,57 @@ impl StageTrainer {
         seed_step(seed, self.step);
     }
 
+    /// `b` diffusion steps k drawn by the importance sampler, with their probabilities.
+    pub fn sample_k(&mut self, b: usize) -> (Vec<usize>, Vec<f64>) {
+        self.sampler.as_mut().expect("a diffusion stage samples k").sample(b)
+    }
+
     /// One optimiser step on `loss`: backward, clip, Adam, EMA; logs
     /// `metrics` (plus step, loss, grad norm) and checkpoints when due.
-    pub fn update(&mut self, loss: &Tensor, mut metrics: serde_json::Map<String, serde_json::Value>) -> Result<f64> {
+    pub fn update(&mut self, loss: &Tensor, metrics: serde_json::Map<String, serde_json::Value>) -> Result<f64> {
+        let applied = self.apply(loss)?;
+        self.record(applied, metrics)?;
+        Ok(applied.loss)
+    }
+
+    /// The optimiser step alone (backward, clip, Adam, EMA), for a stage
+    /// that measures something on the updated weights before [`Self::record`].
+    pub fn apply(&mut self, loss: &Tensor) -> Result<Applied> {
         let value = loss.double_value(&[]);
-        ensure_finite(&self.name, "loss", value, self.step + 1)?;
+        let name = &self.spec.name;
+        ensure_finite(name, "loss", value, self.step + 1)?;
         self.opt.zero_grad();
         loss.backward();
         let norm = self.clip_gradients();
-        ensure_finite(&self.name, "gradient norm", norm, self.step + 1)?;
-        let lr = self.settings.lr_at(self.step);
+        ensure_finite(name, "gradient norm", norm, self.step + 1)?;
+        let lr = self.spec.settings.lr_at(self.step);
         self.opt.step(lr);
-        tch::no_grad(|| {
-            let d = self.settings.ema;
-            for ((_, e), (_, p)) in self.ema.iter_mut().zip(&self.params) {
-                let _ = e.g_mul_scalar_(d).g_add_(&(p * (1.0 - d)));
-            }
-        });
+        if let Some(ema) = &mut self.ema {
+            tch::no_grad(|| {
+                let d = self.spec.settings.ema;
+                for ((_, e), (_, p)) in ema.iter_mut().zip(&self.params) {
+                    let _ = e.g_mul_scalar_(d).g_add_(&(p * (1.0 - d)));
+                }
+            });
+        }
         self.step += 1;
+        Ok(Applied { loss: value, grad_norm: norm, lr })
+    }
+
+    /// Logs the step just applied with `metrics` (plus step, loss, grad norm,
+    /// learning rate) and checkpoints when due.
+    pub fn record(&mut self, applied: Applied, mut metrics: serde_json::Map<String, serde_json::Value>) -> Result<()> {
         metrics.insert("step".into(), self.step.into());
-        metrics.insert("loss".into(), value.into());
-        metrics.insert("grad_norm".into(), norm.into());
-        metrics.insert("lr".into(), lr.into());
+        metrics.insert("loss".into(), applied.loss.into());
+        metrics.insert("grad_norm".into(), applied.grad_norm.into());
+        metrics.insert("lr".into(), applied.lr.into());
         writeln!(self.log, "{}", serde_json::Value::Object(metrics))?;
-        self.bar.set_message(format!("loss {value:.4}"));
+        self.bar.set_message(format!("loss {:.4}", applied.loss));
         self.bar.set_position(self.step);
-        if self.step % self.settings.checkpoint_every.max(1) == 0 || self.done() {
+        if self.step % self.spec.settings.checkpoint_every.max(1) == 0 || self.done() {
             self.checkpoint()?;
         }
-        Ok(value)
+        Ok(())
     }
 
     /// The optimiser step of a diffusion stage: the importance-weighted batch
@@ -253,19 +335,19 @@ impl StageTrainer {
     /// masked positions ([`masked_accuracy`]).
     pub fn update_vlb(&mut self, per_sequence: &Tensor, k: &[usize], pk: &[f64], accuracy: f64) -> Result<f64> {
         let vlb = per_sequence.mean(tch::Kind::Float).double_value(&[]);
-        let loss = self.sampler.weighted_loss(per_sequence, k, pk);
+        let loss = self.sampler.as_mut().expect("a diffusion stage samples k").weighted_loss(per_sequence, k, pk);
         let mut m = serde_json::Map::new();
         m.insert("vlb".into(), vlb.into());
         m.insert("masked_accuracy".into(), accuracy.into());
         self.update(&loss, m)
     }
 
-    /// Scales the gradients to a total norm ≤ grad_clip; returns the norm before.
+    /// Scales the gradients to a total norm ≤ grad_clip (when it is > 0); returns the norm before.
     fn clip_gradients(&self) -> f64 {
         tch::no_grad(|| {
             let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
             let total: f64 = grads.iter().map(|g| g.pow_tensor_scalar(2).sum(tch::Kind::Double).double_value(&[])).sum::<f64>().sqrt();
-            let clip = self.settings.grad_clip;
+            let clip = self.spec.settings.grad_clip;
             if clip > 0.0 && total > clip {
                 for g in &grads {
                     let _ = g.shallow_clone().g_mul_scalar_(clip / (total + 1e-6));
@@ -276,32 +358,22 @@ impl StageTrainer {
     }
 
     fn checkpoint(&self) -> Result<()> {
-        commit::write_tensors(&self.out, MODEL_FILE, self.step, &self.params)?;
-        commit::write_tensors(&self.out, EMA_FILE, self.step, &self.ema)?;
+        commit::write_tensors(&self.out, self.spec.model_file, self.step, &self.params)?;
+        if let Some(ema) = &self.ema {
+            commit::write_tensors(&self.out, EMA_FILE, self.step, ema)?;
+        }
         commit::write_tensors(&self.out, OPTIMIZER_FILE, self.step, &self.opt.state())?;
-        let state = StageState {
-            stage: self.name.clone(),
-            step: self.step,
-            total_steps: self.total,
-            inputs: self.inputs.clone(),
-            sampler_loss_sq: self.sampler.loss_sq.clone(),
-            sampler_counts: self.sampler.counts.clone(),
-        };
-        commit::commit(&self.out, self.step, STATE_FILE, serde_json::to_string_pretty(&state)?.as_bytes())?;
-        crate::curves::plot_metrics(
-            &self.out.join("metrics.jsonl"),
-            &self.out.join("curves.png"),
-            &self.name,
-            &["loss", "vlb", "masked_accuracy"],
-            &["loss", "vlb"],
-        )
+        let record = (self.spec.record.write)(self.step, self.sampler.as_ref())?;
+        commit::commit(&self.out, self.step, self.spec.record.file, &record)?;
+        let (title, fields, log) = &self.spec.curves;
+        crate::curves::plot_metrics(&self.out.join("metrics.jsonl"), &self.out.join("curves.png"), title, fields, log)
     }
 
     /// Ends the stage; a stage of 0 steps still leaves its (initial) weights,
     /// e.g. the randomly initialised p_θ1 of the "without pre-training" baseline.
     pub fn finish(self) -> Result<()> {
         self.bar.finish_and_clear();
-        if !self.out.join(STATE_FILE).exists() {
+        if !self.out.join(self.spec.record.file).exists() {
             self.checkpoint()?;
         }
         Ok(())

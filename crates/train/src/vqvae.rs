@@ -1,19 +1,15 @@
 //! `vpdd vqvae train`: the VQ-VAE on one or more clip datasets.
 
-use crate::adam::Adam;
 use crate::commit;
-use crate::stage::OPTIMIZER_FILE;
+use crate::stage::{LoopSpec, ResumePoint, StageRecordFile, StageTrainer};
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::{Kind, Tensor};
-use vpdd_config::{Config, DataConfig, VqVaeConfig};
+use vpdd_config::{Config, DataConfig, TrainConfig, VqVaeConfig};
 use vpdd_data::clips::{load_clip, split_clips, ClipRef};
 use vpdd_data::EpisodeDataset;
-use vpdd_models::checkpoint::named_variables;
 use vpdd_models::vqvae::{device, load_checkpoint};
 use vpdd_models::VqVae;
 
@@ -184,9 +180,8 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     // The initial weights follow from the seed alone (see `stage`).
     tch::manual_seed(c.seed as i64);
     let mut model = VqVae::new(&vs.root(), c);
-    let mut step = 0;
-    let mut opt = Adam::new(&named_variables(&vs));
     let inputs = vqvae_inputs(c, &opts.datasets, opts.held_out)?;
+    let mut resume = None;
     if meta_path(&opts.out).exists() {
         if !opts.resume {
             bail!("{} already holds a VQ-VAE checkpoint; pass --resume to continue it or choose another --out", opts.out.display());
@@ -210,49 +205,51 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
                 meta.inputs
             );
         }
-        commit::finish(&opts.out, meta.step)?;
-        load_checkpoint(&mut vs, &weights_path(&opts.out))?;
-        opt.restore_or_restart(&opts.out.join(OPTIMIZER_FILE))?;
-        step = meta.step;
-        commit::drop_rows_after(&opts.out.join("metrics.jsonl"), step)?;
+        resume = Some(ResumePoint { step: meta.step, sampler: None });
     }
-    std::fs::create_dir_all(&opts.out)?;
-    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("metrics.jsonl"))?;
     let total = c.vqvae.steps;
-    let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("vqvae [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})")?.progress_chars("=> "));
-    bar.set_position(step);
-    let save = |vs: &nn::VarStore, opt: &Adam, step: u64| -> Result<()> {
-        commit::write_tensors(&opts.out, WEIGHTS_FILE, step, &named_variables(vs))?;
-        commit::write_tensors(&opts.out, OPTIMIZER_FILE, step, &opt.state())?;
-        let meta = VqVaeCheckpoint { step, data: c.data.clone(), vqvae: c.vqvae.clone(), inputs: inputs.clone() };
-        commit::commit(&opts.out, step, META_FILE, serde_json::to_string_pretty(&meta)?.as_bytes())?;
-        crate::curves::plot_metrics(
-            &opts.out.join("metrics.jsonl"),
-            &opts.out.join("curves.png"),
-            &format!("VQ-VAE `{}`", c.name),
-            &["loss", "psnr", "held_out_psnr", "held_out_codes_used"],
-            &["loss"],
-        )
+    let (data, vqvae) = (c.data.clone(), c.vqvae.clone());
+    let spec = LoopSpec {
+        name: "vqvae".into(),
+        // Adam at a constant rate, no clipping; the codebook's own EMA is in the model.
+        settings: TrainConfig {
+            batch_size: c.vqvae.batch_size,
+            lr: c.vqvae.lr,
+            steps: total,
+            ema: 0.0,
+            grad_clip: 0.0,
+            checkpoint_every: opts.checkpoint_every,
+            lr_schedule: Default::default(),
+            warmup_steps: 0,
+            demos_per_task: None,
+        },
+        model_file: WEIGHTS_FILE,
+        ema: false,
+        sampler: None,
+        record: StageRecordFile {
+            file: META_FILE,
+            write: Box::new(move |step, _| {
+                let meta = VqVaeCheckpoint { step, data: data.clone(), vqvae: vqvae.clone(), inputs: inputs.clone() };
+                Ok(serde_json::to_string_pretty(&meta)?.into_bytes())
+            }),
+        },
+        curves: (format!("VQ-VAE `{}`", c.name), vec!["loss", "psnr", "held_out_psnr", "held_out_codes_used"], vec!["loss"]),
     };
+    let mut t = StageTrainer::open(spec, &mut vs, &opts.out, resume, opts.progress)?;
     let b = c.vqvae.batch_size as i64;
     let mut last = None;
-    while step < total {
-        crate::stage::seed_step(c.seed, step);
+    while !t.done() {
+        t.seed_step(c.seed);
         let idx = Vec::<i64>::try_from(Tensor::randint(train.len() as i64, [b], (Kind::Int64, tch::Device::Cpu)))?;
         let picked: Vec<ClipRef> = idx.iter().map(|&i| train[i as usize]).collect();
         let x = batch(&datasets, &picked, frames, size)?.to_device(dev);
         let out = model.forward(&x, true)?;
-        let loss = out.loss.double_value(&[]);
-        crate::stage::ensure_finite("vqvae", "loss", loss, step + 1)?;
-        opt.zero_grad();
-        out.loss.backward();
-        opt.step(c.vqvae.lr);
-        step += 1;
+        let applied = t.apply(&out.loss)?;
+        let step = t.step;
         let mse = out.mse.double_value(&[]);
         let mut m = Metrics {
             step,
-            loss,
+            loss: applied.loss,
             mse,
             psnr: psnr(mse),
             perplexity: out.perplexity,
@@ -265,15 +262,12 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
             m.held_out_psnr = Some(psnr(mse));
             m.held_out_codes_used = Some(used);
         }
-        writeln!(log, "{}", serde_json::to_string(&m)?)?;
-        bar.set_message(format!("loss {:.4} psnr {:.1} dB", m.loss, m.psnr));
-        bar.set_position(step);
-        if step % opts.checkpoint_every == 0 || step == total {
-            save(&vs, &opt, step)?;
-        }
+        let serde_json::Value::Object(row) = serde_json::to_value(&m)? else { unreachable!("metrics serialise to an object") };
+        t.record(applied, row)?;
         last = Some(m);
     }
-    bar.finish_and_clear();
+    let step = t.step;
+    t.finish()?;
     last.ok_or_else(|| anyhow::anyhow!("the checkpoint in {} is already at step {step} of {total}", opts.out.display()))
 }
 
