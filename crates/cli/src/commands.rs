@@ -102,6 +102,9 @@ pub enum ExperimentCommand {
     /// Success against labelled demos per task for p_θ1 without pre-training, pre-trained on the
     /// demos' videos, and on actionless video too (issue 13, A; configs/experiment-few-demos.toml).
     FewDemos(crate::stages::FewDemosArgs),
+    /// p_θ1 pre-trained without the unseen tasks against the oracle that saw them, p_θ2 fine-tuned
+    /// on the unseen tasks (issue 13, B; configs/experiment-unseen-tasks.toml).
+    UnseenTasks(crate::stages::UnseenTasksArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -181,6 +184,7 @@ pub fn run(cli: Cli) -> Result<()> {
             vpdd_pipeline::run(&opts)
         }
         Command::Experiment { what: ExperimentCommand::FewDemos(args) } => args.run(),
+        Command::Experiment { what: ExperimentCommand::UnseenTasks(args) } => args.run(),
         Command::Config { config } => {
             let c = Config::load(&config)?;
             print!("{}", c.to_toml());

@@ -377,24 +377,13 @@ impl OfflineEvalArgs {
     }
 }
 
+/// Where an experiment runs, whichever it is.
 #[derive(Args, Debug)]
-pub struct FewDemosArgs {
-    /// The experiment file: base config, demos per task, variants, actionless video.
-    #[arg(long, default_value = "configs/experiment-few-demos.toml")]
-    spec: PathBuf,
-    /// The experiment's folder (default: runs/few-demos-<config name>).
+pub struct ExperimentArgs {
+    /// The experiment's folder (default: runs/<experiment>-<config name>).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Demos per task, comma-separated (default: the file's).
-    #[arg(long, value_delimiter = ',')]
-    demos: Option<Vec<u32>>,
-    /// Variants, comma-separated, of none, demos, actionless (default: the file's).
-    #[arg(long, value_delimiter = ',')]
-    variants: Option<Vec<String>>,
-    /// Evaluation episodes per task of every cell (default: the file's).
-    #[arg(long)]
-    episodes: Option<u32>,
-    /// Human videos for the actionless variant (default: the samples scripts/setup.sh installs).
+    /// Human videos for the actionless video (default: the samples scripts/setup.sh installs).
     #[arg(long)]
     videos: Option<PathBuf>,
     /// Evaluation episodes run side by side (default: eval.processes).
@@ -404,40 +393,87 @@ pub struct FewDemosArgs {
     encoder: EncoderArgs,
 }
 
-impl FewDemosArgs {
-    pub fn run(self) -> Result<()> {
-        use vpdd_pipeline::experiment::{run_few_demos, ExperimentOptions, FewDemosSpec, Variant};
-        let mut spec = FewDemosSpec::load(&self.spec)?;
-        if let Some(d) = self.demos {
-            spec.demos = d;
-        }
-        if let Some(v) = self.variants {
-            spec.variants = v
-                .iter()
-                .map(|name| {
-                    serde_json::from_value::<Variant>(serde_json::json!(name))
-                        .map_err(|_| anyhow::anyhow!("--variants: `{name}` is not one of none, demos, actionless"))
-                })
-                .collect::<Result<_>>()?;
-        }
-        if let Some(e) = self.episodes {
-            spec.episodes_per_task = e;
-        }
-        spec.check().context("the experiment with the command line's changes")?;
-        let base = spec.base_config(&self.spec)?;
-        crate::bench::diffusion_self_check(&base)?;
-        let out = self.out.unwrap_or_else(|| PathBuf::from("runs").join(format!("few-demos-{}", base.name)));
-        let opts = ExperimentOptions {
-            spec,
-            base,
-            out,
+impl ExperimentArgs {
+    fn options(self, experiment: &str, base: &Config) -> vpdd_pipeline::experiment::ExperimentOptions {
+        vpdd_pipeline::experiment::ExperimentOptions {
+            out: self.out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{experiment}-{}", base.name))),
             videos: self.videos,
             encoder: self.encoder.choice(),
             parallel: self.parallel,
             progress: true,
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct FewDemosArgs {
+    /// The experiment file: base config, demos per task, variants, actionless video.
+    #[arg(long, default_value = "configs/experiment-few-demos.toml")]
+    spec: PathBuf,
+    /// Demos per task, comma-separated (default: the file's).
+    #[arg(long, value_delimiter = ',')]
+    demos: Option<Vec<u32>>,
+    /// Variants, comma-separated, of none, demos, actionless (default: the file's).
+    #[arg(long, value_delimiter = ',')]
+    variants: Option<Vec<String>>,
+    /// Evaluation episodes per task of every cell (default: the file's).
+    #[arg(long)]
+    episodes: Option<u32>,
+    #[command(flatten)]
+    run: ExperimentArgs,
+}
+
+impl FewDemosArgs {
+    pub fn run(self) -> Result<()> {
+        use vpdd_pipeline::experiment::{run_few_demos, FewDemosSpec, Variant};
+        let file = FewDemosSpec::load(&self.spec)?;
+        let variants = match self.variants {
+            None => None,
+            Some(v) => Some(
+                v.iter()
+                    .map(|name| {
+                        serde_json::from_value::<Variant>(serde_json::json!(name))
+                            .map_err(|_| anyhow::anyhow!("--variants: `{name}` is not one of none, demos, actionless"))
+                    })
+                    .collect::<Result<_>>()?,
+            ),
         };
-        let r = run_few_demos(&opts)?;
+        let grid = file.cut(self.demos, variants, self.episodes)?;
+        let base = file.base_config(&self.spec)?;
+        crate::bench::diffusion_self_check(&base)?;
+        let opts = self.run.options("few-demos", &base);
+        let r = run_few_demos(&file, &grid, &base, &opts)?;
         print!("{}", vpdd_pipeline::experiment::markdown(&r));
+        Ok(())
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct UnseenTasksArgs {
+    /// The experiment file: base config, unseen tasks, pre-training tasks, actionless video.
+    #[arg(long, default_value = "configs/experiment-unseen-tasks.toml")]
+    spec: PathBuf,
+    /// Actionless episodes per pre-training task (default: the file's).
+    #[arg(long)]
+    per_task: Option<u32>,
+    /// Evaluation episodes per task (default: the file's).
+    #[arg(long)]
+    episodes: Option<u32>,
+    #[command(flatten)]
+    run: ExperimentArgs,
+}
+
+impl UnseenTasksArgs {
+    pub fn run(self) -> Result<()> {
+        use vpdd_pipeline::experiment::{run_unseen_tasks, unseen_markdown, UnseenTasksSpec};
+        let mut spec = UnseenTasksSpec::load(&self.spec)?;
+        spec.per_task = self.per_task.unwrap_or(spec.per_task);
+        spec.episodes_per_task = self.episodes.unwrap_or(spec.episodes_per_task);
+        spec.check().context("the experiment with the command line's changes")?;
+        let base = spec.base_config(&self.spec)?;
+        crate::bench::diffusion_self_check(&base)?;
+        let opts = self.run.options("unseen-tasks", &base);
+        print!("{}", unseen_markdown(&run_unseen_tasks(&spec, &base, &opts)?));
         Ok(())
     }
 }

@@ -133,6 +133,7 @@ pub struct DecodeArgs {
     /// Or an episode dataset: its clips are encoded and decoded (a reconstruction check).
     #[arg(long)]
     data: Option<PathBuf>,
+    /// Which episode: of a token dataset, its index there (shifted copies follow their demo).
     #[arg(long, default_value_t = 0)]
     episode: usize,
     /// Clips shown in the PNG strip (evenly spaced over the episode).
@@ -162,8 +163,17 @@ impl DecodeArgs {
                 let src = EpisodeDataset::open(std::path::Path::new(&ds.meta.source)).ok();
                 let original = src
                     .filter(|s| vpdd_train::encode::source_hash(&s.dir).ok().as_deref() == Some(ds.meta.source_hash.as_str()))
-                    .and_then(|s| s.episode(ep.record.source_episode as usize).ok().map(|e| e.frames));
-                let what = format!("{} \"{}\"", ep.record.task, ep.record.instruction);
+                    .and_then(|s| s.episode(ep.record.source_episode as usize).ok().map(|e| e.frames))
+                    // A shifted copy is shown beside its source's frames moved the same way.
+                    .map(|frames| match ep.record.shift {
+                        Some([dx, dy]) => vpdd_data::clips::shift_frames(&frames, size as usize, dx, dy),
+                        None => frames,
+                    });
+                let copy = ep
+                    .record
+                    .shift
+                    .map_or(String::new(), |[dx, dy]| format!(", shifted copy ({dx}, {dy}) of demo {}", ep.record.source_episode));
+                let what = format!("{} \"{}\"{copy}", ep.record.task, ep.record.instruction);
                 (ep.video, original, ends, what)
             }
             (None, Some(dir)) => {

@@ -171,9 +171,10 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     }
 
     // The simulator dies in the middle of an evaluation: the run stops with an
-    // error naming it, the last complete evaluation stays as it was and is not
-    // taken for the new one, and the next run evaluates in full.
-    let eval_files = ["eval/eval.json", "eval/inputs.json"].map(|f| std::fs::read(out.join(f)).unwrap());
+    // error naming it, the last complete evaluation's results stay as they were
+    // but its record of inputs is gone, so that neither they nor partial results
+    // are taken for any evaluation, and the next run evaluates in full.
+    let old_results = std::fs::read(out.join("eval/eval.json")).unwrap();
     text = text.replacen("max_steps = 5", "max_steps = 6", 1);
     std::fs::write(&config, &text).unwrap();
     let args = ["--threads", "1", "run", "--config", c, "--out", o, "--parallel", "2"];
@@ -182,9 +183,8 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     assert!(!dying.status.success(), "{err}");
     assert!(err.contains("stage eval") && err.contains("simulator process exited"), "{err}");
     assert!(!err.contains("panicked") && !err.contains("mean success"), "{err}");
-    for (f, before) in ["eval/eval.json", "eval/inputs.json"].iter().zip(&eval_files) {
-        assert_eq!(&std::fs::read(out.join(f)).unwrap(), before, "{f} changed by the failed evaluation");
-    }
+    assert_eq!(std::fs::read(out.join("eval/eval.json")).unwrap(), old_results, "eval.json changed by the failed evaluation");
+    assert!(!out.join("eval/inputs.json").exists(), "the old evaluation's record of inputs stayed");
     let (code, _, err) = vpdd(&args);
     assert_eq!(code, 0, "{err}");
     // (the offline diagnostic samples as the evaluation does, so it reran with the change)
@@ -337,5 +337,62 @@ fn few_demos_experiment_runs_every_cell_and_skips_them_the_second_time() {
     std::fs::write(&spec, "config = \"micro\"\ndemos = [1]\n").unwrap();
     let (code, _, err) = vpdd(&args);
     assert!(code != 0 && err.contains("spec.toml") && err.contains("missing field"), "{err}");
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+/// `vpdd experiment unseen-tasks` on `micro`: p_θ1 pre-trained on actionless
+/// video of the seen task only, against the oracle that also saw the unseen
+/// one; both fine-tuned and evaluated on the unseen task.
+#[test]
+fn unseen_tasks_experiment_pretrains_without_the_unseen_task_and_with_it_for_the_oracle() {
+    let out = std::env::temp_dir().join(format!("vpdd-unseen-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).unwrap();
+    let spec = out.join("spec.toml");
+    std::fs::write(
+        &spec,
+        "config = \"micro\"\nunseen = [\"reach-v3\"]\npretrain_tasks = [\"button-press-v3\", \"reach-v3\"]\nper_task = 1\n\
+         demos_per_task = 1\nepisodes_per_task = 1\n",
+    )
+    .unwrap();
+    let grid = out.join("grid");
+    let args = [
+        "--threads",
+        "1",
+        "experiment",
+        "unseen-tasks",
+        "--spec",
+        spec.to_str().unwrap(),
+        "--out",
+        grid.to_str().unwrap(),
+        "--parallel",
+        "1",
+    ];
+    let (code, stdout, err) = vpdd(&args);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("| gap (oracle − unseen), points |"), "{stdout}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(grid.join("results.json")).unwrap()).unwrap();
+    let names: Vec<&str> = r["cells"].as_array().unwrap().iter().map(|c| c["variant"].as_str().unwrap()).collect();
+    assert_eq!(names, ["unseen", "oracle"]);
+    for c in r["cells"].as_array().unwrap() {
+        assert_eq!(c["eval"]["tasks"][0]["task"], "reach-v3", "evaluated on the unseen task: {c}");
+    }
+    let tasks_of = |d: &str| vpdd_data::EpisodeDataset::open(&grid.join(d)).unwrap().meta.spec.tasks;
+    assert_eq!(tasks_of("actionless-seen"), ["button-press-v3"]);
+    assert_eq!((tasks_of("actionless-unseen"), tasks_of("demos")), (vec!["reach-v3".to_string()], vec!["reach-v3".to_string()]));
+    let pretrained_on = |cell: &str| -> usize {
+        let p = grid.join("cells").join(cell).join("pretrain/state.json");
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(p).unwrap()).unwrap()["inputs"]["tokens"].as_array().unwrap().len()
+    };
+    assert_eq!((pretrained_on("unseen"), pretrained_on("oracle")), (1, 2), "the oracle also saw the unseen task's video");
+    // the VQ-VAE never saw the unseen task
+    let vq: serde_json::Value = serde_json::from_slice(&std::fs::read(grid.join("vqvae/vqvae.json")).unwrap()).unwrap();
+    assert_eq!(vq["inputs"]["datasets"].as_array().map(|d| d.len()), Some(1), "{}", vq["inputs"]);
+    let (code, _, err) = vpdd(&args);
+    assert_eq!(code, 0, "{err}");
+    assert!(stage_lines(&err, "ok:").is_empty(), "a stage ran again: {err}");
+    std::fs::write(&spec, "config = \"micro\"\nunseen = [\"reach-v3\"]\npretrain_tasks = [\"reach-v3\"]\nper_task = 1\ndemos_per_task = 1\nepisodes_per_task = 1\n").unwrap();
+    let (code, _, err) = vpdd(&args);
+    assert!(code != 0 && err.contains("0 seen"), "{err}");
     std::fs::remove_dir_all(out).unwrap();
 }

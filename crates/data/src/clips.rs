@@ -140,7 +140,7 @@ pub fn shift_frames(frames: &[u8], size: usize, dx: i32, dy: i32) -> Vec<u8> {
 }
 
 /// The offset of shifted copy `copy` (1-based) of episode `episode`, in
-/// [-pixels, pixels]², a pure function of its arguments so that encoding
+/// [-pixels, pixels]² but never (0, 0), a pure function of its arguments so that encoding
 /// twice gives the same copies.
 pub fn shift_offset(seed: u64, episode: u64, copy: u64, pixels: u32) -> (i32, i32) {
     let mut h = seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ copy.wrapping_mul(0xd1b5_4a32_d192_ed03);
@@ -152,9 +152,14 @@ pub fn shift_offset(seed: u64, episode: u64, copy: u64, pixels: u32) -> (i32, i3
         z ^ (z >> 31)
     };
     let span = 2 * pixels as u64 + 1;
-    let dx = (next() % span) as i32 - pixels as i32;
-    let dy = (next() % span) as i32 - pixels as i32;
-    (dx, dy)
+    loop {
+        let dx = (next() % span) as i32 - pixels as i32;
+        let dy = (next() % span) as i32 - pixels as i32;
+        // (0, 0) would make the copy a duplicate of the demo.
+        if (dx, dy) != (0, 0) || pixels == 0 {
+            return (dx, dy);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -201,7 +206,8 @@ mod shift_tests {
                 seen.insert((dx, dy));
             }
         }
-        assert_eq!(seen.len(), 25, "every offset of [-2, 2]² is drawn");
+        assert_eq!(seen.len(), 24, "every offset of [-2, 2]² but (0, 0) is drawn");
+        assert!(!seen.contains(&(0, 0)));
         assert_ne!(shift_offset(5, 0, 1, 4), shift_offset(6, 0, 1, 4));
     }
 }

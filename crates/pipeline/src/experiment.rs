@@ -24,6 +24,7 @@ use std::path::{Path, PathBuf};
 use vpdd_config::Config;
 use vpdd_policy::eval::{wilson95, EvalReport};
 use vpdd_text::TextEncoder;
+use vpdd_train::vqvae::TrainedVqVae;
 
 /// A p_θ1 of the grid.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
@@ -43,7 +44,7 @@ impl Variant {
         }
     }
 
-    fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             Variant::None => "none",
             Variant::Demos => "demos",
@@ -85,10 +86,21 @@ pub struct FewDemosSpec {
     pub actionless: ActionlessSpec,
 }
 
+/// An experiment file of type `T`, read and parsed, errors naming the file.
+fn read_experiment_file<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the experiment file", path.display()))?;
+    toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))
+}
+
+/// The config `name` of the experiment file at `path`: a file beside it, or a preset.
+fn config_beside(path: &Path, name: &str) -> Result<Config> {
+    let beside = path.parent().unwrap_or(Path::new(".")).join(name);
+    Ok(if beside.is_file() { Config::load(&beside.display().to_string())? } else { Config::load(name)? })
+}
+
 impl FewDemosSpec {
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the experiment file", path.display()))?;
-        let spec: Self = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?;
+        let spec: Self = read_experiment_file(path)?;
         spec.check().with_context(|| format!("{}", path.display()))?;
         Ok(spec)
     }
@@ -100,6 +112,14 @@ impl FewDemosSpec {
         if self.variants.is_empty() {
             bail!("variants must name at least one of none, demos, actionless");
         }
+        let (mut d, mut v) = (self.demos.clone(), self.variants.clone());
+        d.sort_unstable();
+        d.dedup();
+        v.sort_unstable();
+        v.dedup();
+        if d.len() != self.demos.len() || v.len() != self.variants.len() {
+            bail!("demos and variants must not repeat a value (demos {:?}, variants {:?})", self.demos, self.variants);
+        }
         if self.episodes_per_task == 0 {
             bail!("episodes_per_task must be at least 1");
         }
@@ -110,19 +130,29 @@ impl FewDemosSpec {
         if a.other_per_task > 0 && a.other_tasks.is_empty() {
             bail!("actionless.other_per_task is {} but actionless.other_tasks names no task", a.other_per_task);
         }
+        vpdd_sim::tasks::expand(&a.other_tasks).map_err(|e| anyhow::anyhow!("actionless.other_tasks: {e}"))?;
         Ok(())
+    }
+
+    /// The grid with the command line's cuts (demos, variants, evaluation
+    /// episodes); the data every cell shares still follows the file.
+    pub fn cut(&self, demos: Option<Vec<u32>>, variants: Option<Vec<Variant>>, episodes: Option<u32>) -> Result<Self> {
+        let mut grid = self.clone();
+        grid.demos = demos.unwrap_or(grid.demos);
+        grid.variants = variants.unwrap_or(grid.variants);
+        grid.episodes_per_task = episodes.unwrap_or(grid.episodes_per_task);
+        grid.check().context("the experiment with the command line's changes")?;
+        Ok(grid)
     }
 
     /// The base config of the experiment file at `path`.
     pub fn base_config(&self, path: &Path) -> Result<Config> {
-        let beside = path.parent().unwrap_or(Path::new(".")).join(&self.config);
-        Ok(if beside.is_file() { Config::load(&beside.display().to_string())? } else { Config::load(&self.config)? })
+        config_beside(path, &self.config)
     }
 }
 
+/// What an experiment command is run with, beside its experiment file.
 pub struct ExperimentOptions {
-    pub spec: FewDemosSpec,
-    pub base: Config,
     pub out: PathBuf,
     /// Human videos instead of the installed samples.
     pub videos: Option<PathBuf>,
@@ -134,7 +164,8 @@ pub struct ExperimentOptions {
 /// One cell's outcome.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CellResult {
-    pub variant: Variant,
+    /// The variant's name (`none`, `demos`, `actionless`; `unseen`, `oracle`).
+    pub variant: String,
     pub demos_per_task: u32,
     pub eval: EvalReport,
     /// CPU time of the cell's own stages (pre-training where it has its own,
@@ -190,14 +221,14 @@ impl Shared {
     }
 }
 
-/// The config of cell (`variant`, `n`): the base with n demos per task in both
-/// stages, the experiment's evaluation episodes, and no pre-training steps for `none`.
-pub fn cell_config(base: &Config, spec: &FewDemosSpec, variant: Variant, n: u32) -> Config {
+/// The config of cell (`variant`, `n`): the shared base (its demos collected)
+/// with n demos per task in both stages, the grid's evaluation episodes, and
+/// no pre-training steps for `none`.
+pub fn cell_config(base: &Config, grid: &FewDemosSpec, variant: Variant, n: u32) -> Config {
     let mut c = base.clone();
-    c.data.demos_per_task = *spec.demos.iter().max().expect("checked");
     c.pretrain.demos_per_task = Some(n);
     c.finetune.demos_per_task = Some(n);
-    c.eval.episodes_per_task = spec.episodes_per_task;
+    c.eval.episodes_per_task = grid.episodes_per_task;
     if variant == Variant::None {
         c.pretrain.steps = 0;
     }
@@ -210,13 +241,92 @@ fn cpu_minutes(records: &std::collections::BTreeMap<String, crate::StageRecord>,
     names.iter().filter_map(|n| records.get(*n)).map(|r| r.seconds).sum::<f64>() * threads / 60.0
 }
 
-pub fn run_few_demos(opts: &ExperimentOptions) -> Result<ExperimentResults> {
-    let spec = &opts.spec;
-    spec.check()?;
+/// What every cell of an experiment reads.
+struct CellShared<'a> {
+    vqvae: &'a TrainedVqVae,
+    vqvae_dir: &'a Path,
+    heldout: &'a Path,
+    instructions: &'a vpdd_train::batches::Instructions,
+    encoder: &'a TextEncoder,
+}
+
+/// A cell's p_θ1: one made outside the cell, or pre-trained in it on these tokens.
+enum CellPretrain<'a> {
+    Shared(&'a Path),
+    On(&'a [PathBuf]),
+}
+
+/// Pre-trains (when the cell has its own p_θ1), fine-tunes on `robot_tokens`,
+/// runs the offline diagnostic and evaluates, in `dir`, with `c`.
+fn run_cell(
+    c: &Config,
+    dir: &Path,
+    pretrain: CellPretrain,
+    robot_tokens: &[PathBuf],
+    shared: &CellShared,
+    parallel: usize,
+    progress: bool,
+) -> Result<CellResult> {
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    vpdd_data::atomic::write(&dir.join("config.toml"), c.to_toml().as_bytes())?;
+    let mut cs = Stages::open(dir);
+    let pretrained = match pretrain {
+        CellPretrain::Shared(p) => p.to_path_buf(),
+        CellPretrain::On(tokens) => {
+            let p = dir.join("pretrain");
+            stages::pretrain(&mut cs, "pretrain", c, shared.vqvae, tokens, shared.instructions, &p, progress)?;
+            p
+        }
+    };
+    let finetune = dir.join("finetune");
+    let inputs = stages::finetune(&mut cs, "finetune", c, &pretrained, robot_tokens, shared.instructions, &finetune, progress)?;
+    let w = Weights { vqvae: shared.vqvae_dir, pretrain: &pretrained, finetune: &finetune, inputs: &inputs };
+    stages::offline(&mut cs, c, &w, shared.heldout, shared.instructions, &dir.join("offline"))?;
+    let eval = stages::eval(&mut cs, "eval", c, &w, shared.instructions, shared.encoder, parallel, &dir.join("eval"), progress)?;
+    let offline = crate::stages::read_json(&dir.join("offline").join("offline.json"));
+    let mean = |k: &str| offline.as_ref().and_then(|o| o["mean"][k].as_f64());
+    Ok(CellResult {
+        variant: String::new(),
+        demos_per_task: c.finetune.demos_per_task.unwrap_or(c.data.demos_per_task),
+        eval,
+        cpu_minutes: cpu_minutes(&cs.records, &["pretrain", "finetune", "offline", "eval"]),
+        action_error: mean("action_error"),
+        psnr_predicted: mean("psnr_predicted"),
+        psnr_copy_history: mean("psnr_copy_clip"),
+    })
+}
+
+/// Expert episodes of `tasks` with frames and instructions only, on goals of
+/// their own (apart from the demos', the held-out demos' and evaluation's).
+fn actionless_collect(base: &Config, tasks: Vec<String>, per_task: u32, dir: &Path) -> vpdd_sim::CollectOptions {
+    let mut o = vpdd_sim::CollectOptions::from_config(base, dir.to_path_buf());
+    o.tasks = tasks;
+    o.demos_per_task = per_task;
+    o.actionless = true;
+    o.seed = base.seed + vpdd_sim::collect::ACTIONLESS_SEED_OFFSET;
+    o
+}
+
+/// The human videos to ingest: `--videos`, or the samples `scripts/setup.sh` installs.
+fn human_videos(given: &Option<PathBuf>) -> Result<PathBuf> {
+    match given {
+        Some(v) => Ok(v.clone()),
+        None => vpdd_data::locate::in_project_venv("share/vpdd/videos")
+            .context("human videos: none in .venv/share/vpdd/videos; run scripts/setup.sh, or give --videos DIR"),
+    }
+}
+
+/// Runs the cells of `grid` (the experiment file `file` with the command
+/// line's cuts). The data, VQ-VAE and tokens that every cell shares follow
+/// the file (and the largest n of either), so that a cut grid reuses them.
+pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, opts: &ExperimentOptions) -> Result<ExperimentResults> {
+    file.check()?;
+    grid.check()?;
+    let spec = grid;
     let out = &opts.out;
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create the experiment folder", out.display()))?;
-    let mut base = opts.base.clone();
-    base.data.demos_per_task = *spec.demos.iter().max().expect("checked");
+    let mut base = base.clone();
+    base.data.demos_per_task = *file.demos.iter().chain(&grid.demos).max().expect("checked");
     vpdd_data::atomic::write(&out.join("config.toml"), base.to_toml().as_bytes())?;
     vpdd_data::atomic::write(&out.join("experiment.toml"), toml::to_string(spec)?.as_bytes())?;
     let cells = spec.demos.len() * spec.variants.len();
@@ -229,37 +339,26 @@ pub fn run_few_demos(opts: &ExperimentOptions) -> Result<ExperimentResults> {
     stages::collect(&mut st, "collect held-out", &heldout_collect(&base, at.heldout.clone()), false)?;
     let mut clip_sets = vec![at.demos.clone()];
     let mut actionless_sets: Vec<(PathBuf, PathBuf, Clips)> = Vec::new();
-    if spec.variants.contains(&Variant::Actionless) {
-        let a = &spec.actionless;
-        let actionless = |tasks: Vec<String>, per_task: u32, dir: &Path| {
-            let mut o = vpdd_sim::CollectOptions::from_config(&base, dir.to_path_buf());
-            o.tasks = tasks;
-            o.demos_per_task = per_task;
-            o.actionless = true;
-            // Goals of their own, apart from the demos', the held-out demos' and evaluation's.
-            o.seed = base.seed + vpdd_sim::collect::ACTIONLESS_SEED_OFFSET;
-            o
-        };
+    if file.variants.iter().chain(&grid.variants).any(|v| *v == Variant::Actionless) {
+        let a = &file.actionless;
         if a.per_task > 0 {
-            stages::collect(&mut st, "collect actionless", &actionless(own_tasks.clone(), a.per_task, &at.own), false)?;
+            stages::collect(&mut st, "collect actionless", &actionless_collect(&base, own_tasks.clone(), a.per_task, &at.own), false)?;
             actionless_sets.push((at.own.clone(), at.own_tokens.clone(), Clips::EveryStep));
         }
         let others: Vec<String> =
             vpdd_sim::tasks::expand(&a.other_tasks).map_err(anyhow::Error::msg)?.into_iter().filter(|t| !own_tasks.contains(t)).collect();
         if a.other_per_task > 0 && !others.is_empty() {
-            stages::collect(&mut st, "collect actionless other", &actionless(others, a.other_per_task, &at.other), false)?;
+            stages::collect(&mut st, "collect actionless other", &actionless_collect(&base, others, a.other_per_task, &at.other), false)?;
             actionless_sets.push((at.other.clone(), at.other_tokens.clone(), Clips::EveryStep));
         }
         if a.human {
-            let videos = match &opts.videos {
-                Some(v) => v.clone(),
-                None => vpdd_data::locate::in_project_venv("share/vpdd/videos")
-                    .context("actionless.human: no sample videos in .venv/share/vpdd/videos; run scripts/setup.sh, or give --videos DIR")?,
-            };
-            stages::ingest(&mut st, &base, &videos, &at.human, opts.progress)?;
+            stages::ingest(&mut st, &base, &human_videos(&opts.videos)?, &at.human, opts.progress)?;
             actionless_sets.push((at.human.clone(), at.human_tokens.clone(), Clips::Every8));
         }
         clip_sets.extend(actionless_sets.iter().map(|s| s.0.clone()));
+        if actionless_sets.is_empty() && grid.variants.contains(&Variant::Actionless) {
+            bail!("the actionless variant has no actionless video: actionless.other_tasks are all the config's own tasks, and per_task is 0 and human off");
+        }
     }
     // One VQ-VAE for every cell, over all the video of the experiment.
     let vqvae = stages::vqvae(&mut st, &base, &clip_sets, &at.vqvae, opts.progress)?;
@@ -273,67 +372,40 @@ pub fn run_few_demos(opts: &ExperimentOptions) -> Result<ExperimentResults> {
     let instructions = instructions_of(&encoder, &all_tokens, &[])?;
     if spec.variants.contains(&Variant::None) {
         // The random p_θ1 does not depend on n: one for every column.
-        let c = cell_config(&base, spec, Variant::None, spec.demos[0]);
+        let mut c = cell_config(&base, spec, Variant::None, spec.demos[0]);
+        // With no steps it reads nothing: the same p_θ1 whatever the grid's n.
+        c.pretrain.demos_per_task = None;
         stages::pretrain(&mut st, "pretrain none", &c, &vqvae, &all_tokens[..1], &instructions, &at.random_p1, opts.progress)?;
     }
-    let shared_names: Vec<String> = st.records.keys().cloned().collect();
-    let shared_cpu = cpu_minutes(&st.records, &shared_names.iter().map(String::as_str).collect::<Vec<_>>());
+    let shared_cpu = cpu_minutes(&st.records, &st.touched.iter().map(String::as_str).collect::<Vec<_>>());
 
-    let mut results = Vec::new();
+    let mut r = ExperimentResults {
+        spec: spec.clone(),
+        config_hash: Config::hash_of(&base),
+        tasks: own_tasks,
+        cells: Vec::new(),
+        shared_cpu_minutes: shared_cpu,
+    };
     let parallel = opts.parallel.unwrap_or(base.eval.processes as usize);
+    let shared = CellShared { vqvae: &vqvae, vqvae_dir: &at.vqvae, heldout: &at.heldout, instructions: &instructions, encoder: &encoder };
     for &n in &spec.demos {
         for &variant in &spec.variants {
             let c = cell_config(&base, spec, variant, n);
             let dir = out.join("cells").join(format!("{}-n{n}", variant.name()));
-            std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-            vpdd_data::atomic::write(&dir.join("config.toml"), c.to_toml().as_bytes())?;
             eprintln!("cell {} with {n} demos per task: {}", variant.name(), variant.describe());
-            let mut cs = Stages::open(&dir);
-            let pretrained = match variant {
-                Variant::None => at.random_p1.clone(),
-                Variant::Demos | Variant::Actionless => {
-                    let tokens = if variant == Variant::Demos { &all_tokens[..1] } else { &all_tokens[..] };
-                    let p = dir.join("pretrain");
-                    stages::pretrain(&mut cs, "pretrain", &c, &vqvae, tokens, &instructions, &p, opts.progress)?;
-                    p
-                }
+            let pretrain = match variant {
+                Variant::None => CellPretrain::Shared(&at.random_p1),
+                Variant::Demos => CellPretrain::On(&all_tokens[..1]),
+                Variant::Actionless => CellPretrain::On(&all_tokens[..]),
             };
-            let finetune = dir.join("finetune");
-            let inputs = stages::finetune(&mut cs, "finetune", &c, &pretrained, &all_tokens[..1], &instructions, &finetune, opts.progress)?;
-            let w = Weights { vqvae: &at.vqvae, pretrain: &pretrained, finetune: &finetune, inputs: &inputs };
-            stages::offline(&mut cs, &c, &w, &at.heldout, &instructions, &dir.join("offline"))?;
-            let eval = stages::eval(&mut cs, "eval", &c, &w, &instructions, &encoder, parallel, &dir.join("eval"), opts.progress)?;
-            let offline = crate::stages::read_json(&dir.join("offline").join("offline.json"));
-            let mean = |k: &str| offline.as_ref().and_then(|o| o["mean"][k].as_f64());
-            results.push(CellResult {
-                variant,
-                demos_per_task: n,
-                eval,
-                cpu_minutes: cpu_minutes(&cs.records, &["pretrain", "finetune", "offline", "eval"]),
-                action_error: mean("action_error"),
-                psnr_predicted: mean("psnr_predicted"),
-                psnr_copy_history: mean("psnr_copy_clip"),
-            });
+            let mut cell = run_cell(&c, &dir, pretrain, &all_tokens[..1], &shared, parallel, opts.progress)?;
+            cell.variant = variant.name().into();
+            cell.demos_per_task = n;
+            r.cells.push(cell);
             // The tables grow cell by cell, so a long grid shows what it has so far.
-            write_results(
-                out,
-                &ExperimentResults {
-                    spec: spec.clone(),
-                    config_hash: Config::hash_of(&base),
-                    tasks: own_tasks.clone(),
-                    cells: results.clone(),
-                    shared_cpu_minutes: shared_cpu,
-                },
-            )?;
+            write_results(out, &r)?;
         }
     }
-    let r = ExperimentResults {
-        spec: spec.clone(),
-        config_hash: Config::hash_of(&base),
-        tasks: own_tasks,
-        cells: results,
-        shared_cpu_minutes: shared_cpu,
-    };
     eprintln!("  results: {}", out.join("results.md").display());
     Ok(r)
 }
@@ -345,7 +417,7 @@ fn percent(k: u32, n: u32) -> String {
 
 /// The results as Markdown: mean success per cell (Wilson 95 %), then per task.
 pub fn markdown(r: &ExperimentResults) -> String {
-    let cell = |v: Variant, n: u32| r.cells.iter().find(|c| c.variant == v && c.demos_per_task == n);
+    let cell = |v: Variant, n: u32| r.cells.iter().find(|c| c.variant == v.name() && c.demos_per_task == n);
     let mut md = format!(
         "# Experiment: few demos (config hash `{}`)\n\nMean success over {} episodes per task on {}, Wilson 95 % intervals.\n\n",
         r.config_hash,
@@ -377,7 +449,7 @@ pub fn markdown(r: &ExperimentResults) -> String {
     md += &"---:|".repeat(r.tasks.len() + 3);
     md += "\n";
     for c in &r.cells {
-        md += &format!("| {} | {} |", c.variant.name(), c.demos_per_task);
+        md += &format!("| {} | {} |", c.variant, c.demos_per_task);
         for t in &r.tasks {
             md += &match c.eval.tasks.iter().find(|x| &x.task == t) {
                 Some(x) => format!(" {}/{} |", x.successes, x.episodes),
@@ -407,7 +479,7 @@ pub fn write_results(out: &Path, r: &ExperimentResults) -> Result<()> {
             points: r
                 .cells
                 .iter()
-                .filter(|c| c.variant == v)
+                .filter(|c| c.variant == v.name())
                 .map(|c| {
                     let [lo, hi] = c.eval.mean.ci95;
                     (c.demos_per_task as f64, c.eval.mean.rate, lo, hi)
@@ -426,4 +498,185 @@ pub fn write_results(out: &Path, r: &ExperimentResults) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// `vpdd experiment unseen-tasks` (issue 13, B; the paper's "generalize to
+/// unseen tasks"): p_θ1 pre-trained on actionless video of every task but
+/// the unseen ones, p_θ2 fine-tuned on demos of the unseen tasks, against the
+/// oracle whose p_θ1 also saw video of the unseen tasks. The one VQ-VAE is
+/// trained on the seen tasks' video (and the human clips) only, so that only
+/// p_θ1 differs between the two.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnseenTasksSpec {
+    /// The config every cell starts from (a preset, or a file beside the experiment file).
+    pub config: String,
+    /// The tasks fine-tuned on and evaluated.
+    pub unseen: Vec<String>,
+    /// The tasks whose actionless video pre-trains p_θ1 (names or mt10 /
+    /// mt50); the unseen ones are left out of them, but for the oracle.
+    pub pretrain_tasks: Vec<String>,
+    /// Actionless episodes per pre-training task.
+    pub per_task: u32,
+    /// Also pre-train on the sample human videos (or those of `--videos`).
+    #[serde(default)]
+    pub human: bool,
+    pub demos_per_task: u32,
+    pub episodes_per_task: u32,
+}
+
+impl UnseenTasksSpec {
+    pub fn load(path: &Path) -> Result<Self> {
+        let spec: Self = read_experiment_file(path)?;
+        spec.check().with_context(|| format!("{}", path.display()))?;
+        Ok(spec)
+    }
+
+    pub fn check(&self) -> Result<()> {
+        let unseen = vpdd_sim::tasks::expand(&self.unseen).map_err(anyhow::Error::msg)?;
+        let seen: Vec<String> = vpdd_sim::tasks::expand(&self.pretrain_tasks)
+            .map_err(anyhow::Error::msg)?
+            .into_iter()
+            .filter(|t| !unseen.contains(t))
+            .collect();
+        if unseen.is_empty() || seen.is_empty() {
+            bail!("unseen and pretrain_tasks must each leave at least one task ({} unseen, {} seen)", unseen.len(), seen.len());
+        }
+        if self.per_task == 0 || self.demos_per_task == 0 || self.episodes_per_task == 0 {
+            bail!("per_task, demos_per_task and episodes_per_task must each be at least 1");
+        }
+        Ok(())
+    }
+
+    pub fn base_config(&self, path: &Path) -> Result<Config> {
+        let mut c = config_beside(path, &self.config)?;
+        c.data.tasks = self.unseen.clone();
+        c.data.demos_per_task = self.demos_per_task;
+        c.eval.episodes_per_task = self.episodes_per_task;
+        Ok(c)
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct UnseenResults {
+    pub spec: UnseenTasksSpec,
+    pub config_hash: String,
+    pub tasks: Vec<String>,
+    /// `unseen`, then `oracle`.
+    pub cells: Vec<CellResult>,
+    pub shared_cpu_minutes: f64,
+}
+
+/// The two variants of the unseen-tasks experiment, in order.
+pub const UNSEEN_VARIANTS: [(&str, &str); 2] =
+    [("unseen", "p_θ1 pre-trained without the unseen tasks"), ("oracle", "p_θ1 pre-trained on every task (oracle)")];
+
+pub fn run_unseen_tasks(spec: &UnseenTasksSpec, base: &Config, opts: &ExperimentOptions) -> Result<UnseenResults> {
+    spec.check()?;
+    let out = &opts.out;
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create the experiment folder", out.display()))?;
+    vpdd_data::atomic::write(&out.join("config.toml"), base.to_toml().as_bytes())?;
+    vpdd_data::atomic::write(&out.join("experiment.toml"), toml::to_string(spec)?.as_bytes())?;
+    let unseen = vpdd_sim::tasks::expand(&spec.unseen).map_err(anyhow::Error::msg)?;
+    let seen: Vec<String> =
+        vpdd_sim::tasks::expand(&spec.pretrain_tasks).map_err(anyhow::Error::msg)?.into_iter().filter(|t| !unseen.contains(t)).collect();
+    eprintln!(
+        "vpdd experiment unseen-tasks: {} unseen tasks, p_θ1 on {} others; config hash {} in {}",
+        unseen.len(),
+        seen.len(),
+        Config::hash_of(base),
+        out.display()
+    );
+    let p = |n: &str| out.join(n);
+    let mut st = Stages::open(out);
+    stages::collect(&mut st, "collect", &vpdd_sim::CollectOptions::from_config(base, p("demos")), true)?;
+    stages::collect(&mut st, "collect held-out", &heldout_collect(base, p("heldout")), false)?;
+    stages::collect(&mut st, "collect actionless seen", &actionless_collect(base, seen, spec.per_task, &p("actionless-seen")), false)?;
+    stages::collect(
+        &mut st,
+        "collect actionless unseen",
+        &actionless_collect(base, unseen.clone(), spec.per_task, &p("actionless-unseen")),
+        false,
+    )?;
+    let mut clip_sets = vec![p("actionless-seen")];
+    if spec.human {
+        stages::ingest(&mut st, base, &human_videos(&opts.videos)?, &p("human"), opts.progress)?;
+        clip_sets.push(p("human"));
+    }
+    let vqvae = stages::vqvae(&mut st, base, &clip_sets, &p("vqvae"), opts.progress)?;
+    let mut sets = vec![(p("demos"), p("tokens"), Clips::EveryStep)];
+    sets.push((p("actionless-seen"), p("actionless-seen-tokens"), Clips::EveryStep));
+    sets.push((p("actionless-unseen"), p("actionless-unseen-tokens"), Clips::EveryStep));
+    if spec.human {
+        sets.push((p("human"), p("human-tokens"), Clips::Every8));
+    }
+    for (source, tokens, clips) in &sets {
+        stages::encode(&mut st, base, &vqvae, source, tokens, *clips, opts.progress)?;
+    }
+    let tokens: Vec<PathBuf> = sets.iter().map(|s| s.1.clone()).collect();
+    let encoder = TextEncoder::from_config_or_default(&opts.encoder)?;
+    let instructions = instructions_of(&encoder, &tokens, &[])?;
+    let shared_cpu = cpu_minutes(&st.records, &st.touched.iter().map(String::as_str).collect::<Vec<_>>());
+    let human = if spec.human { vec![p("human-tokens")] } else { vec![] };
+    let without = [vec![p("actionless-seen-tokens")], human.clone()].concat();
+    let with_all = [vec![p("actionless-seen-tokens"), p("actionless-unseen-tokens")], human].concat();
+    let shared =
+        CellShared { vqvae: &vqvae, vqvae_dir: &p("vqvae"), heldout: &p("heldout"), instructions: &instructions, encoder: &encoder };
+    let parallel = opts.parallel.unwrap_or(base.eval.processes as usize);
+    let mut cells = Vec::new();
+    for ((name, describe), pretrain_tokens) in UNSEEN_VARIANTS.iter().zip([&without, &with_all]) {
+        eprintln!("cell {name}: {describe}");
+        let mut c = base.clone();
+        c.name = format!("{}-{name}", base.name);
+        let mut r =
+            run_cell(&c, &out.join("cells").join(name), CellPretrain::On(pretrain_tokens), &tokens[..1], &shared, parallel, opts.progress)?;
+        r.variant = name.to_string();
+        cells.push(r);
+        let r = UnseenResults {
+            spec: spec.clone(),
+            config_hash: Config::hash_of(base),
+            tasks: unseen.clone(),
+            cells: cells.clone(),
+            shared_cpu_minutes: shared_cpu,
+        };
+        vpdd_data::atomic::write(&out.join("results.json"), serde_json::to_string_pretty(&r)?.as_bytes())?;
+        vpdd_data::atomic::write(&out.join("results.md"), unseen_markdown(&r).as_bytes())?;
+    }
+    eprintln!("  results: {}", out.join("results.md").display());
+    Ok(UnseenResults { spec: spec.clone(), config_hash: Config::hash_of(base), tasks: unseen, cells, shared_cpu_minutes: shared_cpu })
+}
+
+/// Success per unseen task of both variants, and the gap between them.
+pub fn unseen_markdown(r: &UnseenResults) -> String {
+    let mut md = format!(
+        "# Experiment: unseen tasks (config hash `{}`)\n\nSuccess over {} episodes per task, Wilson 95 % intervals; p_θ2 fine-tuned on {} demos per task.\n\n| p_θ1 |",
+        r.config_hash, r.spec.episodes_per_task, r.spec.demos_per_task
+    );
+    for t in &r.tasks {
+        md += &format!(" {t} |");
+    }
+    md += " mean | CPU min |\n|---|";
+    md += &"---:|".repeat(r.tasks.len() + 2);
+    md += "\n";
+    for c in &r.cells {
+        let describe = UNSEEN_VARIANTS.iter().find(|v| v.0 == c.variant).map_or(c.variant.as_str(), |v| v.1);
+        md += &format!("| {describe} |");
+        for t in &r.tasks {
+            md += &match c.eval.tasks.iter().find(|x| &x.task == t) {
+                Some(x) => format!(" {} |", percent(x.successes, x.episodes)),
+                None => " — |".into(),
+            };
+        }
+        md += &format!(" {} | {:.1} |\n", percent(c.eval.mean.successes, c.eval.mean.episodes), c.cpu_minutes);
+    }
+    if let [u, o] = &r.cells[..] {
+        md += "| gap (oracle − unseen), points |";
+        for t in &r.tasks {
+            let rate = |c: &CellResult| c.eval.tasks.iter().find(|x| &x.task == t).map_or(f64::NAN, |x| x.rate);
+            md += &format!(" {:+.0} |", 100.0 * (rate(o) - rate(u)));
+        }
+        md += &format!(" {:+.0} | |\n", 100.0 * (o.eval.mean.rate - u.eval.mean.rate));
+    }
+    md += &format!("\nShared stages (collection, VQ-VAE, encoding): {:.0} CPU minutes.\n", r.shared_cpu_minutes);
+    md
 }

@@ -28,17 +28,20 @@ pub struct StageRecord {
 pub(crate) struct Stages {
     path: PathBuf,
     pub(crate) records: BTreeMap<String, StageRecord>,
+    /// The stages this run ran or skipped, in order (`records` also keeps older ones).
+    pub(crate) touched: Vec<String>,
 }
 
 impl Stages {
     pub(crate) fn open(out: &Path) -> Self {
         let path = out.join("stages.json");
         let records = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
-        Self { path, records }
+        Self { path, records, touched: Vec::new() }
     }
 
     pub(crate) fn skip(&mut self, name: &str, why: String) -> Result<()> {
         eprintln!("  stage {name:<22} skipped: {why}");
+        self.touched.push(name.into());
         let r = self.records.entry(name.into()).or_default();
         r.status = "skipped".into();
         r.note = why;
@@ -47,6 +50,7 @@ impl Stages {
 
     pub(crate) fn run(&mut self, name: &str, f: impl FnOnce() -> Result<String>) -> Result<()> {
         eprintln!("  stage {name:<22} running");
+        self.touched.push(name.into());
         let start = Instant::now();
         let note = f().with_context(|| format!("stage {name}"))?;
         let seconds = start.elapsed().as_secs_f64();
@@ -83,13 +87,16 @@ pub(crate) fn read_json(path: &Path) -> Option<serde_json::Value> {
 }
 
 /// Scripted-expert episodes into `collect.out`, unless it already holds a
-/// complete dataset of exactly that spec; an unfinished one is resumed.
+/// complete dataset of exactly that spec; an unfinished one of that spec is
+/// resumed, and one of another spec (finished or not) is set aside.
 pub(crate) fn collect(stages: &mut Stages, name: &str, collect: &vpdd_sim::CollectOptions, table: bool) -> Result<()> {
     let out = &collect.out;
+    let spec = collect.dataset_spec()?;
     match EpisodeDataset::open(out) {
-        Ok(ds) if ds.meta.spec == collect.dataset_spec()? => stages.skip(name, format!("{} holds {} episodes", out.display(), ds.len())),
+        Ok(ds) if ds.meta.spec == spec => stages.skip(name, format!("{} holds {} episodes", out.display(), ds.len())),
         other => stages.run(name, || {
-            if other.is_ok() {
+            let written = std::fs::read(out.join("meta.json")).ok().and_then(|b| serde_json::from_slice::<vpdd_data::Meta>(&b).ok());
+            if other.is_ok() || written.is_some_and(|m| m.spec != spec) {
                 set_aside(out)?;
             }
             let summary = vpdd_sim::collect_demos(collect)?;
@@ -304,6 +311,9 @@ pub(crate) fn offline(stages: &mut Stages, c: &Config, w: &Weights, heldout: &Pa
         return stages.skip("offline", format!("{} holds the offline diagnostic of these weights", out.display()));
     }
     stages.run("offline", || {
+        // The record of an earlier diagnostic goes first, so that a run that dies
+        // after writing the new results never leaves them under the old inputs.
+        let _ = std::fs::remove_file(&inputs_path);
         let policy = w.load(c, instructions.clone())?;
         let r = vpdd_policy::offline::evaluate_offline(&policy, &heldout_demos, OFFLINE_SAMPLES, 16, out)?;
         vpdd_data::atomic::write(&inputs_path, serde_json::to_string_pretty(&inputs)?.as_bytes())?;
@@ -343,6 +353,8 @@ pub(crate) fn eval(
     }
     let mut report = None;
     stages.run(name, || {
+        // As for the offline diagnostic: the old record goes before the new results are written.
+        let _ = std::fs::remove_file(&inputs_path);
         let texts: Vec<&str> = tasks.iter().filter_map(|t| vpdd_sim::tasks::instruction(t)).collect();
         let mut table = instructions.table.clone();
         table.extend(instructions_of(encoder, &[], &texts)?.table);

@@ -71,7 +71,7 @@ pub fn used_episodes(ds: &TokenDataset, demos_per_task: Option<u32>) -> Result<V
     for r in &ds.meta.episodes {
         by_task.entry(&r.task).or_default().insert(r.source_episode);
     }
-    let mut kept = std::collections::BTreeSet::new();
+    let mut kept: std::collections::BTreeSet<(&str, u32)> = Default::default();
     for (task, demos) in by_task {
         if demos.len() < n as usize {
             bail!(
@@ -80,9 +80,9 @@ pub fn used_episodes(ds: &TokenDataset, demos_per_task: Option<u32>) -> Result<V
                 demos.len()
             );
         }
-        kept.extend(demos.into_iter().take(n as usize));
+        kept.extend(demos.into_iter().take(n as usize).map(|d| (task, d)));
     }
-    Ok(all.into_iter().filter(|&e| kept.contains(&ds.meta.episodes[e].source_episode)).collect())
+    Ok(all.into_iter().filter(|&e| kept.contains(&(ds.meta.episodes[e].task.as_str(), ds.meta.episodes[e].source_episode))).collect())
 }
 
 /// The clips at which the robot acts (fine-tuning): clip c must end at frame

@@ -156,7 +156,8 @@ pub fn plot_bands(png: &Path, title: &str, x_label: &str, y_label: &str, series:
         }
         for (i, s) in series.iter().enumerate() {
             let color = band_colour(i);
-            let pts: Vec<(f64, f64, f64, f64)> = s.points.iter().copied().filter(|p| p.0 > 0.0).collect();
+            let mut pts: Vec<(f64, f64, f64, f64)> = s.points.iter().copied().filter(|p| p.0 > 0.0).collect();
+            pts.sort_by(|a, b| a.0.total_cmp(&b.0));
             let band: Vec<(f64, f64)> =
                 pts.iter().map(|p| (p.0.log10(), p.3)).chain(pts.iter().rev().map(|p| (p.0.log10(), p.2))).collect();
             c.draw_series(std::iter::once(Polygon::new(band, color.mix(0.18).filled())))?;

@@ -230,9 +230,11 @@ impl StageTrainer {
                 s.counts = counts;
             }
             step = r.step;
-            commit::drop_rows_after(&out.join("metrics.jsonl"), step)?;
         }
         std::fs::create_dir_all(out)?;
+        // Rows logged after the committed step (or, starting afresh, by a run
+        // killed before its first checkpoint) go, so each step is logged once.
+        commit::drop_rows_after(&out.join("metrics.jsonl"), step)?;
         let params = named_variables(vs);
         let mut opt = Adam::new(&params);
         let ema = match (spec.ema, resume.is_some()) {

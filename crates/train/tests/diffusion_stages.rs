@@ -84,9 +84,17 @@ fn video_denoiser_overfits_one_batch() {
 
 /// Mixed precision: on the same batch, the same noise and the same weights,
 /// a bf16 step's losses of both denoisers are within 1 % of the f32 step's,
-/// and its gradients point the same way (cosine > 0.99).
+/// and its gradients point the same way (cosine > 0.99). In a process of its
+/// own: "the same noise" needs torch's global generator to itself, and the
+/// other tests of this binary draw from it on other threads.
 #[test]
 fn bf16_losses_and_gradients_match_f32_on_the_same_batch() {
+    common::run_child("bf16_comparison_child", &[]);
+}
+
+#[test]
+#[ignore = "a child process of bf16_losses_and_gradients_match_f32_on_the_same_batch"]
+fn bf16_comparison_child() {
     use vpdd_config::Precision;
     tch::manual_seed(2);
     let c = small_diffusion_config();

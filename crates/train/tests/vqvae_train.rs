@@ -184,7 +184,8 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
     let shifted = tmp("enc-shifted");
     let mut with_copies = EncodeOptions { out: shifted.clone(), ..opts.clone() };
     with_copies.shift_augment = Some(vpdd_data::tokens::ShiftRecord { copies: 2, pixels: 2, seed: 9 });
-    assert!(!is_up_to_date(&with_copies, &vq), "the plain dataset is not the augmented one");
+    let plain_with_copies = EncodeOptions { out: tokens.clone(), ..with_copies.clone() };
+    assert!(is_up_to_date(&opts, &vq) && !is_up_to_date(&plain_with_copies, &vq), "the plain dataset is not the augmented one");
     let m = encode_dataset(&with_copies, &vq).unwrap();
     assert!(is_up_to_date(&with_copies, &vq));
     let aug = TokenDataset::open(&shifted).unwrap();
@@ -210,8 +211,7 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
     use vpdd_train::batches::{acting_clips, all_clips, used_episodes};
     assert_eq!(all_clips(sets, None).unwrap().len(), 3 * 13, "pre-training sees the demos only");
     assert_eq!(acting_clips(sets, None).unwrap().len(), 9 * 12, "fine-tuning sees the demos and their copies");
-    let one = used_episodes(&aug, Some(1)).unwrap();
-    assert!(one.len() % 3 == 0 && one.iter().all(|&e| aug.meta.episodes[e].source_episode == aug.meta.episodes[one[0]].source_episode));
+    assert_eq!(used_episodes(&aug, Some(1)).unwrap(), vec![0, 1, 2], "the first demo with its two copies");
     let mut foreign = with_copies.clone();
     foreign.source = tmp("enc-no-actions");
     actionless_dataset(&foreign.source, 1);
