@@ -98,8 +98,12 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     assert!(report.contains("| button-press-v3 |") && report.contains("curves.png") && report.contains(".gif"), "{report}");
     assert!(report.contains("copy history clip") && report.contains("offline-button-press-v3.png"), "{report}");
 
+    // A damaged stages.json (it keeps only timings) is named, and nothing reruns.
+    let records = std::fs::read(out.join("stages.json")).unwrap();
+    std::fs::write(out.join("stages.json"), &records[..records.len() / 2]).unwrap();
     let (code, _, err) = vpdd(&["--threads", "1", "run", "--config", "micro", "--out", o, "--parallel", "2"]);
     assert_eq!(code, 0, "{err}");
+    assert!(err.contains("stages.json is unreadable"), "{err}");
     assert!(stage_lines(&err, "ok:").is_empty(), "a stage ran again: {err}");
     assert_eq!(stage_lines(&err, "skipped:").len(), 9, "{err}");
 

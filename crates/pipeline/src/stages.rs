@@ -33,9 +33,17 @@ pub(crate) struct Stages {
 }
 
 impl Stages {
+    /// The records of `out`; an unreadable `stages.json` (it only keeps the
+    /// stages' timings) is named and started afresh rather than stopping the run.
     pub(crate) fn open(out: &Path) -> Self {
         let path = out.join("stages.json");
-        let records = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+        let records = match std::fs::read(&path) {
+            Err(_) => BTreeMap::new(),
+            Ok(b) => serde_json::from_slice(&b).unwrap_or_else(|e| {
+                eprintln!("  warning: {} is unreadable ({e}); the earlier stages' timings are dropped", path.display());
+                BTreeMap::new()
+            }),
+        };
         Self { path, records, touched: Vec::new() }
     }
 

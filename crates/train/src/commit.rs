@@ -81,3 +81,27 @@ pub fn drop_rows_after(jsonl: &Path, step: u64) -> Result<()> {
 pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     Ok(Tensor::read_safetensors(path).with_context(|| format!("{}: unreadable tensors", path.display()))?.into_iter().collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A metrics log damaged by a kill (a half-written last row, a row of
+    /// garbage) or holding rows past the committed step keeps exactly the
+    /// whole rows up to that step, in order.
+    #[test]
+    fn damaged_and_later_metrics_rows_are_dropped() {
+        let dir = std::env::temp_dir().join(format!("vpdd-commit-rows-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let log = dir.join("metrics.jsonl");
+        let row = |s: u64| format!("{{\"step\":{s},\"loss\":{}}}\n", 1.0 / s as f64);
+        let good: String = (1..=4).map(row).collect();
+        std::fs::write(&log, format!("{good}\u{0}\u{1}garbage\n{}{{\"step\":6,\"lo", row(5))).unwrap();
+        drop_rows_after(&log, 4).unwrap();
+        assert_eq!(std::fs::read_to_string(&log).unwrap(), good);
+        drop_rows_after(&log, 0).unwrap();
+        assert_eq!(std::fs::read_to_string(&log).unwrap(), "", "a fresh start keeps no row");
+        drop_rows_after(&dir.join("absent.jsonl"), 3).unwrap();
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
