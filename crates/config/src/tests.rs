@@ -204,7 +204,8 @@ fn every_numeric_key_out_of_range_is_named() {
 #[test]
 fn shift_augmentation_is_off_unless_asked_and_checked() {
     assert_eq!(Config::preset("paper").unwrap().data.shift_augment, None);
-    let with = |table: &str| tiny_with("future_gap = 20\n", &format!("future_gap = 20\n\n[data.shift_augment]\n{table}\n"));
+    assert_eq!(Config::preset("tiny").unwrap().data.shift_augment, Some(ShiftAugment { copies: 4, pixels: 4 }));
+    let with = |table: &str| tiny_with("[data.shift_augment]\ncopies = 4\npixels = 4\n", &format!("[data.shift_augment]\n{table}\n"));
     let c = Config::from_toml_str(&with("copies = 3\npixels = 4"), "x").unwrap();
     assert_eq!(c.data.shift_augment, Some(ShiftAugment { copies: 3, pixels: 4 }));
     assert_eq!(Config::from_toml_str(&c.to_toml(), "x").unwrap(), c, "it round-trips");

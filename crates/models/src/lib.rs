@@ -29,6 +29,8 @@ pub mod testing {
         let mut c = Config::preset("tiny").expect("tiny preset");
         c.device = vpdd_config::Device::Cpu;
         c.data.frame_size = 16;
+        // Off whatever `tiny` sets (its 4-px shifts are a quarter of these frames).
+        c.data.shift_augment = None;
         c.vqvae.downsample = [2, 2, 2];
         c.vqvae.hidden = 32;
         c.vqvae.res_blocks = 1;
