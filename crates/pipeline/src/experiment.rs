@@ -296,6 +296,14 @@ fn run_cell(
     })
 }
 
+/// Creates the experiment's folder and records in it the base config and the experiment as run.
+fn open_experiment(out: &Path, base: &Config, spec: &impl Serialize) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create the experiment folder", out.display()))?;
+    vpdd_data::atomic::write(&out.join("config.toml"), base.to_toml().as_bytes())?;
+    vpdd_data::atomic::write(&out.join("experiment.toml"), toml::to_string(spec)?.as_bytes())?;
+    Ok(())
+}
+
 /// Expert episodes of `tasks` with frames and instructions only, on goals of
 /// their own (apart from the demos', the held-out demos' and evaluation's).
 fn actionless_collect(base: &Config, tasks: Vec<String>, per_task: u32, dir: &Path) -> vpdd_sim::CollectOptions {
@@ -324,11 +332,9 @@ pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, op
     grid.check()?;
     let spec = grid;
     let out = &opts.out;
-    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create the experiment folder", out.display()))?;
     let mut base = base.clone();
     base.data.demos_per_task = *file.demos.iter().chain(&grid.demos).max().expect("checked");
-    vpdd_data::atomic::write(&out.join("config.toml"), base.to_toml().as_bytes())?;
-    vpdd_data::atomic::write(&out.join("experiment.toml"), toml::to_string(spec)?.as_bytes())?;
+    open_experiment(out, &base, spec)?;
     let cells = spec.demos.len() * spec.variants.len();
     eprintln!("vpdd experiment few-demos: config `{}` (hash {}), {cells} cells in {}", base.name, Config::hash_of(&base), out.display());
     let at = Shared::new(out);
@@ -532,13 +538,19 @@ impl UnseenTasksSpec {
         Ok(spec)
     }
 
-    pub fn check(&self) -> Result<()> {
+    /// The unseen tasks, and the pre-training tasks without them.
+    pub fn task_split(&self) -> Result<(Vec<String>, Vec<String>)> {
         let unseen = vpdd_sim::tasks::expand(&self.unseen).map_err(anyhow::Error::msg)?;
-        let seen: Vec<String> = vpdd_sim::tasks::expand(&self.pretrain_tasks)
+        let seen = vpdd_sim::tasks::expand(&self.pretrain_tasks)
             .map_err(anyhow::Error::msg)?
             .into_iter()
             .filter(|t| !unseen.contains(t))
             .collect();
+        Ok((unseen, seen))
+    }
+
+    pub fn check(&self) -> Result<()> {
+        let (unseen, seen) = self.task_split()?;
         if unseen.is_empty() || seen.is_empty() {
             bail!("unseen and pretrain_tasks must each leave at least one task ({} unseen, {} seen)", unseen.len(), seen.len());
         }
@@ -574,12 +586,8 @@ pub const UNSEEN_VARIANTS: [(&str, &str); 2] =
 pub fn run_unseen_tasks(spec: &UnseenTasksSpec, base: &Config, opts: &ExperimentOptions) -> Result<UnseenResults> {
     spec.check()?;
     let out = &opts.out;
-    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create the experiment folder", out.display()))?;
-    vpdd_data::atomic::write(&out.join("config.toml"), base.to_toml().as_bytes())?;
-    vpdd_data::atomic::write(&out.join("experiment.toml"), toml::to_string(spec)?.as_bytes())?;
-    let unseen = vpdd_sim::tasks::expand(&spec.unseen).map_err(anyhow::Error::msg)?;
-    let seen: Vec<String> =
-        vpdd_sim::tasks::expand(&spec.pretrain_tasks).map_err(anyhow::Error::msg)?.into_iter().filter(|t| !unseen.contains(t)).collect();
+    open_experiment(out, base, spec)?;
+    let (unseen, seen) = spec.task_split()?;
     eprintln!(
         "vpdd experiment unseen-tasks: {} unseen tasks, p_θ1 on {} others; config hash {} in {}",
         unseen.len(),
@@ -623,27 +631,26 @@ pub fn run_unseen_tasks(spec: &UnseenTasksSpec, base: &Config, opts: &Experiment
     let shared =
         CellShared { vqvae: &vqvae, vqvae_dir: &p("vqvae"), heldout: &p("heldout"), instructions: &instructions, encoder: &encoder };
     let parallel = opts.parallel.unwrap_or(base.eval.processes as usize);
-    let mut cells = Vec::new();
+    let mut r = UnseenResults {
+        spec: spec.clone(),
+        config_hash: Config::hash_of(base),
+        tasks: unseen,
+        cells: Vec::new(),
+        shared_cpu_minutes: shared_cpu,
+    };
     for ((name, describe), pretrain_tokens) in UNSEEN_VARIANTS.iter().zip([&without, &with_all]) {
         eprintln!("cell {name}: {describe}");
         let mut c = base.clone();
         c.name = format!("{}-{name}", base.name);
-        let mut r =
+        let mut cell =
             run_cell(&c, &out.join("cells").join(name), CellPretrain::On(pretrain_tokens), &tokens[..1], &shared, parallel, opts.progress)?;
-        r.variant = name.to_string();
-        cells.push(r);
-        let r = UnseenResults {
-            spec: spec.clone(),
-            config_hash: Config::hash_of(base),
-            tasks: unseen.clone(),
-            cells: cells.clone(),
-            shared_cpu_minutes: shared_cpu,
-        };
+        cell.variant = name.to_string();
+        r.cells.push(cell);
         vpdd_data::atomic::write(&out.join("results.json"), serde_json::to_string_pretty(&r)?.as_bytes())?;
         vpdd_data::atomic::write(&out.join("results.md"), unseen_markdown(&r).as_bytes())?;
     }
     eprintln!("  results: {}", out.join("results.md").display());
-    Ok(UnseenResults { spec: spec.clone(), config_hash: Config::hash_of(base), tasks: unseen, cells, shared_cpu_minutes: shared_cpu })
+    Ok(r)
 }
 
 /// Success per unseen task of both variants, and the gap between them.
