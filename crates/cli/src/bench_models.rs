@@ -119,7 +119,7 @@ impl VqVaeBench {
     pub fn run(&self, threads: usize) -> Result<()> {
         let mut figures = Vec::new();
         for p in &self.presets {
-            let config = Config::load(p)?;
+            let config = crate::commands::load_config(p)?;
             let batch = if config.name == "paper" { self.paper_batch } else { config.vqvae.batch_size as i64 };
             for config in in_each_precision(&config, &self.precisions) {
                 figures.extend(bench_vqvae(&config, batch, self.encode_batch, self.repeats, threads)?);
@@ -241,7 +241,7 @@ impl DenoiserBench {
     pub fn run(&self, threads: usize) -> Result<()> {
         let mut figures = Vec::new();
         for p in &self.presets {
-            let config = Config::load(p)?;
+            let config = crate::commands::load_config(p)?;
             let batch = if config.name == "paper" { self.paper_batch } else { config.pretrain.batch_size as i64 };
             for config in in_each_precision(&config, &self.precisions) {
                 figures.extend(bench_denoisers(&config, batch, self.repeats, &self.latency_steps, threads)?);
@@ -271,7 +271,7 @@ impl SuiteBench {
     pub fn run(&self, threads: usize) -> Result<()> {
         let mut figures = Vec::new();
         for p in &self.presets {
-            let config = Config::load(p)?;
+            let config = crate::commands::load_config(p)?;
             let paper = config.name == "paper";
             let vq_batch = if paper { 1 } else { config.vqvae.batch_size as i64 };
             let batch = if paper { 1 } else { config.pretrain.batch_size as i64 };
@@ -281,7 +281,7 @@ impl SuiteBench {
             }
             eprintln!("bench: {} done", config.name);
         }
-        let data = Config::load(&self.presets[0])?.data;
+        let data = crate::commands::load_config(&self.presets[0])?.data;
         let size = data.frame_size;
         for r in vpdd_sim::collect::bench_collect(&vpdd_sim::find_python(), size, data.view_crop, 200, 1)? {
             figures.push(Figure {

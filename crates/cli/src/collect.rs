@@ -4,7 +4,6 @@ use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;
 use std::time::Duration;
-use vpdd_config::Config;
 use vpdd_sim::collect::{collect_demos, summary_table, CollectOptions};
 
 #[derive(Args, Debug)]
@@ -57,7 +56,7 @@ pub struct CollectArgs {
 
 impl CollectArgs {
     pub fn run(self) -> Result<()> {
-        let c = Config::load(&self.config)?;
+        let c = crate::commands::load_config(&self.config)?;
         let mut opts = CollectOptions::from_config(&c, self.out);
         opts.tasks = self.tasks.unwrap_or(opts.tasks);
         opts.demos_per_task = self.demos.unwrap_or(opts.demos_per_task);

@@ -2,7 +2,35 @@
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use vpdd_config::{Config, DEFAULT_PRESET};
+use std::sync::OnceLock;
+use vpdd_config::{Config, Override, DEFAULT_PRESET};
+
+/// This invocation's `--set` edits, applied to every config the command loads.
+static SETS: OnceLock<Vec<Override>> = OnceLock::new();
+
+/// The `--set` edits of this invocation.
+pub fn sets() -> &'static [Override] {
+    SETS.get().map(Vec::as_slice).unwrap_or(&[])
+}
+
+/// A config file or preset with this invocation's `--set` edits over it.
+pub fn load_config(path_or_preset: &str) -> Result<Config> {
+    Ok(Config::load_with(path_or_preset, sets())?)
+}
+
+/// Whether the command reads a config that `--set` could change.
+fn reads_config(c: &Command) -> bool {
+    !matches!(
+        c,
+        Command::Plot { .. }
+            | Command::Dataset { .. }
+            | Command::Embed(_)
+            | Command::Vqvae { what: VqvaeCommand::Decode(_) }
+            | Command::Bench {
+                what: BenchCommand::Diffusion(_) | BenchCommand::Collect(_) | BenchCommand::Ingest(_) | BenchCommand::Embed(_)
+            }
+    )
+}
 
 #[derive(Parser, Debug)]
 #[command(name = "vpdd", version, about = "Video-pretrained discrete diffusion policies (VPDD) for robot manipulation")]
@@ -10,6 +38,10 @@ pub struct Cli {
     /// Threads for tensor work (default: all cores).
     #[arg(long, global = true)]
     pub threads: Option<usize>,
+    /// Change one config key over the file or preset, e.g. `--set finetune.steps=1500` (repeatable;
+    /// the value is TOML: 3, 1e-4, true, "x", [1, 2]). Only for commands that read a config.
+    #[arg(long = "set", global = true, value_name = "SECTION.KEY=VALUE")]
+    pub set: Vec<vpdd_config::Override>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -175,9 +207,15 @@ pub enum DatasetCommand {
 pub fn run(cli: Cli) -> Result<()> {
     let threads = cli.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     tch::set_num_threads(threads as i32);
+    if !cli.set.is_empty() && !reads_config(&cli.command) {
+        anyhow::bail!("--set {}: this command reads no config", cli.set[0]);
+    }
+    SETS.set(cli.set).expect("set once, before any command runs");
     match cli.command {
         Command::Run { config: config_arg, out, videos, parallel, encoder } => {
-            let config = Config::load(&config_arg)?;
+            let config = load_config(&config_arg)?;
+            // The report's commands carry the edits, so they rebuild this config.
+            let config_arg = std::iter::once(config_arg).chain(sets().iter().map(|s| format!("--set '{s}'"))).collect::<Vec<_>>().join(" ");
             let out = out.unwrap_or_else(|| std::path::Path::new("runs").join(&config.name));
             crate::bench::diffusion_self_check(&config)?;
             let opts = vpdd_pipeline::RunOptions { config, config_arg, out, videos, encoder: encoder.choice(), parallel, progress: true };
@@ -186,7 +224,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Experiment { what: ExperimentCommand::FewDemos(args) } => args.run(),
         Command::Experiment { what: ExperimentCommand::UnseenTasks(args) } => args.run(),
         Command::Config { config } => {
-            let c = Config::load(&config)?;
+            let c = load_config(&config)?;
             print!("{}", c.to_toml());
             eprintln!(
                 "config `{}` is valid: {} tokens per clip, vocabulary {} video + {} action + [MASK], hash {}",

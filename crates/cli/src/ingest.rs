@@ -3,7 +3,6 @@
 use anyhow::Result;
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
-use vpdd_config::Config;
 use vpdd_data::ingest::{ingest_videos, IngestOptions, DEFAULT_INSTRUCTION, DEFAULT_STATIC_THRESHOLD};
 
 #[derive(Subcommand, Debug)]
@@ -52,7 +51,7 @@ pub struct IngestArgs {
 impl IngestCommand {
     pub fn run(self) -> Result<()> {
         let Self::Videos(a) = self;
-        let config = Config::load(&a.config)?;
+        let config = crate::commands::load_config(&a.config)?;
         let mut o = IngestOptions::from_config(&config, a.dir, a.out);
         o.frame_size = a.size.unwrap_or(o.frame_size);
         o.clip_stride = a.stride;

@@ -30,7 +30,7 @@ pub struct TrainingArgs {
 impl TrainingArgs {
     /// The config, with --steps applied to the stage `pick` selects.
     pub fn config(&self, pick: impl Fn(&mut Config) -> &mut u64) -> Result<Config> {
-        let mut config = Config::load(&self.config)?;
+        let mut config = crate::commands::load_config(&self.config)?;
         if let Some(s) = self.steps {
             *pick(&mut config) = s;
         }
@@ -166,7 +166,7 @@ pub struct PolicyArgs {
 
 impl PolicyArgs {
     pub fn load(&self, instructions: &[&str]) -> Result<Policy> {
-        let mut config = Config::load(&self.config)?;
+        let mut config = crate::commands::load_config(&self.config)?;
         if let Some(d) = &self.decoding {
             config.eval.action_decoding = match d.as_str() {
                 "sample" => vpdd_config::ActionDecoding::Sample,
@@ -273,7 +273,7 @@ impl EpisodeArgs {
 
 impl EvalArgs {
     pub fn run(self) -> Result<()> {
-        let config = Config::load(&self.policy.config)?;
+        let config = crate::commands::load_config(&self.policy.config)?;
         let (tasks, texts) = self.episodes.tasks(&config)?;
         let policy = self.policy.load(&texts)?;
         self.episodes.run(&config, tasks, &Actor::Policy(&policy))
@@ -282,7 +282,7 @@ impl EvalArgs {
 
 impl ExpertEvalArgs {
     pub fn run(self) -> Result<()> {
-        let config = Config::load(&self.config)?;
+        let config = crate::commands::load_config(&self.config)?;
         let (tasks, _) = self.episodes.tasks(&config)?;
         self.episodes.run(&config, tasks, &Actor::Expert(&config))
     }
@@ -439,7 +439,7 @@ impl FewDemosArgs {
             ),
         };
         let grid = file.cut(self.demos, variants, self.episodes)?;
-        let base = file.base_config(&self.spec)?;
+        let base = file.base_config(&self.spec)?.with_overrides(crate::commands::sets())?;
         crate::bench::diffusion_self_check(&base)?;
         let opts = self.run.options("few-demos", &base);
         let r = run_few_demos(&file, &grid, &base, &opts)?;
@@ -470,7 +470,7 @@ impl UnseenTasksArgs {
         spec.per_task = self.per_task.unwrap_or(spec.per_task);
         spec.episodes_per_task = self.episodes.unwrap_or(spec.episodes_per_task);
         spec.check().context("the experiment with the command line's changes")?;
-        let base = spec.base_config(&self.spec)?;
+        let base = spec.base_config(&self.spec)?.with_overrides(crate::commands::sets())?;
         crate::bench::diffusion_self_check(&base)?;
         let opts = self.run.options("unseen-tasks", &base);
         print!("{}", unseen_markdown(&run_unseen_tasks(&spec, &base, &opts)?));

@@ -3,7 +3,6 @@
 use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;
-use vpdd_config::Config;
 use vpdd_data::tokens::{clip_ending_at, TokenDataset};
 use vpdd_data::visual::{frames_to_images, grid, save_gif, save_png, upscale};
 use vpdd_data::EpisodeDataset;
@@ -91,7 +90,7 @@ pub struct EncodeArgs {
 
 impl EncodeArgs {
     pub fn run(self) -> Result<()> {
-        let config = Config::load(&self.config)?;
+        let config = crate::commands::load_config(&self.config)?;
         let vqvae = load_vqvae(&self.checkpoint, device(&config))?;
         let has_actions = vpdd_data::EpisodeDataset::open(&self.data)?.meta.spec.action_dims > 0;
         let opts = EncodeOptions {

@@ -41,6 +41,36 @@ fn a_bad_config_is_one_line_naming_the_key() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
+#[test]
+fn set_and_base_change_a_preset_key_by_key_on_the_command_line() {
+    let (code, out, err) = vpdd(&["config", "micro", "--set", "eval.episodes_per_task=3", "--set", "seed=9"]);
+    assert_eq!(code, 0, "{err}");
+    let mut want = vpdd_config::Config::preset("micro").unwrap();
+    want.eval.episodes_per_task = 3;
+    want.seed = 9;
+    assert_eq!(vpdd_config::Config::from_toml_str(&out, "stdout").unwrap(), want);
+    // A file that gives only its differences from the preset prints the same config.
+    let dir = std::env::temp_dir().join(format!("vpdd-cli-base-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("mine.toml");
+    std::fs::write(&path, "base = \"micro\"\nseed = 9\n[eval]\nepisodes_per_task = 3\n").unwrap();
+    let (code, from_file, err) = vpdd(&["config", path.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(from_file, out);
+    std::fs::remove_dir_all(dir).unwrap();
+    // Errors are one line naming the key; a command without a config refuses --set.
+    for (args, named) in [
+        (vec!["config", "micro", "--set", "eval.episode_per_task=3"], "episode_per_task"),
+        (vec!["config", "micro", "--set", "seed=many"], "seed"),
+        (vec!["config", "micro", "--set", "seed"], "section.key=value"),
+        (vec!["plot", "m.jsonl", "--out", "x.png", "--set", "seed=1"], "reads no config"),
+    ] {
+        let (code, _, err) = vpdd(&args);
+        assert_ne!(code, 0, "{args:?}");
+        assert!(err.contains(named) && !err.contains("panicked"), "{args:?}: {err}");
+    }
+}
+
 fn stage_lines(err: &str, status: &str) -> Vec<String> {
     err.lines()
         .filter(|l| l.contains(&format!(" {status}")))

@@ -5,6 +5,7 @@
 //! with a single line naming the offending key.
 
 mod error;
+mod layers;
 mod validate;
 
 use serde::{Deserialize, Serialize};
@@ -12,6 +13,7 @@ use sha2::{Digest, Sha256};
 use std::path::Path;
 
 pub use error::ConfigError;
+pub use layers::Override;
 
 /// The presets embedded in the binary, by name.
 pub const PRESETS: &[(&str, &str)] = &[
@@ -350,24 +352,37 @@ impl Config {
         Self::from_toml_str(text, &format!("preset {name}"))
     }
 
-    /// A config file, or a preset name when no such file exists.
+    /// A config file, or a preset name when no such file exists. A file may
+    /// start from `base = "tiny"` (a preset, or a file beside it) and give
+    /// only what differs.
     pub fn load(path_or_preset: &str) -> Result<Self, ConfigError> {
+        let (text, dir) = Self::text_of(path_or_preset)?;
+        if layers::has_base(&text) {
+            Self::from_layers(&text, path_or_preset, &dir, &[])
+        } else {
+            Self::from_toml_str(&text, path_or_preset)
+        }
+    }
+
+    /// The text of a config file or preset, and the folder its relative `base` names resolve in.
+    fn text_of(path_or_preset: &str) -> Result<(String, std::path::PathBuf), ConfigError> {
         let path = Path::new(path_or_preset);
         if path.exists() {
             let text =
                 std::fs::read_to_string(path).map_err(|e| ConfigError::Io { origin: path_or_preset.to_string(), reason: e.to_string() })?;
-            Self::from_toml_str(&text, path_or_preset)
-        } else if PRESETS.iter().any(|(n, _)| *n == path_or_preset) {
-            Self::preset(path_or_preset)
+            Ok((text, path.parent().unwrap_or(Path::new(".")).to_path_buf()))
+        } else if let Some((_, text)) = PRESETS.iter().find(|(n, _)| *n == path_or_preset) {
+            Ok((text.to_string(), ".".into()))
         } else {
+            let known: Vec<&str> = PRESETS.iter().map(|(n, _)| *n).collect();
             Err(ConfigError::Io {
                 origin: path_or_preset.to_string(),
-                reason: "no such file (and not a preset name: tiny, paper, micro)".into(),
+                reason: format!("no such file (and not a preset name: {})", known.join(", ")),
             })
         }
     }
 
-    /// Parses and validates `text`; `origin` names it in errors.
+    /// Parses and validates `text`, a whole config; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
         let de = toml::Deserializer::parse(text).map_err(|e| ConfigError::from_toml(origin, text, &e, None))?;
         let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {

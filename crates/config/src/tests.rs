@@ -222,3 +222,100 @@ fn shift_augmentation_is_off_unless_asked_and_checked() {
     let e = err_of(&with("copies = 2"));
     assert!(e.contains("pixels"), "{e}");
 }
+
+/// A fresh folder for config files of one test.
+fn scratch(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("vpdd-config-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn sets(s: &[&str]) -> Vec<Override> {
+    s.iter().map(|s| s.parse().unwrap()).collect()
+}
+
+#[test]
+fn a_file_on_a_base_is_the_base_with_its_differences() {
+    let d = scratch("base");
+    std::fs::write(d.join("mine.toml"), "base = \"tiny\"\nname = \"mine\"\n[finetune]\nsteps = 1234\n[data.shift_augment]\ncopies = 2\n")
+        .unwrap();
+    // A chain: a file on a file on the preset, the nearer layer winning.
+    std::fs::write(d.join("top.toml"), "base = \"mine.toml\"\nseed = 7\n[finetune]\nlr = 1e-4\n").unwrap();
+    let mut want = Config::preset("tiny").unwrap();
+    want.name = "mine".into();
+    want.finetune.steps = 1234;
+    want.data.shift_augment.as_mut().unwrap().copies = 2;
+    assert_eq!(Config::load(d.join("mine.toml").to_str().unwrap()).unwrap(), want);
+    want.seed = 7;
+    want.finetune.lr = 1e-4;
+    assert_eq!(Config::load(d.join("top.toml").to_str().unwrap()).unwrap(), want);
+}
+
+#[test]
+fn bad_bases_are_one_line_naming_base() {
+    let d = scratch("badbase");
+    let one_line = |file: &str, text: &str| {
+        std::fs::write(d.join(file), text).unwrap();
+        let e = Config::load(d.join(file).to_str().unwrap()).unwrap_err().to_string();
+        assert_eq!(e.lines().count(), 1, "{e}");
+        e
+    };
+    let e = one_line("loop.toml", "base = \"loop.toml\"\n");
+    assert!(e.contains("base") && e.contains("chain"), "{e}");
+    let e = one_line("nowhere.toml", "base = \"huge\"\n");
+    assert!(e.contains("base") && e.contains("huge") && e.contains("tiny"), "{e}");
+    let e = one_line("number.toml", "base = 3\n");
+    assert!(e.contains("base"), "{e}");
+    // What the layer gives is validated like a whole file.
+    let e = one_line("typo.toml", "base = \"tiny\"\n[finetune]\nstep = 3\n");
+    assert!(e.contains("step") && e.contains("unknown field"), "{e}");
+    let e = one_line("range.toml", "base = \"tiny\"\n[vqvae]\nhidden = -3\n");
+    assert!(e.contains("vqvae.hidden"), "{e}");
+}
+
+#[test]
+fn set_edits_one_key_of_any_type() {
+    let got = Config::load_with(
+        "tiny",
+        &sets(&[
+            "finetune.steps=777",
+            "finetune.lr_schedule=constant",
+            "eval.action_decoding = \"argmax\"",
+            "data.tasks=[\"reach-v3\"]",
+            "seed=5",
+        ]),
+    )
+    .unwrap();
+    let mut want = Config::preset("tiny").unwrap();
+    want.finetune.steps = 777;
+    assert_eq!(want.finetune.lr_schedule, LrSchedule::Cosine, "the edit must change something");
+    want.finetune.lr_schedule = LrSchedule::Constant;
+    want.eval.action_decoding = ActionDecoding::Argmax;
+    want.data.tasks = vec!["reach-v3".into()];
+    want.seed = 5;
+    assert_eq!(got, want);
+    // The same edits on a loaded config.
+    assert_eq!(Config::preset("tiny").unwrap().with_overrides(&sets(&["finetune.steps=777"])).unwrap().finetune.steps, 777);
+}
+
+#[test]
+fn bad_sets_are_one_line_naming_the_key() {
+    let err = |s: &[&str]| {
+        let e = Config::load_with("tiny", &sets(s)).unwrap_err().to_string();
+        assert_eq!(e.lines().count(), 1, "{e}");
+        e
+    };
+    let e = err(&["finetun.steps=3"]);
+    assert!(e.contains("finetun") && e.contains("unknown field"), "{e}");
+    let e = err(&["finetune.steps=many"]);
+    assert!(e.contains("finetune.steps"), "{e}");
+    let e = err(&["seed.x=1"]);
+    assert!(e.contains("seed") && e.contains("not a section"), "{e}");
+    let e = err(&["vqvae.hidden=-3"]);
+    assert!(e.contains("vqvae.hidden"), "{e}");
+    for bad in ["steps", ".x=1", "a..b=1", "=3"] {
+        let e = bad.parse::<Override>().unwrap_err();
+        assert!(e.contains(bad) || e.contains("section.key"), "{bad}: {e}");
+    }
+}
