@@ -125,6 +125,8 @@ pub enum Command {
     },
     /// Predict the future clip from a history clip and an instruction, as a GIF beside the real one.
     Predict(crate::stages::PredictArgs),
+    /// Serve a trained policy over HTTP + JSON (GET /health, POST /act), batching concurrent requests.
+    Serve(crate::serve::ServeArgs),
     /// Embed instructions with the language encoder (MiniLM, or CLIP given its weights): vectors and cosine similarities.
     Embed(crate::embed::EmbedArgs),
 }
@@ -155,6 +157,8 @@ pub enum BenchCommand {
     Ingest(crate::bench_text::IngestBench),
     /// Sentences per second through the language encoder.
     Embed(crate::bench_text::EmbedBench),
+    /// `vpdd serve`'s latency through a real socket: one client, then N at once, beside the policy alone.
+    Serve(crate::serve::ServeBench),
 }
 
 #[derive(Subcommand, Debug)]
@@ -243,6 +247,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::All(b) } => b.run(threads),
         Command::Bench { what: BenchCommand::Ingest(b) } => b.run(),
         Command::Bench { what: BenchCommand::Embed(b) } => b.run(threads),
+        Command::Bench { what: BenchCommand::Serve(b) } => b.run(threads),
         Command::Collect { what: CollectCommand::Metaworld(args) } => args.run(),
         Command::Plot { metrics, fields, log, out } => {
             let fields: Vec<&str> = fields.iter().map(String::as_str).collect();
@@ -275,5 +280,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval { what: EvalCommand::Offline(args) } => args.run(),
         Command::Predict(args) => args.run(),
         Command::Embed(args) => args.run(),
+        Command::Serve(args) => args.run(),
     }
 }

@@ -165,6 +165,11 @@ pub struct PolicyArgs {
 }
 
 impl PolicyArgs {
+    /// The config file or preset given.
+    pub fn config_name(&self) -> &str {
+        &self.config
+    }
+
     pub fn load(&self, instructions: &[&str]) -> Result<Policy> {
         let mut config = crate::commands::load_config(&self.config)?;
         if let Some(d) = &self.decoding {

@@ -128,6 +128,39 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     assert!(report.contains("| button-press-v3 |") && report.contains("curves.png") && report.contains(".gif"), "{report}");
     assert!(report.contains("copy history clip") && report.contains("offline-button-press-v3.png"), "{report}");
 
+    // The trained policy served over HTTP: its health names the run's tasks,
+    // an answer holds H actions, and a second server on the same address is refused.
+    let policy_args = ["--vqvae", &format!("{o}/vqvae"), "--pretrained", &format!("{o}/pretrain"), "--finetuned", &format!("{o}/finetune")]
+        .map(String::from);
+    let mut server = Command::new(env!("CARGO_BIN_EXE_vpdd"))
+        .args(["--threads", "1", "serve", "--config", "micro", "--listen", "127.0.0.1:0"])
+        .args(&policy_args)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(server.stderr.take().unwrap()));
+    let addr: std::net::SocketAddr = loop {
+        let line = lines.next().expect("vpdd serve ended before listening").unwrap();
+        if let Some(rest) = line.split("listening on http://").nth(1) {
+            break rest.split_whitespace().next().unwrap().parse().unwrap();
+        }
+    };
+    let (_, h) = vpdd_serve::load::health(addr).unwrap();
+    assert_eq!(h["tasks"]["button-press-v3"], "press the button", "{h}");
+    let frame = vpdd_serve::frame_base64(&vec![100u8; 32 * 32 * 3]);
+    let request =
+        vpdd_serve::ActRequest { instruction: "press the button".into(), frames: vec![frame; 4], proprio: Some(vec![0.0, 0.6, 0.2, 1.0]) };
+    let answer = vpdd_serve::load::act(addr, &request).unwrap();
+    assert_eq!(answer.plan.len(), 4);
+    assert!(answer.action.iter().all(|x| x.is_finite() && x.abs() <= 1.0), "{answer:?}");
+    let taken = addr.to_string();
+    let (code, _, err) =
+        vpdd(&[&["serve", "--config", "micro", "--listen", taken.as_str()][..], &policy_args.each_ref().map(String::as_str)[..]].concat());
+    assert_ne!(code, 0);
+    assert!(err.contains("cannot listen on") && err.contains(&taken), "{err}");
+    server.kill().unwrap();
+    server.wait().unwrap();
+
     // A damaged stages.json (it keeps only timings) is named, and nothing reruns.
     let records = std::fs::read(out.join("stages.json")).unwrap();
     std::fs::write(out.join("stages.json"), &records[..records.len() / 2]).unwrap();

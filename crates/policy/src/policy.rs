@@ -99,6 +99,12 @@ impl Policy {
         self.vqvae.vs.device()
     }
 
+    /// The weight stores of p_θ1 and p_θ2, in that order (for tests that
+    /// give a network known outputs).
+    pub fn weights(&self) -> &[nn::VarStore] {
+        &self._weights
+    }
+
     pub fn layout(&self) -> SeqLayout {
         SeqLayout::new(self.config.tokens_per_clip() as usize, self.config.action_tokens() as usize)
     }
