@@ -116,6 +116,8 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
         "eval/eval.md",
         "report.md",
         "report.html",
+        "report.png",
+        "eval/rollout-reach-v3-0.mp4",
         "stages.json",
     ] {
         assert!(out.join(f).is_file(), "{f} missing after the run");
@@ -127,6 +129,8 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("| button-press-v3 |") && report.contains("curves.png") && report.contains(".gif"), "{report}");
     assert!(report.contains("copy history clip") && report.contains("offline-button-press-v3.png"), "{report}");
+    // Opened in headless Chromium: every picture and video loads, nothing runs off the window.
+    assert!(err.contains("report opened in Chromium at 1200 px") && err.contains("2 videos, no errors"), "{err}");
 
     // The trained policy served over HTTP: its health names the run's tasks,
     // an answer holds H actions, and a second server on the same address is refused.

@@ -107,7 +107,7 @@ impl IngestOptions {
             max_episode_clips: 64,
             jobs,
             progress: false,
-            ffmpeg: std::env::var_os("VPDD_FFMPEG").map(PathBuf::from).unwrap_or_else(|| "ffmpeg".into()),
+            ffmpeg: crate::visual::ffmpeg_program(),
             shard_bytes: 64 << 20,
         }
     }

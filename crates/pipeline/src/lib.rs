@@ -3,6 +3,7 @@
 //! and was made from the same inputs (config sections and the hashes of what
 //! it read), and resumes from its last checkpoint when it was interrupted.
 
+pub mod browser;
 pub mod experiment;
 mod report;
 mod stages;
@@ -130,7 +131,29 @@ pub fn run(opts: &RunOptions) -> Result<()> {
 
     let report = write_report(opts, &at, &st.records)?;
     eprintln!("  report: {}", report.display());
+    look_at_report(&report.with_file_name("report.html"), &opts.out.join("report.png"));
     Ok(())
+}
+
+/// Opens the report in headless Chromium, where there is one: a screenshot
+/// beside it and a warning for each problem the browser found. Without a
+/// browser, or when it fails, the run still stands.
+fn look_at_report(report: &std::path::Path, screenshot: &std::path::Path) {
+    let Some(chromium) = browser::find_chromium() else {
+        eprintln!("  report not opened in a browser: no Chromium (scripts/setup.sh installs it)");
+        return;
+    };
+    match browser::check_report(&chromium, report, screenshot) {
+        Ok(check) if check.problems().is_empty() => eprintln!(
+            "  report opened in Chromium at {} px: {} images, {} videos, no errors; screenshot {}",
+            browser::WINDOW_WIDTH,
+            check.images,
+            check.videos,
+            screenshot.display()
+        ),
+        Ok(check) => check.problems().iter().for_each(|p| eprintln!("  warning: the report in Chromium: {p}")),
+        Err(e) => eprintln!("  warning: the report could not be checked in Chromium: {e:#}"),
+    }
 }
 
 /// The held-out demos of the offline diagnostic: other goals than the demos' and evaluation's.

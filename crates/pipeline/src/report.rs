@@ -84,6 +84,13 @@ pub fn write_report(opts: &RunOptions, at: &RunLayout, stages: &BTreeMap<String,
     for g in &files_ending(&at.eval, "gif", out) {
         md += &format!("![{g}]({g})\n");
     }
+    let videos = files_ending(&at.eval, "mp4", out);
+    if !videos.is_empty() {
+        md += "\nThe same rollouts as MP4:\n\n";
+        for v in &videos {
+            md += &format!("[{v}]({v})\n");
+        }
+    }
     let cfg = &opts.config_arg;
     let o = out.display();
     md += &format!(
@@ -104,7 +111,7 @@ vpdd eval metaworld --config {cfg} --vqvae {o}/vqvae --pretrained {o}/pretrain -
 /// A plain HTML rendering of the report's Markdown (headings, tables, images, code).
 fn html(md: &str) -> String {
     let esc = |s: &str| s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
-    let mut h = String::from("<!doctype html><meta charset=utf-8><title>vpdd report</title><style>body{font-family:sans-serif;max-width:70em;margin:auto}table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 8px}img{image-rendering:pixelated;margin:4px}</style>\n");
+    let mut h = String::from("<!doctype html><meta charset=utf-8><title>vpdd report</title><style>body{font-family:sans-serif;max-width:70em;margin:auto}table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 8px}img,video{image-rendering:pixelated;margin:4px;max-width:100%;height:auto}pre{overflow-x:auto}table{display:block;overflow-x:auto;max-width:100%}</style>\n");
     let (mut in_code, mut in_table) = (false, false);
     for line in md.lines() {
         if line.starts_with("```") {
@@ -139,6 +146,10 @@ fn html(md: &str) -> String {
             if let Some((alt, src)) = rest.split_once("](") {
                 h += &format!("<img alt=\"{}\" src=\"{}\">\n", esc(alt), esc(src.trim_end_matches(')')));
             }
+        } else if let Some(src) =
+            line.strip_prefix('[').and_then(|r| r.split_once("](")).map(|(_, s)| s.trim_end_matches(')')).filter(|s| s.ends_with(".mp4"))
+        {
+            h += &format!("<video controls loop muted src=\"{}\"></video>\n", esc(src));
         } else if !line.trim().is_empty() {
             h += &format!("<p>{}</p>\n", esc(line).replace("**", ""));
         }

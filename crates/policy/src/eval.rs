@@ -7,10 +7,10 @@ use crate::policy::Policy;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use vpdd_data::tokens::clip_ending_at;
-use vpdd_data::visual::{frames_to_images, grid, save_gif, upscale};
+use vpdd_data::visual::{frames_to_images, grid, save_gif, save_mp4, upscale};
 use vpdd_sim::{EnvSpec, MetaWorld};
 
 /// Who chooses the actions: the trained policy, or Meta-World's scripted
@@ -83,6 +83,9 @@ pub struct EvalReport {
     pub episodes_per_minute: f64,
     pub episodes: Vec<EpisodeResult>,
     pub gifs: Vec<String>,
+    /// The same rollouts as MP4 (H.264), where ffmpeg could write them.
+    #[serde(default)]
+    pub videos: Vec<String>,
 }
 
 /// The Wilson score interval of `k` successes in `n` trials at 95 %.
@@ -140,7 +143,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {msg} ({elapsed}, eta {eta})")?.progress_chars("=> "));
     let mut envs: Vec<MetaWorld> = Vec::new();
-    let (mut results, mut gifs) = (Vec::new(), Vec::new());
+    let (mut results, mut gifs, mut videos) = (Vec::new(), Vec::new(), Vec::new());
     // Batched decisions, their wall time, and the actions executed.
     let (mut decisions, mut decision_ms, mut actions) = (0usize, 0.0, 0usize);
     for task in &opts.tasks {
@@ -230,8 +233,15 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
             for (i, r) in running.iter().enumerate() {
                 if let (true, Actor::Policy(policy)) = (r.record, actor) {
                     let path = opts.out.join(format!("rollout-{task}-{}.gif", slot as usize + i));
-                    write_rollout_gif(policy, &r.frames, &r.imagined, &path)?;
+                    let images = rollout_images(policy, &r.frames, &r.imagined)?;
+                    save_gif(&images, 10, &path)?;
                     gifs.push(path.file_name().unwrap().to_string_lossy().into_owned());
+                    let mp4 = path.with_extension("mp4");
+                    // A missing or failing ffmpeg costs the videos, not the evaluation.
+                    match save_mp4(&images, 10, &mp4) {
+                        Ok(()) => videos.push(mp4.file_name().unwrap().to_string_lossy().into_owned()),
+                        Err(e) => eprintln!("warning: no mp4 of the rollout: {e}"),
+                    }
                 }
             }
             let successes = running.iter().filter(|r| r.done.as_ref().is_some_and(|d| d.success)).count();
@@ -263,6 +273,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         episodes_per_minute: results.len() as f64 / (wall_s / 60.0).max(1e-9),
         episodes: results,
         gifs,
+        videos,
     };
     vpdd_data::atomic::write(&opts.out.join("eval.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     vpdd_data::atomic::write(&opts.out.join("eval.md"), markdown(&report).as_bytes())?;
@@ -300,9 +311,9 @@ fn step_all(running: &mut [Running], chosen: &[(usize, Option<Vec<f32>>)]) -> Re
     })
 }
 
-/// A GIF of the rollout: at each step the frame the robot saw beside the last
-/// frame of the future clip the policy imagined there.
-fn write_rollout_gif(policy: &Policy, frames: &[u8], imagined: &[Vec<u16>], path: &Path) -> Result<()> {
+/// The frames of a rollout's GIF and MP4: at each step the frame the robot
+/// saw beside the last frame of the future clip the policy imagined there.
+fn rollout_images(policy: &Policy, frames: &[u8], imagined: &[Vec<u16>]) -> Result<Vec<image::RgbImage>> {
     let c = &policy.config;
     let size = c.data.frame_size;
     let clip_bytes = (size * size * 3) as usize * c.data.clip_frames as usize;
@@ -312,9 +323,7 @@ fn write_rollout_gif(policy: &Policy, frames: &[u8], imagined: &[Vec<u16>], path
         let decoded = vpdd_train::encode::decode_codes(&policy.vqvae, &chunk.concat())?;
         dreams.extend(decoded.chunks(clip_bytes).map(|clip| frames_to_images(clip, size).pop().expect("a frame")));
     }
-    let images: Vec<_> = real.iter().zip(&dreams).map(|(r, d)| upscale(&grid(&[r.clone(), d.clone()], 2), 3)).collect();
-    save_gif(&images, 10, path)?;
-    Ok(())
+    Ok(real.iter().zip(&dreams).map(|(r, d)| upscale(&grid(&[r.clone(), d.clone()], 2), 3)).collect())
 }
 
 pub fn markdown(r: &EvalReport) -> String {
