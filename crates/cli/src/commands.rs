@@ -23,7 +23,7 @@ fn reads_config(c: &Command) -> bool {
     !matches!(
         c,
         Command::Plot { .. }
-            | Command::Dataset { .. }
+            | Command::Dataset { what: DatasetCommand::Info { .. } | DatasetCommand::Show { .. } | DatasetCommand::Export { .. } }
             | Command::Embed(_)
             | Command::Vqvae { what: VqvaeCommand::Decode(_) }
             | Command::Bench {
@@ -206,6 +206,16 @@ pub enum DatasetCommand {
         #[arg(long)]
         out: Option<std::path::PathBuf>,
     },
+    /// Bring a dataset of another format in as a vpdd episode dataset.
+    Import {
+        #[command(subcommand)]
+        what: crate::lerobot::ImportCommand,
+    },
+    /// Write a vpdd episode dataset in another format.
+    Export {
+        #[command(subcommand)]
+        what: crate::lerobot::ExportCommand,
+    },
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -269,6 +279,8 @@ pub fn run(cli: Cli) -> Result<()> {
             println!("wrote {} and {}", png.display(), gif.display());
             Ok(())
         }
+        Command::Dataset { what: DatasetCommand::Import { what: crate::lerobot::ImportCommand::Lerobot(args) } } => args.run(),
+        Command::Dataset { what: DatasetCommand::Export { what: crate::lerobot::ExportCommand::Lerobot(args) } } => args.run(),
         Command::Ingest { what } => what.run(),
         Command::Vqvae { what: VqvaeCommand::Train(args) } => args.run(),
         Command::Vqvae { what: VqvaeCommand::Encode(args) } => args.run(),

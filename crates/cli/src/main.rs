@@ -7,6 +7,7 @@ mod collect;
 mod commands;
 mod embed;
 mod ingest;
+mod lerobot;
 mod serve;
 mod stages;
 mod vqvae;

@@ -467,3 +467,39 @@ fn unseen_tasks_experiment_pretrains_without_the_unseen_task_and_with_it_for_the
     assert!(code != 0 && err.contains("0 seen"), "{err}");
     std::fs::remove_dir_all(out).unwrap();
 }
+
+#[test]
+fn demos_exported_to_lerobot_and_imported_back_train_the_pipeline() {
+    let out = std::env::temp_dir().join(format!("vpdd-lerobot-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let p = |name: &str| out.join(name).to_str().unwrap().to_string();
+    let run = |args: &[&str]| {
+        let (code, stdout, err) = vpdd(&[&["--threads", "1"][..], args].concat());
+        assert_eq!(code, 0, "{args:?}: {err}");
+        stdout
+    };
+    run(&["collect", "metaworld", "--config", "micro", "--out", &p("demos")]);
+    let said = run(&["dataset", "export", "lerobot", &p("demos"), "--out", &p("lerobot"), "--codec", "lossless"]);
+    assert!(said.contains("LeRobot v3.0"), "{said}");
+    let said =
+        run(&["dataset", "import", "lerobot", &p("lerobot"), "--out", &p("imported"), "--state", "observation.state", "--config", "micro"]);
+    assert!(said.contains("button-press-v3") && said.contains("reach-v3"), "{said}");
+    let (a, b) =
+        (vpdd_data::EpisodeDataset::open(&out.join("demos")).unwrap(), vpdd_data::EpisodeDataset::open(&out.join("imported")).unwrap());
+    assert_eq!(a.len(), b.len());
+    for i in 0..a.len() {
+        let (x, y) = (a.episode(i).unwrap(), b.episode(i).unwrap());
+        assert!(x.frames == y.frames && x.actions == y.actions && x.proprio == y.proprio, "episode {i} changed");
+    }
+    // Every stage of the pipeline takes the imported copy.
+    run(&["vqvae", "train", "--config", "micro", "--data", &p("imported"), "--out", &p("vqvae")]);
+    run(&["vqvae", "encode", "--config", "micro", "--data", &p("imported"), "--checkpoint", &p("vqvae"), "--out", &p("tokens")]);
+    run(&["pretrain", "--config", "micro", "--tokens", &p("tokens"), "--vqvae", &p("vqvae"), "--out", &p("pretrain")]);
+    run(&["finetune", "--config", "micro", "--tokens", &p("tokens"), "--pretrained", &p("pretrain"), "--out", &p("finetune")]);
+    assert!(out.join("finetune/ema.safetensors").is_file());
+    // Not a LeRobot dataset: one line naming the folder.
+    let (code, _, err) = vpdd(&["dataset", "import", "lerobot", &p("demos"), "--out", &p("x")]);
+    assert_ne!(code, 0);
+    assert!(err.trim().lines().count() == 1 && err.contains("no meta/info.json"), "{err}");
+    std::fs::remove_dir_all(out).unwrap();
+}

@@ -73,6 +73,11 @@ pub fn instruction(task: &str) -> Option<&'static str> {
     TASKS.iter().find(|(t, _)| *t == task).map(|(_, i)| *i)
 }
 
+/// The task whose instruction is `instruction`, if it is one of Meta-World's.
+pub fn task_of_instruction(instruction: &str) -> Option<&'static str> {
+    TASKS.iter().find(|(_, i)| *i == instruction).map(|(t, _)| *t)
+}
+
 /// Task names with the suites `mt10` / `mt50` expanded, duplicates dropped,
 /// order kept. An unknown name is an error that lists the valid ones.
 pub fn expand(names: &[String]) -> Result<Vec<String>, String> {
