@@ -486,7 +486,11 @@ pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
                     let (w, h) = img.dimensions();
                     let side = w.min(h);
                     let square = image::imageops::crop_imm(&img, (w - side) / 2, (h - side) / 2, side, side).to_image();
-                    image::imageops::resize(&square, s, s, image::imageops::FilterType::Triangle)
+                    if side == s {
+                        square
+                    } else {
+                        image::imageops::resize(&square, s, s, image::imageops::FilterType::Triangle)
+                    }
                 };
                 out.extend_from_slice(img.as_raw());
             }

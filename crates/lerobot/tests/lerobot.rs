@@ -272,3 +272,62 @@ fn malformed_datasets_end_in_one_line_errors() {
     assert!(fail("f").contains("no meta/info.json"));
     std::fs::remove_dir_all(d).unwrap();
 }
+
+/// Frames stored in the data table as PNG (LeRobot's `image` dtype), wider
+/// than the config's square: the centre square comes back exactly.
+#[test]
+fn frames_from_an_image_column_are_centre_cropped_to_the_square() {
+    let d = scratch("images");
+    let src = d.join("lerobot");
+    std::fs::create_dir_all(src.join("meta")).unwrap();
+    write_v21(&src);
+    let key = "observation.images.top";
+    let frame = (SIZE * SIZE * 3) as usize;
+    for (e, ep) in episodes().iter().enumerate() {
+        let path = src.join(format!("data/chunk-000/episode_{e:06}.parquet"));
+        let batch = vpdd_lerobot_test_read(&path);
+        // Each frame 2 columns wider on each side, the extra columns a colour of their own.
+        let mut images = arrow_array::builder::StructBuilder::from_fields(
+            vec![
+                arrow_schema::Field::new("bytes", arrow_schema::DataType::Binary, true),
+                arrow_schema::Field::new("path", arrow_schema::DataType::Utf8, true),
+            ],
+            ep.frames.len() / frame,
+        );
+        for (i, f) in ep.frames.chunks(frame).enumerate() {
+            let inner = image::RgbImage::from_raw(SIZE, SIZE, f.to_vec()).unwrap();
+            let mut wide = image::RgbImage::from_pixel(SIZE + 4, SIZE, image::Rgb([255, 0, 255]));
+            image::imageops::replace(&mut wide, &inner, 2, 0);
+            let mut png = std::io::Cursor::new(Vec::new());
+            wide.write_to(&mut png, image::ImageFormat::Png).unwrap();
+            images.field_builder::<arrow_array::builder::BinaryBuilder>(0).unwrap().append_value(png.get_ref());
+            images.field_builder::<arrow_array::builder::StringBuilder>(1).unwrap().append_value(format!("frame-{i:06}.png"));
+            images.append(true);
+        }
+        let mut columns: Vec<(String, ArrayRef)> =
+            batch.schema().fields().iter().map(|f| f.name().clone()).zip(batch.columns().iter().cloned()).collect();
+        columns.push((key.to_string(), Arc::new(images.finish())));
+        let batch = arrow_array::RecordBatch::try_from_iter(columns).unwrap();
+        let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&path).unwrap(), batch.schema(), None).unwrap();
+        w.write(&batch).unwrap();
+        w.close().unwrap();
+    }
+    std::fs::remove_dir_all(src.join("videos")).unwrap();
+    let mut info: serde_json::Value = serde_json::from_slice(&std::fs::read(src.join("meta/info.json")).unwrap()).unwrap();
+    info["features"][key]["dtype"] = "image".into();
+    info["features"][key]["shape"] = serde_json::json!([SIZE, SIZE + 4, 3]);
+    let info = serde_json::to_string(&info).unwrap();
+    std::fs::write(src.join("meta/info.json"), info).unwrap();
+    import(&src, &d.join("vpdd"), &import_options(false)).unwrap();
+    let back = EpisodeDataset::open(&d.join("vpdd")).unwrap();
+    for (i, want) in episodes().iter().enumerate() {
+        assert_eq!(back.episode(i).unwrap().frames, want.frames, "episode {i}");
+    }
+    std::fs::remove_dir_all(d).unwrap();
+}
+
+fn vpdd_lerobot_test_read(path: &Path) -> arrow_array::RecordBatch {
+    let file = std::fs::File::open(path).unwrap();
+    let mut reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+    reader.next().unwrap().unwrap()
+}
