@@ -23,20 +23,7 @@ pub fn read_parquet(path: &Path) -> Result<RecordBatch> {
         .build()?;
     let schema = arrow_array::RecordBatchReader::schema(&reader);
     let batches: Vec<RecordBatch> = reader.collect::<Result<_, _>>().with_context(|| format!("{}: unreadable rows", path.display()))?;
-    Ok(arrow_select_concat(&schema, &batches).with_context(|| format!("{}", path.display()))?)
-}
-
-fn arrow_select_concat(schema: &arrow_schema::SchemaRef, batches: &[RecordBatch]) -> Result<RecordBatch> {
-    if batches.len() == 1 {
-        return Ok(batches[0].clone());
-    }
-    let columns: Vec<ArrayRef> = (0..schema.fields().len())
-        .map(|i| {
-            let parts: Vec<&dyn Array> = batches.iter().map(|b| b.column(i).as_ref()).collect();
-            arrow_select::concat::concat(&parts)
-        })
-        .collect::<Result<_, _>>()?;
-    Ok(RecordBatch::try_new(schema.clone(), columns)?)
+    arrow_select::concat::concat_batches(&schema, &batches).with_context(|| format!("{}", path.display()))
 }
 
 /// A column of `batch` by name, or an error naming the file and what it has.

@@ -25,6 +25,7 @@ mod columns;
 pub mod video;
 
 use anyhow::{bail, ensure, Context, Result};
+use arrow_array::{ArrayRef, RecordBatch};
 use columns::*;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -421,7 +422,8 @@ pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
     };
     let mut writer = EpisodeWriter::create_or_resume(out, spec)?;
     let done = writer.done().len();
-    let mut tables: BTreeMap<PathBuf, RecordBatch> = BTreeMap::new();
+    // Each data table with its episode_index column, read once.
+    let mut tables: BTreeMap<PathBuf, (RecordBatch, Vec<i64>)> = BTreeMap::new();
     let mut videos: BTreeMap<PathBuf, Vec<u8>> = BTreeMap::new();
     let frame = (opts.frame_size * opts.frame_size * 3) as usize;
     for (i, e) in episodes.iter().enumerate().skip(done) {
@@ -429,16 +431,13 @@ pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
             // One data file at a time: v3.0 files hold many episodes, in order.
             tables.clear();
             ensure!(e.data_file.is_file(), "episode {}: its data file {} is missing", e.index, e.data_file.display());
-            tables.insert(e.data_file.clone(), read_parquet(&e.data_file)?);
+            let b = read_parquet(&e.data_file)?;
+            let episode_of_row = ints(column(&b, "episode_index", &e.data_file)?, "episode_index")?;
+            tables.insert(e.data_file.clone(), (b, episode_of_row));
         }
-        let b = &tables[&e.data_file];
+        let (b, episode_of_row) = &tables[&e.data_file];
         let f = &e.data_file;
-        let rows: Vec<usize> = ints(column(b, "episode_index", f)?, "episode_index")?
-            .iter()
-            .enumerate()
-            .filter(|(_, &x)| x == e.index)
-            .map(|(r, _)| r)
-            .collect();
+        let rows: Vec<usize> = episode_of_row.iter().enumerate().filter(|(_, &x)| x == e.index).map(|(r, _)| r).collect();
         ensure!(
             rows.len() == e.length,
             "episode {}: {} lists {} frames, {} holds {} rows of it (mismatched frame counts)",
@@ -510,5 +509,3 @@ pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
     }
     Ok(writer.finish()?)
 }
-
-use arrow_array::{ArrayRef, RecordBatch};
