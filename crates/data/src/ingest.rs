@@ -307,19 +307,25 @@ pub fn clip_motion(clip: &[u8], frame_bytes: usize) -> f32 {
 }
 
 /// The ffmpeg arguments that decode `path` to `size`×`size` RGB on stdout.
-fn ffmpeg_args(path: &Path, size: u32, fps: Option<f64>, threads: usize) -> Vec<std::ffi::OsString> {
-    // Scale the shorter side to `size` (area averaging, so downscaling does
-    // not alias), then crop the centre; without an fps filter, pass decoded
-    // frames through as they are (the rawvideo muxer would otherwise duplicate
-    // frames of variable-rate files to a constant rate).
-    let filter = format!(
-        "{}scale={size}:{size}:force_original_aspect_ratio=increase:flags=area,crop={size}:{size}",
-        fps.map(|f| format!("fps={f},")).unwrap_or_default()
-    );
+/// ffmpeg's arguments that decode the first video stream of `path` to raw
+/// `size`×`size` RGB on stdout. Frames are scaled (shorter side to `size`, area
+/// averaging, so downscaling does not alias) and centre-cropped, unless
+/// `source` says they are that size already (then they pass untouched, so a
+/// lossless video round-trips byte for byte). Without `fps`, decoded frames
+/// pass through as they are (the rawvideo muxer would otherwise duplicate
+/// frames of variable-rate files to a constant rate).
+pub fn ffmpeg_args(path: &Path, size: u32, fps: Option<f64>, threads: usize, source: Option<(u32, u32)>) -> Vec<std::ffi::OsString> {
+    let mut filters: Vec<String> = fps.map(|f| format!("fps={f}")).into_iter().collect();
+    if source != Some((size, size)) {
+        filters.push(format!("scale={size}:{size}:force_original_aspect_ratio=increase:flags=area,crop={size}:{size}"));
+    }
     let mut args: Vec<std::ffi::OsString> =
         ["-nostdin", "-hide_banner", "-v", "error", "-threads", &threads.to_string(), "-i"].map(Into::into).into();
     args.push(path.into());
-    args.extend(["-map", "0:v:0", "-an", "-sn", "-dn", "-vf", &filter].map(Into::into));
+    args.extend(["-map", "0:v:0", "-an", "-sn", "-dn"].map(Into::into));
+    if !filters.is_empty() {
+        args.extend(["-vf".into(), filters.join(",").into()]);
+    }
     if fps.is_none() {
         args.extend(["-fps_mode", "passthrough"].map(Into::into));
     }
@@ -372,7 +378,7 @@ fn decode_video(job: &Job, out: &SyncSender<Event>) {
     let size = opts.frame_size as usize;
     let frame_bytes = size * size * 3;
     let child = Command::new(&opts.ffmpeg)
-        .args(ffmpeg_args(job.path, opts.frame_size, opts.fps, job.threads))
+        .args(ffmpeg_args(job.path, opts.frame_size, opts.fps, job.threads, None))
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

@@ -21,13 +21,8 @@ pub enum VideoCodec {
 /// scaled (shorter side to `size`, area averaging) and centre-cropped as
 /// ingestion does; frames already that size pass untouched.
 pub fn decode(ffmpeg: &Path, path: &Path, width: u32, height: u32, size: u32) -> Result<Vec<u8>> {
-    let mut c = Command::new(ffmpeg);
-    c.args(["-nostdin", "-hide_banner", "-v", "error", "-i"]).arg(path).args(["-map", "0:v:0", "-an", "-fps_mode", "passthrough"]);
-    if (width, height) != (size, size) {
-        c.args(["-vf", &format!("scale={size}:{size}:force_original_aspect_ratio=increase:flags=area,crop={size}:{size}")]);
-    }
-    let out = c
-        .args(["-pix_fmt", "rgb24", "-f", "rawvideo", "pipe:1"])
+    let out = Command::new(ffmpeg)
+        .args(vpdd_data::ingest::ffmpeg_args(path, size, None, 0, Some((width, height))))
         .stderr(Stdio::piped())
         .output()
         .with_context(|| format!("cannot run {} to decode {}", ffmpeg.display(), path.display()))?;
