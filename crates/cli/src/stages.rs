@@ -7,9 +7,9 @@ use std::path::PathBuf;
 use std::time::Duration;
 use vpdd_config::Config;
 use vpdd_data::EpisodeDataset;
+use vpdd_models::vqvae::load_vqvae;
 use vpdd_pipeline::{instructions_of, EVAL_SEED_OFFSET};
 use vpdd_policy::{evaluate, Actor, EvalOptions, Policy};
-use vpdd_train::vqvae::load_vqvae;
 
 /// What every training command takes besides its inputs.
 #[derive(Args, Debug)]
@@ -327,13 +327,13 @@ impl PredictArgs {
         let history = vpdd_data::tokens::clip_ending_at(&ep.frames, fb, self.step, f);
         let real = vpdd_data::tokens::clip_ending_at(&ep.frames, fb, (self.step + c.data.future_gap as usize).min(n - 1), f);
         let dev = policy.vqvae.vs.device();
-        let codes = vpdd_train::encode::encode_clips(&policy.vqvae, &history)?;
+        let codes = vpdd_models::vqvae::encode_clips(&policy.vqvae, &history)?;
         let codes = tch::Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).unsqueeze(0).to_device(dev);
         let language = policy.instructions.batch(&[&instruction], dev)?;
         let future = tch::no_grad(|| vpdd_policy::predict_future(&policy.video, c, &codes, &language, policy.steps));
         let future: Vec<u16> =
             Vec::<i64>::try_from(future.flatten(0, -1).to_device(tch::Device::Cpu))?.into_iter().map(|c| c as u16).collect();
-        let predicted = vpdd_train::encode::decode_codes(&policy.vqvae, &future)?;
+        let predicted = vpdd_models::vqvae::decode_codes(&policy.vqvae, &future)?;
         use vpdd_data::visual::{frames_to_images, grid, save_gif, upscale};
         let (h, p, r) = (frames_to_images(&history, size), frames_to_images(&predicted, size), frames_to_images(&real, size));
         let mut images: Vec<_> = h.iter().map(|x| upscale(&grid(&[x.clone(), x.clone()], 2), 3)).collect();

@@ -7,8 +7,9 @@ use vpdd_data::tokens::{clip_ending_at, TokenDataset};
 use vpdd_data::visual::{frames_to_images, grid, save_gif, save_png, upscale};
 use vpdd_data::EpisodeDataset;
 use vpdd_models::vqvae::device;
-use vpdd_train::encode::{decode_codes, encode_clips, encode_dataset, EncodeOptions};
-use vpdd_train::vqvae::{load_vqvae, train_vqvae, VqVaeTrain};
+use vpdd_models::vqvae::{decode_codes, encode_clips, load_vqvae};
+use vpdd_train::encode::{encode_dataset, EncodeOptions};
+use vpdd_train::vqvae::{train_vqvae, VqVaeTrain};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -224,7 +225,7 @@ impl DecodeArgs {
                 })
                 .sum::<f64>()
                 / n as f64;
-            println!("episode {} {what}: {n} clips, reconstruction PSNR {:.2} dB", self.episode, vpdd_train::vqvae::psnr(mse));
+            println!("episode {} {what}: {n} clips, reconstruction PSNR {:.2} dB", self.episode, vpdd_models::vqvae::psnr(mse));
         } else {
             println!("episode {} {what}: {n} clips (no original frames to compare with)", self.episode);
         }

@@ -11,8 +11,6 @@ pub struct Transition {
 }
 
 impl Transition {
-    pub const IDENTITY: Transition = Transition { alpha: 1.0, gamma: 0.0 };
-
     /// The replace mass 1 - α - γ (never negative, even after rounding).
     pub fn replace(&self) -> f64 {
         (1.0 - self.alpha - self.gamma).max(0.0)

@@ -7,11 +7,16 @@
 //! the robot's own state, standardised by the demos' statistics, is embedded
 //! and added to the language token.
 
+use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
 use crate::layers::{linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
 use crate::perceiver::VideoPrediction;
+use anyhow::{bail, Context, Result};
+use serde_json::json;
+use std::path::Path;
 use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::{Device, Tensor};
 use vpdd_config::Config;
+use vpdd_data::ActionTokenizer;
 
 /// The robot's state `[B, P]` → `[B, W]`: standardised by the mean and std
 /// of the demos (kept in the checkpoint, not trained), then an MLP.
@@ -137,4 +142,29 @@ impl ActionDenoiser {
         let per_dim: Vec<Tensor> = self.heads.iter().enumerate().map(|(d, head)| head.forward(&h.select(2, d as i64))).collect();
         Tensor::stack(&per_dim, 2).view([b, a, self.bins])
     }
+}
+
+/// p_θ2 as trained in `dir`, frozen, with the action tokenizer it was trained with.
+pub fn load_action_model(
+    dir: &Path,
+    config: &Config,
+    video_width: i64,
+    device: Device,
+    ema: bool,
+) -> Result<(nn::VarStore, ActionDenoiser, ActionTokenizer, serde_json::Value)> {
+    let state = read_state(dir)?;
+    if state.stage != "finetune" {
+        bail!("{} holds a {} checkpoint, not p_θ2's (finetune)", dir.display(), state.stage);
+    }
+    if state.inputs["action_model"] != json!(config.action_model) || state.inputs["actions"] != json!(config.actions) {
+        bail!("p_θ2 in {} was trained with another [action_model] or [actions] than this config's", dir.display());
+    }
+    let dim = state.inputs["video_model_inputs"]["language"]["dim"].as_i64().context("state.json: language dim")?;
+    let proprio_dims = state.inputs["proprio_dims"].as_i64().unwrap_or(0);
+    let mut vs = nn::VarStore::new(device);
+    let model = ActionDenoiser::new(&vs.root(), config, video_width, dim, proprio_dims);
+    crate::checkpoint::load(&mut vs, &stage_file(dir, &state, if ema { EMA_FILE } else { MODEL_FILE }))?;
+    vs.freeze();
+    let tokenizer = ActionTokenizer::load(&dir.join("actions.json"))?;
+    Ok((vs, model, tokenizer, state.inputs))
 }

@@ -4,6 +4,8 @@
 //!   grid of codebook indices and back;
 //! - [`perceiver`]: p_θ1, the Perceiver video denoiser;
 //! - [`gpt2`]: p_θ2, the GPT2 action denoiser fed p_θ1's hidden states;
+//! - [`checkpoint`]: weights on disk and the files of a trained stage, read
+//!   by every user of a trained model (training writes them);
 //! - [`layers`]: pieces several models share (attention, blocks, embeddings);
 //! - [`precision`]: bf16 matrix products with f32 weights (mixed precision).
 

@@ -12,9 +12,13 @@
 //! paper) each future position's input also holds the history code at the
 //! same place, so that "unchanged" is the easy answer.
 
+use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
 use crate::layers::{linear, Activation, Block, CrossBlock, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
+use anyhow::{bail, Context, Result};
+use serde_json::json;
+use std::path::Path;
 use tch::nn::{self, Module};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 use vpdd_config::Config;
 
 #[derive(Debug)]
@@ -121,4 +125,29 @@ impl VideoDenoiser {
         let hidden = self.ln_out.forward(&self.read_out.forward(&queries, &latents));
         VideoPrediction { logits: self.head.forward(&hidden), hidden, history: history_codes }
     }
+}
+
+/// p_θ1 as trained in `dir` (its EMA weights, or the raw ones with `ema = false`), frozen.
+pub fn load_video_model(
+    dir: &Path,
+    config: &Config,
+    device: Device,
+    ema: bool,
+) -> Result<(nn::VarStore, VideoDenoiser, serde_json::Value)> {
+    let state = read_state(dir)?;
+    if state.stage != "pretrain" {
+        bail!("{} holds a {} checkpoint, not p_θ1's (pretrain)", dir.display(), state.stage);
+    }
+    if state.inputs["video_model"] != json!(config.video_model) || state.inputs["grid"] != json!(config.token_grid()) {
+        bail!("p_θ1 in {} was trained with another [video_model] or token grid than this config's", dir.display());
+    }
+    let dim = state.inputs["language"]["dim"].as_i64().context("state.json: language.dim")?;
+    let mut vs = nn::VarStore::new(device);
+    let j = config.vqvae.codebook_size as i64;
+    let zeros = Tensor::zeros([j, config.vqvae.code_dim as i64], (Kind::Float, device));
+    let model = VideoDenoiser::new(&vs.root(), config, &zeros, dim);
+    let file = stage_file(dir, &state, if ema { EMA_FILE } else { MODEL_FILE });
+    crate::checkpoint::load(&mut vs, &file)?;
+    vs.freeze();
+    Ok((vs, model, state.inputs))
 }

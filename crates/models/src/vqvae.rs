@@ -6,10 +6,13 @@
 //! Clips are `[B, 3, T, H, W]` floats in [-0.5, 0.5]; codes are `[B, t, h, w]`
 //! indices into the J × d codebook.
 
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
 use tch::nn::{self, ModuleT};
 use tch::{Device, Kind, Tensor};
 use thiserror::Error;
-use vpdd_config::Config;
+use vpdd_config::{Config, DataConfig, VqVaeConfig};
 
 #[derive(Debug, Error)]
 pub enum VqVaeError {
@@ -373,4 +376,117 @@ pub fn device(config: &Config) -> Device {
         vpdd_config::Device::Cuda => Device::Cuda(0),
         vpdd_config::Device::Auto => Device::cuda_if_available(),
     }
+}
+
+// A trained VQ-VAE on disk (`vpdd vqvae train --out DIR`): `vqvae.json` (its
+// step and the config it was trained with) and `vqvae.safetensors`.
+
+/// What a checkpoint's JSON says about it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VqVaeCheckpoint {
+    pub step: u64,
+    pub data: DataConfig,
+    pub vqvae: VqVaeConfig,
+    /// What the weights depend on ([`vqvae_inputs`]); null in checkpoints of
+    /// an older vpdd, which are then never taken as up to date.
+    #[serde(default)]
+    pub inputs: serde_json::Value,
+}
+
+pub const WEIGHTS_FILE: &str = "vqvae.safetensors";
+/// The checkpoint's record: its step and the config it was trained with.
+pub const META_FILE: &str = "vqvae.json";
+
+/// The committed weights of the checkpoint in `out`.
+pub fn weights_path(out: &Path) -> PathBuf {
+    crate::checkpoint::committed_file(out, read_meta(out).map_or(0, |m| m.step), WEIGHTS_FILE)
+}
+
+pub fn meta_path(out: &Path) -> PathBuf {
+    out.join(META_FILE)
+}
+
+/// A trained VQ-VAE loaded for encoding and decoding, with the hash of its weights file.
+pub struct TrainedVqVae {
+    pub vs: nn::VarStore,
+    pub model: VqVae,
+    pub meta: VqVaeCheckpoint,
+    /// The config the model was built from: `data` and `vqvae` from the checkpoint.
+    pub config: Config,
+    pub hash: String,
+    pub weights: PathBuf,
+}
+
+/// The VQ-VAE in checkpoint folder `dir` (as `vpdd vqvae train --out` wrote it).
+pub fn load_vqvae(dir: &Path, device: tch::Device) -> Result<TrainedVqVae> {
+    let meta_file = meta_path(dir);
+    let text = std::fs::read_to_string(&meta_file)
+        .with_context(|| format!("{}: no VQ-VAE checkpoint there (train one with `vpdd vqvae train`)", meta_file.display()))?;
+    let meta: VqVaeCheckpoint =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a VQ-VAE checkpoint description", meta_file.display()))?;
+    let mut config = Config::load(vpdd_config::DEFAULT_PRESET)?;
+    config.data = meta.data.clone();
+    config.vqvae = meta.vqvae.clone();
+    let weights = crate::checkpoint::committed_file(dir, meta.step, WEIGHTS_FILE);
+    let bytes = std::fs::read(&weights).with_context(|| format!("{}: cannot read the VQ-VAE weights", weights.display()))?;
+    let hash = vpdd_config::hash_bytes(&bytes);
+    drop(bytes);
+    let mut vs = nn::VarStore::new(device);
+    let model = VqVae::new(&vs.root(), &config);
+    load_checkpoint(&mut vs, &weights)?;
+    Ok(TrainedVqVae { vs, model, meta, config, hash, weights })
+}
+
+/// The checkpoint record in `dir`, if it holds one.
+pub fn read_meta(dir: &Path) -> Option<VqVaeCheckpoint> {
+    serde_json::from_str(&std::fs::read_to_string(meta_path(dir)).ok()?).ok()
+}
+
+/// PSNR of clips in [-0.5, 0.5] (peak-to-peak 1).
+pub fn psnr(mse: f64) -> f64 {
+    -10.0 * mse.max(1e-12).log10()
+}
+
+/// Clips `frames × size × size × 3` u8, several back to back, as the
+/// VQ-VAE's input `[B, 3, T, H, W]` in [-0.5, 0.5].
+pub fn clips_to_tensor(bytes: &[u8], batch: i64, frames: i64, size: i64) -> tch::Tensor {
+    tch::Tensor::from_slice(bytes).view([batch, frames, size, size, 3]).permute([0, 4, 1, 2, 3]).to_kind(tch::Kind::Float) / 255.0 - 0.5
+}
+
+/// The inverse of [`clips_to_tensor`]: `[B, 3, T, H, W]` in [-0.5, 0.5] to
+/// `B × T × H × W × 3` u8 (clamped, rounded).
+pub fn tensor_to_clips(x: &tch::Tensor) -> Vec<u8> {
+    let u8s = ((x + 0.5) * 255.0).round().clamp(0.0, 255.0).to_kind(tch::Kind::Uint8).permute([0, 2, 3, 4, 1]).contiguous();
+    Vec::<u8>::try_from(u8s.to_device(tch::Device::Cpu).flatten(0, -1)).expect("u8 tensor")
+}
+
+/// Frames `n × T × S × S × 3` (u8) of the clips whose codes are `codes` (`n × t·h·w`).
+pub fn decode_codes(vqvae: &TrainedVqVae, codes: &[u16]) -> Result<Vec<u8>> {
+    let [t, h, w] = vqvae.model.grid();
+    let l = (t * h * w) as usize;
+    if codes.is_empty() || codes.len() % l != 0 {
+        bail!("{} codes are not whole clips of {t}×{h}×{w}", codes.len());
+    }
+    let _guard = tch::no_grad_guard();
+    // Always f32: the codes of a clip must not depend on the precision of the stage that asks.
+    let _f32 = crate::precision::products_in(vpdd_config::Precision::F32);
+    let ids: Vec<i64> = codes.iter().map(|&c| c as i64).collect();
+    let codes = Tensor::from_slice(&ids).view([-1, t, h, w]).to_device(vqvae.vs.device());
+    let mut frames = Vec::with_capacity(codes.size()[0] as usize * l);
+    for chunk in codes.split(32, 0) {
+        frames.extend(tensor_to_clips(&vqvae.model.decode(&chunk)?));
+    }
+    Ok(frames)
+}
+
+/// Codes (`n × t·h·w`) of clips given as frames `n × T × S × S × 3` (u8).
+pub fn encode_clips(vqvae: &TrainedVqVae, clips: &[u8]) -> Result<Vec<u16>> {
+    let d = &vqvae.config.data;
+    let (f, s) = (d.clip_frames as i64, d.frame_size as i64);
+    let n = clips.len() as i64 / (f * s * s * 3);
+    let _guard = tch::no_grad_guard();
+    let _f32 = crate::precision::products_in(vpdd_config::Precision::F32);
+    let x = clips_to_tensor(clips, n, f, s).to_device(vqvae.vs.device());
+    let z = vqvae.model.encode(&x)?.flatten(0, -1).to_device(tch::Device::Cpu);
+    Ok(Vec::<i64>::try_from(&z)?.into_iter().map(|v| v as u16).collect())
 }

@@ -22,9 +22,9 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use vpdd_config::Config;
+use vpdd_models::vqvae::TrainedVqVae;
 use vpdd_policy::eval::{wilson95, EvalReport};
 use vpdd_text::TextEncoder;
-use vpdd_train::vqvae::TrainedVqVae;
 
 /// A p_θ1 of the grid.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
@@ -246,7 +246,7 @@ struct CellShared<'a> {
     vqvae: &'a TrainedVqVae,
     vqvae_dir: &'a Path,
     heldout: &'a Path,
-    instructions: &'a vpdd_train::batches::Instructions,
+    instructions: &'a vpdd_text::Instructions,
     encoder: &'a TextEncoder,
 }
 

@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use vpdd_config::Config;
 use vpdd_data::tokens::TokenDataset;
 use vpdd_data::EpisodeDataset;
+use vpdd_text::Instructions;
 use vpdd_text::TextEncoder;
-use vpdd_train::batches::Instructions;
 
 pub use report::write_report;
 pub use stages::StageRecord;

@@ -11,9 +11,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 use vpdd_config::Config;
 use vpdd_data::EpisodeDataset;
+use vpdd_models::vqvae::TrainedVqVae;
+use vpdd_text::Instructions;
 use vpdd_text::TextEncoder;
-use vpdd_train::batches::Instructions;
-use vpdd_train::vqvae::TrainedVqVae;
 
 /// What `stages.json` records per stage.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -156,7 +156,7 @@ pub(crate) fn vqvae(stages: &mut Stages, c: &Config, clip_sets: &[PathBuf], out:
             Ok(format!("step {}, held-out PSNR {:.2} dB", m.step, m.held_out_psnr.unwrap_or(f64::NAN)))
         })?;
     }
-    vpdd_train::vqvae::load_vqvae(out, vpdd_models::vqvae::device(c))
+    vpdd_models::vqvae::load_vqvae(out, vpdd_models::vqvae::device(c))
 }
 
 /// How a clip dataset is cut into token clips.
@@ -254,7 +254,7 @@ pub(crate) fn finetune(
     progress: bool,
 ) -> Result<serde_json::Value> {
     let tokenizer = vpdd_train::finetune::shared_action_tokenizer(robot_tokens)?;
-    let video_inputs = vpdd_train::stage::read_state(pretrained)?.inputs;
+    let video_inputs = vpdd_models::checkpoint::read_state(pretrained)?.inputs;
     let proprio_dims = vpdd_train::finetune::proprio_dims_of(c, &vpdd_train::batches::open_tokens(robot_tokens, None)?)?;
     let inputs = vpdd_train::finetune::finetune_inputs(
         c,
@@ -297,7 +297,7 @@ pub(crate) struct Weights<'a> {
 
 impl Weights<'_> {
     fn load(&self, c: &Config, instructions: Instructions) -> Result<vpdd_policy::Policy> {
-        let vqvae = vpdd_train::vqvae::load_vqvae(self.vqvae, vpdd_models::vqvae::device(c))?;
+        let vqvae = vpdd_models::vqvae::load_vqvae(self.vqvae, vpdd_models::vqvae::device(c))?;
         vpdd_policy::Policy::load(c, vqvae, self.pretrain, self.finetune, instructions)
     }
 

@@ -320,7 +320,7 @@ fn rollout_images(policy: &Policy, frames: &[u8], imagined: &[Vec<u16>]) -> Resu
     let real = frames_to_images(frames, size);
     let mut dreams = Vec::new();
     for chunk in imagined.chunks(32) {
-        let decoded = vpdd_train::encode::decode_codes(&policy.vqvae, &chunk.concat())?;
+        let decoded = vpdd_models::vqvae::decode_codes(&policy.vqvae, &chunk.concat())?;
         dreams.extend(decoded.chunks(clip_bytes).map(|clip| frames_to_images(clip, size).pop().expect("a frame")));
     }
     Ok(real.iter().zip(&dreams).map(|(r, d)| upscale(&grid(&[r.clone(), d.clone()], 2), 3)).collect())

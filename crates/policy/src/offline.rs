@@ -120,9 +120,9 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
             }
             let decisions = policy.act(&histories, &proprio, &vec![instruction.as_str(); chunk.len()])?;
             let imagined: Vec<u16> = decisions.iter().flat_map(|d| d.imagined.iter().copied()).collect();
-            let predicted = vpdd_train::encode::decode_codes(&policy.vqvae, &imagined)?;
-            let real_codes = vpdd_train::encode::encode_clips(&policy.vqvae, &futures.concat())?;
-            let reconstructed = vpdd_train::encode::decode_codes(&policy.vqvae, &real_codes)?;
+            let predicted = vpdd_models::vqvae::decode_codes(&policy.vqvae, &imagined)?;
+            let real_codes = vpdd_models::vqvae::encode_clips(&policy.vqvae, &futures.concat())?;
+            let reconstructed = vpdd_models::vqvae::decode_codes(&policy.vqvae, &real_codes)?;
             let clip = f * fb;
             for (i, d) in decisions.iter().enumerate() {
                 let (h, real) = (&histories[i], &futures[i]);

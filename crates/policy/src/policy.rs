@@ -11,10 +11,10 @@ use tch::{Device, Kind, Tensor};
 use vpdd_config::{ActionDecoding, Config};
 use vpdd_data::ActionTokenizer;
 use vpdd_diffusion::{Diffusion, SeqLayout};
+use vpdd_models::vqvae::encode_clips;
+use vpdd_models::vqvae::TrainedVqVae;
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
-use vpdd_train::batches::Instructions;
-use vpdd_train::encode::encode_clips;
-use vpdd_train::vqvae::TrainedVqVae;
+use vpdd_text::Instructions;
 
 pub struct Policy {
     pub config: Config,
@@ -45,7 +45,7 @@ impl Policy {
     /// (fine-tuning folder), EMA weights, checked to belong together.
     pub fn load(config: &Config, vqvae: TrainedVqVae, pretrain: &Path, finetune: &Path, instructions: Instructions) -> Result<Self> {
         let dev = vqvae.vs.device();
-        let (video_vs, video, video_inputs) = vpdd_train::pretrain::load_video_model(pretrain, config, dev, true)?;
+        let (video_vs, video, video_inputs) = vpdd_models::perceiver::load_video_model(pretrain, config, dev, true)?;
         ensure!(
             video_inputs["vqvae"] == serde_json::json!(vqvae.hash),
             "p_θ1 in {} was trained on tokens of VQ-VAE {}, not of {} ({})",
@@ -62,7 +62,7 @@ impl Policy {
             instructions.encoder
         );
         let (action_vs, action, tokenizer, action_inputs) =
-            vpdd_train::finetune::load_action_model(finetune, config, video.width(), dev, true)?;
+            vpdd_models::gpt2::load_action_model(finetune, config, video.width(), dev, true)?;
         ensure!(
             action_inputs["video_model_inputs"] == video_inputs,
             "p_θ2 in {} was fine-tuned on another p_θ1 than the one in {}",
@@ -205,7 +205,7 @@ impl Policy {
         let vqvae = TrainedVqVae {
             model,
             vs: vq_vs,
-            meta: vpdd_train::vqvae::VqVaeCheckpoint {
+            meta: vpdd_models::vqvae::VqVaeCheckpoint {
                 step: 0,
                 data: config.data.clone(),
                 vqvae: config.vqvae.clone(),

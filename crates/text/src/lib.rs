@@ -11,9 +11,11 @@
 
 pub mod cache;
 pub mod clip;
+pub mod instructions;
 pub mod minilm;
 
 pub use cache::{embed_instructions, embed_instructions_with_status, CacheUse};
+pub use instructions::Instructions;
 
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;

@@ -2,31 +2,12 @@
 //! instruction, and for robot data the next H actions), read through the
 //! memory-mapped shards one episode at a time.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use std::collections::BTreeMap;
 use tch::{Device, Kind, Tensor};
 use vpdd_data::tokens::TokenDataset;
 use vpdd_data::ActionTokenizer;
-
-/// Sentence embeddings of every instruction the stage meets.
-#[derive(Debug, Clone)]
-pub struct Instructions {
-    /// The encoder that made them (a checkpoint records it; the policy must use the same).
-    pub encoder: String,
-    pub dim: i64,
-    pub table: BTreeMap<String, Vec<f32>>,
-}
-
-impl Instructions {
-    /// `[B, dim]` embeddings of `texts`.
-    pub fn batch(&self, texts: &[&str], device: Device) -> Result<Tensor> {
-        let mut flat: Vec<f32> = Vec::with_capacity(texts.len() * self.dim as usize);
-        for t in texts {
-            flat.extend(self.table.get(*t).with_context(|| format!("no embedding for the instruction \"{t}\""))?);
-        }
-        Ok(Tensor::from_slice(&flat).view([texts.len() as i64, self.dim]).to_device(device))
-    }
-}
+use vpdd_text::Instructions;
 
 /// One training example: clip `clip` of episode `episode` of dataset `dataset`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -8,15 +8,9 @@
 
 use anyhow::{Context, Result};
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use tch::Tensor;
-use vpdd_models::checkpoint;
-
-const PENDING: &str = ".next-";
-
-fn pending_path(dir: &Path, file: &str, step: u64) -> PathBuf {
-    dir.join(format!("{file}{PENDING}{step}"))
-}
+use vpdd_models::checkpoint::{self, pending_path, PENDING};
 
 /// Writes `file` of the checkpoint of `step` under its pending name.
 pub fn write_tensors(dir: &Path, file: &str, step: u64, tensors: &[(String, Tensor)]) -> Result<()> {
@@ -29,17 +23,6 @@ pub fn commit(dir: &Path, step: u64, record: &str, bytes: &[u8]) -> Result<()> {
     let path = dir.join(record);
     vpdd_data::atomic::write(&path, bytes).with_context(|| format!("{}: cannot write the checkpoint record", path.display()))?;
     finish(dir, step)
-}
-
-/// Where `file` of the checkpoint committed at `step` is: still under its
-/// pending name when the run was killed between the commit and the renames.
-pub fn committed_file(dir: &Path, step: u64, file: &str) -> PathBuf {
-    let pending = pending_path(dir, file, step);
-    if pending.is_file() {
-        pending
-    } else {
-        dir.join(file)
-    }
 }
 
 /// Renames the pending files of step `committed` into place and removes

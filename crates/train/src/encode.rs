@@ -3,15 +3,15 @@
 //! Episodes are read, encoded and written one at a time, so memory stays flat
 //! whatever the dataset's size.
 
-use crate::vqvae::TrainedVqVae;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
-use tch::Tensor;
 use vpdd_config::ActionConfig;
 use vpdd_data::clips::{shift_frames, shift_offset};
 use vpdd_data::tokens::{clip_ending_at, ClipLayout, ShiftRecord, TokenDataset, TokenEpisodeData, TokenMeta, TokenWriter, TOKEN_SCHEMA};
 use vpdd_data::{ActionTokenizer, EpisodeActions, EpisodeDataset};
+use vpdd_models::vqvae::encode_clips;
+use vpdd_models::vqvae::TrainedVqVae;
 
 #[derive(Debug, Clone)]
 pub struct EncodeOptions {
@@ -174,35 +174,4 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
         None => vec![],
     };
     Ok(writer.finish(&extra)?)
-}
-
-/// Frames `n × T × S × S × 3` (u8) of the clips whose codes are `codes` (`n × t·h·w`).
-pub fn decode_codes(vqvae: &TrainedVqVae, codes: &[u16]) -> Result<Vec<u8>> {
-    let [t, h, w] = vqvae.model.grid();
-    let l = (t * h * w) as usize;
-    if codes.is_empty() || codes.len() % l != 0 {
-        bail!("{} codes are not whole clips of {t}×{h}×{w}", codes.len());
-    }
-    let _guard = tch::no_grad_guard();
-    // Always f32: the codes of a clip must not depend on the precision of the stage that asks.
-    let _f32 = vpdd_models::precision::products_in(vpdd_config::Precision::F32);
-    let ids: Vec<i64> = codes.iter().map(|&c| c as i64).collect();
-    let codes = Tensor::from_slice(&ids).view([-1, t, h, w]).to_device(vqvae.vs.device());
-    let mut frames = Vec::with_capacity(codes.size()[0] as usize * l);
-    for chunk in codes.split(32, 0) {
-        frames.extend(crate::tensor_to_clips(&vqvae.model.decode(&chunk)?));
-    }
-    Ok(frames)
-}
-
-/// Codes (`n × t·h·w`) of clips given as frames `n × T × S × S × 3` (u8).
-pub fn encode_clips(vqvae: &TrainedVqVae, clips: &[u8]) -> Result<Vec<u16>> {
-    let d = &vqvae.config.data;
-    let (f, s) = (d.clip_frames as i64, d.frame_size as i64);
-    let n = clips.len() as i64 / (f * s * s * 3);
-    let _guard = tch::no_grad_guard();
-    let _f32 = vpdd_models::precision::products_in(vpdd_config::Precision::F32);
-    let x = crate::clips_to_tensor(clips, n, f, s).to_device(vqvae.vs.device());
-    let z = vqvae.model.encode(&x)?.flatten(0, -1).to_device(tch::Device::Cpu);
-    Ok(Vec::<i64>::try_from(&z)?.into_iter().map(|v| v as u16).collect())
 }

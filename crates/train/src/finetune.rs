@@ -2,19 +2,21 @@
 //! next H actions of robot demos, fed at every diffusion step the hidden
 //! states z that the frozen p_θ1 computes on the same noisy sequence.
 
-use crate::batches::{acting_clips, draw, make_batch, open_tokens, zero_action_bins, Batch, Instructions};
-use crate::pretrain::{diffusion_of, load_video_model, token_hashes};
-use crate::stage::{read_state, StageTrainer, EMA_FILE, MODEL_FILE};
+use crate::batches::{acting_clips, draw, make_batch, open_tokens, zero_action_bins, Batch};
+use crate::pretrain::{diffusion_of, token_hashes};
+use crate::stage::StageTrainer;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use tch::nn;
-use tch::{Device, Tensor};
+use tch::Tensor;
 use vpdd_config::Config;
 use vpdd_data::tokens::TokenDataset;
 use vpdd_data::ActionTokenizer;
 use vpdd_diffusion::{Diffusion, SeqLayout};
+use vpdd_models::perceiver::load_video_model;
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
+use vpdd_text::Instructions;
 
 pub struct FinetuneOptions {
     /// Robot demo token datasets (with actions, stride 1).
@@ -170,29 +172,4 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
         t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
     }
     t.finish()
-}
-
-/// p_θ2 as trained in `dir`, frozen, with the action tokenizer it was trained with.
-pub fn load_action_model(
-    dir: &Path,
-    config: &Config,
-    video_width: i64,
-    device: Device,
-    ema: bool,
-) -> Result<(nn::VarStore, ActionDenoiser, ActionTokenizer, serde_json::Value)> {
-    let state = read_state(dir)?;
-    if state.stage != "finetune" {
-        bail!("{} holds a {} checkpoint, not p_θ2's (finetune)", dir.display(), state.stage);
-    }
-    if state.inputs["action_model"] != json!(config.action_model) || state.inputs["actions"] != json!(config.actions) {
-        bail!("p_θ2 in {} was trained with another [action_model] or [actions] than this config's", dir.display());
-    }
-    let dim = state.inputs["video_model_inputs"]["language"]["dim"].as_i64().context("state.json: language dim")?;
-    let proprio_dims = state.inputs["proprio_dims"].as_i64().unwrap_or(0);
-    let mut vs = nn::VarStore::new(device);
-    let model = ActionDenoiser::new(&vs.root(), config, video_width, dim, proprio_dims);
-    vpdd_models::checkpoint::load(&mut vs, &crate::stage::stage_file(dir, &state, if ema { EMA_FILE } else { MODEL_FILE }))?;
-    vs.freeze();
-    let tokenizer = ActionTokenizer::load(&dir.join("actions.json"))?;
-    Ok((vs, model, tokenizer, state.inputs))
 }

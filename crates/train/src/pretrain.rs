@@ -3,17 +3,18 @@
 //! alike. Only video positions exist in this stage's sequences, which is the
 //! same as masking the action positions out of the loss.
 
-use crate::batches::{all_clips, draw, make_batch, open_tokens, Instructions};
-use crate::stage::{read_state, StageTrainer, EMA_FILE};
-use crate::vqvae::TrainedVqVae;
+use crate::batches::{all_clips, draw, make_batch, open_tokens};
+use crate::stage::StageTrainer;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use tch::nn;
-use tch::{Device, Kind, Tensor};
+use tch::Tensor;
 use vpdd_config::Config;
 use vpdd_diffusion::{Diffusion, SeqLayout};
+use vpdd_models::vqvae::TrainedVqVae;
 use vpdd_models::VideoDenoiser;
+use vpdd_text::Instructions;
 
 pub struct PretrainOptions {
     /// Token datasets: robot demos and (optionally) actionless videos.
@@ -112,29 +113,4 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
         t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
     }
     t.finish()
-}
-
-/// p_θ1 as trained in `dir` (its EMA weights, or the raw ones with `ema = false`), frozen.
-pub fn load_video_model(
-    dir: &Path,
-    config: &Config,
-    device: Device,
-    ema: bool,
-) -> Result<(nn::VarStore, VideoDenoiser, serde_json::Value)> {
-    let state = read_state(dir)?;
-    if state.stage != "pretrain" {
-        bail!("{} holds a {} checkpoint, not p_θ1's (pretrain)", dir.display(), state.stage);
-    }
-    if state.inputs["video_model"] != json!(config.video_model) || state.inputs["grid"] != json!(config.token_grid()) {
-        bail!("p_θ1 in {} was trained with another [video_model] or token grid than this config's", dir.display());
-    }
-    let dim = state.inputs["language"]["dim"].as_i64().context("state.json: language.dim")?;
-    let mut vs = nn::VarStore::new(device);
-    let j = config.vqvae.codebook_size as i64;
-    let zeros = Tensor::zeros([j, config.vqvae.code_dim as i64], (Kind::Float, device));
-    let model = VideoDenoiser::new(&vs.root(), config, &zeros, dim);
-    let file = crate::stage::stage_file(dir, &state, if ema { EMA_FILE } else { crate::stage::MODEL_FILE });
-    vpdd_models::checkpoint::load(&mut vs, &file)?;
-    vs.freeze();
-    Ok((vs, model, state.inputs))
 }

@@ -15,7 +15,7 @@
 //! A checkpoint's tensor files are first written as `NAME.next-STEP`; the
 //! atomic write of `state.json` commits them, and they are then renamed into
 //! place. A run that resumes finishes an interrupted commit or discards an
-//! uncommitted one, and a reader ([`stage_file`]) takes the committed step's
+//! uncommitted one, and a reader ([`vpdd_models::checkpoint::stage_file`]) takes the committed step's
 //! file wherever it is, so the weights, the EMA, the moments and the state
 //! always belong to the same step.
 
@@ -23,46 +23,13 @@ use crate::adam::Adam;
 use crate::commit;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::Tensor;
 use vpdd_config::{DiffusionConfig, TrainConfig};
 use vpdd_diffusion::TimestepSampler;
-use vpdd_models::checkpoint::{self, named_variables};
-
-pub const MODEL_FILE: &str = "model.safetensors";
-pub const EMA_FILE: &str = "ema.safetensors";
-pub const STATE_FILE: &str = "state.json";
-pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct StageState {
-    pub stage: String,
-    pub step: u64,
-    pub total_steps: u64,
-    /// What the weights depend on (config sections, hashes of the token sets,
-    /// the VQ-VAE and p_θ1 checkpoints, the text encoder): a resume must match.
-    pub inputs: serde_json::Value,
-    pub sampler_loss_sq: Vec<f64>,
-    pub sampler_counts: Vec<u64>,
-}
-
-/// The committed state of the stage in `dir` (read only: a stage folder may
-/// be read while its run is writing it).
-pub fn read_state(dir: &Path) -> Result<StageState> {
-    let path = dir.join(STATE_FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no checkpoint of a training stage there", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not a stage state", path.display()))
-}
-
-/// Where `file` (e.g. [`EMA_FILE`]) of the committed `state` in `dir` is:
-/// still under its pending name when the run was killed between committing
-/// the state and renaming the files.
-pub fn stage_file(dir: &Path, state: &StageState, file: &str) -> PathBuf {
-    commit::committed_file(dir, state.step, file)
-}
+use vpdd_models::checkpoint::{self, named_variables, read_state, StageState, EMA_FILE, MODEL_FILE, OPTIMIZER_FILE, STATE_FILE};
 
 /// Whether `dir` holds a checkpoint that a run from `inputs` could not
 /// continue (a stage of other inputs, or an unreadable state).

@@ -1,16 +1,15 @@
 //! `vpdd vqvae train`: the VQ-VAE on one or more clip datasets.
 
-use crate::commit;
 use crate::stage::{LoopSpec, ResumePoint, StageRecordFile, StageTrainer};
 use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::{Kind, Tensor};
-use vpdd_config::{Config, DataConfig, TrainConfig, VqVaeConfig};
+use vpdd_config::{Config, TrainConfig, VqVaeConfig};
 use vpdd_data::clips::{load_clip, split_clips, ClipRef};
 use vpdd_data::EpisodeDataset;
-use vpdd_models::vqvae::{device, load_checkpoint};
+use vpdd_models::vqvae::{device, meta_path, psnr, read_meta, VqVaeCheckpoint, META_FILE, WEIGHTS_FILE};
 use vpdd_models::VqVae;
 
 #[derive(Debug, Clone)]
@@ -25,18 +24,6 @@ pub struct VqVaeTrain {
     pub eval_every: u64,
     pub checkpoint_every: u64,
     pub progress: bool,
-}
-
-/// What a checkpoint's JSON says about it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct VqVaeCheckpoint {
-    pub step: u64,
-    pub data: DataConfig,
-    pub vqvae: VqVaeConfig,
-    /// What the weights depend on ([`vqvae_inputs`]); null in checkpoints of
-    /// an older vpdd, which are then never taken as up to date.
-    #[serde(default)]
-    pub inputs: serde_json::Value,
 }
 
 /// What a VQ-VAE's weights depend on: the clip datasets (hashes of their
@@ -67,11 +54,6 @@ pub struct Metrics {
     pub held_out_codes_used: Option<f64>,
 }
 
-/// PSNR of clips in [-0.5, 0.5] (peak-to-peak 1).
-pub fn psnr(mse: f64) -> f64 {
-    -10.0 * mse.max(1e-12).log10()
-}
-
 /// Whether weights of one config fit the model of the other (the training
 /// settings — steps, lr, batch — may differ between runs).
 pub fn same_architecture(a: &VqVaeConfig, b: &VqVaeConfig) -> bool {
@@ -79,56 +61,12 @@ pub fn same_architecture(a: &VqVaeConfig, b: &VqVaeConfig) -> bool {
         == (b.codebook_size, b.code_dim, b.hidden, b.res_blocks, b.downsample)
 }
 
-const WEIGHTS_FILE: &str = "vqvae.safetensors";
-/// The checkpoint's record: its step and the config it was trained with.
-const META_FILE: &str = "vqvae.json";
-
-/// The committed weights of the checkpoint in `out`.
-pub fn weights_path(out: &Path) -> PathBuf {
-    commit::committed_file(out, read_meta(out).map_or(0, |m| m.step), WEIGHTS_FILE)
-}
-
-fn meta_path(out: &Path) -> PathBuf {
-    out.join(META_FILE)
-}
-
-/// A trained VQ-VAE loaded for encoding and decoding, with the hash of its weights file.
-pub struct TrainedVqVae {
-    pub vs: nn::VarStore,
-    pub model: VqVae,
-    pub meta: VqVaeCheckpoint,
-    /// The config the model was built from: `data` and `vqvae` from the checkpoint.
-    pub config: Config,
-    pub hash: String,
-    pub weights: PathBuf,
-}
-
-/// The VQ-VAE in checkpoint folder `dir` (as `vpdd vqvae train --out` wrote it).
-pub fn load_vqvae(dir: &Path, device: tch::Device) -> Result<TrainedVqVae> {
-    let meta_file = meta_path(dir);
-    let text = std::fs::read_to_string(&meta_file)
-        .with_context(|| format!("{}: no VQ-VAE checkpoint there (train one with `vpdd vqvae train`)", meta_file.display()))?;
-    let meta: VqVaeCheckpoint =
-        serde_json::from_str(&text).with_context(|| format!("{}: not a VQ-VAE checkpoint description", meta_file.display()))?;
-    let mut config = Config::load(vpdd_config::DEFAULT_PRESET)?;
-    config.data = meta.data.clone();
-    config.vqvae = meta.vqvae.clone();
-    let weights = commit::committed_file(dir, meta.step, WEIGHTS_FILE);
-    let bytes = std::fs::read(&weights).with_context(|| format!("{}: cannot read the VQ-VAE weights", weights.display()))?;
-    let hash = vpdd_config::hash_bytes(&bytes);
-    drop(bytes);
-    let mut vs = nn::VarStore::new(device);
-    let model = VqVae::new(&vs.root(), &config);
-    load_checkpoint(&mut vs, &weights)?;
-    Ok(TrainedVqVae { vs, model, meta, config, hash, weights })
-}
-
 fn batch(datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, size: i64) -> Result<Tensor> {
     let mut bytes = Vec::new();
     for &c in clips {
         bytes.extend(load_clip(datasets, c, frames)?);
     }
-    Ok(crate::clips_to_tensor(&bytes, clips.len() as i64, frames as i64, size))
+    Ok(vpdd_models::vqvae::clips_to_tensor(&bytes, clips.len() as i64, frames as i64, size))
 }
 
 /// Mean MSE and the fraction of codes used over (up to 64 of) the held-out clips.
@@ -271,15 +209,11 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     last.ok_or_else(|| anyhow::anyhow!("the checkpoint in {} is already at step {step} of {total}", opts.out.display()))
 }
 
-/// The checkpoint record in `dir`, if it holds one.
-fn read_meta(dir: &Path) -> Option<VqVaeCheckpoint> {
-    serde_json::from_str(&std::fs::read_to_string(meta_path(dir)).ok()?).ok()
-}
-
 /// Whether `dir` holds a VQ-VAE trained to `config.vqvae.steps` from `inputs` ([`vqvae_inputs`]).
 pub fn is_complete(dir: &Path, config: &Config, inputs: &serde_json::Value) -> bool {
-    read_meta(dir)
-        .is_some_and(|m| m.step >= config.vqvae.steps && &m.inputs == inputs && commit::committed_file(dir, m.step, WEIGHTS_FILE).is_file())
+    read_meta(dir).is_some_and(|m| {
+        m.step >= config.vqvae.steps && &m.inputs == inputs && vpdd_models::checkpoint::committed_file(dir, m.step, WEIGHTS_FILE).is_file()
+    })
 }
 
 /// Whether `dir` holds a VQ-VAE checkpoint that training from `inputs` could

@@ -11,7 +11,8 @@ use vpdd_data::tokens::{ClipLayout, TokenEpisodeData, TokenMeta, TokenWriter, TO
 use vpdd_data::ActionTokenizer;
 use vpdd_models::testing::small_diffusion_config;
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
-use vpdd_train::batches::{Batch, Instructions};
+use vpdd_text::Instructions;
+use vpdd_train::batches::Batch;
 use vpdd_train::finetune::{action_loss, finetune, FinetuneOptions};
 use vpdd_train::pretrain::{diffusion_of, pretrain_on, video_loss, PretrainOptions};
 
@@ -326,9 +327,9 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     let with_proprio = finetune_options(&tokens, &pre, &fine_p, &cp);
     finetune(&with_proprio).unwrap();
     let (_vs, model, _, inputs) =
-        vpdd_train::finetune::load_action_model(&fine_p, &cp, c.video_model.width as i64, Device::Cpu, true).unwrap();
+        vpdd_models::gpt2::load_action_model(&fine_p, &cp, c.video_model.width as i64, Device::Cpu, true).unwrap();
     assert_eq!((model.proprio_dims(), inputs["proprio_dims"].as_i64()), (4, Some(4)));
-    let e = vpdd_train::finetune::load_action_model(&fine_p, &c, c.video_model.width as i64, Device::Cpu, true).unwrap_err().to_string();
+    let e = vpdd_models::gpt2::load_action_model(&fine_p, &c, c.video_model.width as i64, Device::Cpu, true).unwrap_err().to_string();
     assert!(e.contains("another [action_model]"), "{e}");
     std::fs::remove_dir_all(fine_p).unwrap();
     // 0 steps: the randomly initialised p_θ1 of the "without pre-training" baseline.
@@ -340,7 +341,7 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
         ..opts
     };
     pretrain_on(&zero, &cb, "vq1", Path::new("vq")).unwrap();
-    assert_eq!(vpdd_train::stage::read_state(&pre0).unwrap().step, 0);
+    assert_eq!(vpdd_models::checkpoint::read_state(&pre0).unwrap().step, 0);
     assert!(pre0.join("ema.safetensors").is_file());
     for d in [tokens, pre, fine, pre0] {
         std::fs::remove_dir_all(d).unwrap();
@@ -402,7 +403,7 @@ fn a_killed_and_resumed_stage_equals_one_run_bit_for_bit() {
         common::run_child("killed_stage_child", &env("straight"));
         let (straight, killed) = (dir.join(format!("{stage}-straight")), dir.join(format!("{stage}-killed")));
         let at_kill = common::kill_child_run("killed_stage_child", &env("killed"), 8, RESUME_STEPS, || {
-            vpdd_train::stage::read_state(&killed).ok().map(|s| s.step)
+            vpdd_models::checkpoint::read_state(&killed).ok().map(|s| s.step)
         });
         common::run_child("killed_stage_child", &env("resumed"));
         common::assert_same_tensors(&straight, &killed, &["model.safetensors", "ema.safetensors", "optimizer.safetensors"], stage);
@@ -436,8 +437,8 @@ fn every_damaged_checkpoint_file_is_a_one_line_error_naming_it() {
     pretrain_on(&opts, &codebook(&c), "vq1", Path::new("vq")).unwrap();
     finetune(&finetune_options(&dir.join("tokens"), &pre, &fine, &c)).unwrap();
     let width = c.video_model.width as i64;
-    let load_pre = || vpdd_train::pretrain::load_video_model(&pre, &c, Device::Cpu, true).map(|_| ());
-    let load_fine = || vpdd_train::finetune::load_action_model(&fine, &c, width, Device::Cpu, true).map(|_| ());
+    let load_pre = || vpdd_models::perceiver::load_video_model(&pre, &c, Device::Cpu, true).map(|_| ());
+    let load_fine = || vpdd_models::gpt2::load_action_model(&fine, &c, width, Device::Cpu, true).map(|_| ());
     load_pre().unwrap();
     load_fine().unwrap();
     let damage = |path: &Path| {

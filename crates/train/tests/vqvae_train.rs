@@ -119,8 +119,9 @@ fn loss_falls_and_training_resumes_from_the_checkpoint() {
 #[test]
 fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
     use vpdd_data::tokens::{clip_ending_at, TokenDataset};
-    use vpdd_train::encode::{decode_codes, encode_clips, encode_dataset, is_up_to_date, EncodeOptions};
-    use vpdd_train::vqvae::load_vqvae;
+    use vpdd_models::vqvae::load_vqvae;
+    use vpdd_models::vqvae::{decode_codes, encode_clips};
+    use vpdd_train::encode::{encode_dataset, is_up_to_date, EncodeOptions};
     tch::manual_seed(1);
     let data = tmp("enc-data");
     square_dataset(&data, 3);
@@ -172,8 +173,8 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
         }
         let decoded = decode_codes(&vq, &ep.video[..l]).unwrap();
         assert_eq!(decoded.len(), 4 * frame_bytes);
-        let x = vpdd_train::clips_to_tensor(&decoded, 1, 4, 16);
-        assert_eq!(vpdd_train::tensor_to_clips(&x), decoded, "u8 → tensor → u8 is exact");
+        let x = vpdd_models::vqvae::clips_to_tensor(&decoded, 1, 4, 16);
+        assert_eq!(vpdd_models::vqvae::tensor_to_clips(&x), decoded, "u8 → tensor → u8 is exact");
     }
     assert!(tokens.join("actions.json").is_file());
 
@@ -265,7 +266,7 @@ fn killed_vqvae_child() {
 }
 
 fn committed_step(out: &Path) -> Option<u64> {
-    let meta: vpdd_train::vqvae::VqVaeCheckpoint = serde_json::from_str(&std::fs::read_to_string(out.join("vqvae.json")).ok()?).ok()?;
+    let meta: vpdd_models::vqvae::VqVaeCheckpoint = serde_json::from_str(&std::fs::read_to_string(out.join("vqvae.json")).ok()?).ok()?;
     Some(meta.step)
 }
 
@@ -299,7 +300,7 @@ fn every_damaged_vqvae_file_is_a_one_line_error_naming_it() {
     let mut opts = resume_options(&dir.join("data"), &out, false);
     opts.config = config(2);
     train_vqvae(&opts).unwrap();
-    let load = || vpdd_train::vqvae::load_vqvae(&out, tch::Device::Cpu).map(|_| ());
+    let load = || vpdd_models::vqvae::load_vqvae(&out, tch::Device::Cpu).map(|_| ());
     load().unwrap();
     let mut tried = 0;
     for file in ["vqvae.safetensors", "vqvae.json"] {
