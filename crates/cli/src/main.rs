@@ -36,7 +36,7 @@ fn main() {
 
 /// Page faults are very expensive on small VMs: with glibc's default
 /// thresholds every large tensor is a fresh mmap, and one training step ran
-/// 13× slower (DESIGN.md). Keep freed memory in the heap instead.
+/// 13× slower (docs/ARCHITECTURE.md, "The allocator"). Keep freed memory in the heap instead.
 fn tune_allocator() {
     // SAFETY: mallopt only adjusts allocator parameters; called before any thread starts.
     unsafe {

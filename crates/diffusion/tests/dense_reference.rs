@@ -12,7 +12,7 @@ const K: usize = 10;
 
 type Mat = Vec<Vec<f64>>;
 
-/// (ᾱ at k=1 and K, γ̄ at k=1 and K). DESIGN.md's schedule leaves a replace
+/// (ᾱ at k=1 and K, γ̄ at k=1 and K). The paper's schedule (docs/ARCHITECTURE.md) leaves a replace
 /// mass of only 1e-6 at every k, so a second one with a large replace mass
 /// checks the β terms too.
 const SCHEDULES: [([f64; 2], [f64; 2]); 2] = [([0.99999, 0.000009], [0.000009, 0.99999]), ([0.9, 0.01], [0.02, 0.6])];
