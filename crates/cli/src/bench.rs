@@ -52,6 +52,18 @@ pub(crate) fn time_ms(f: impl FnOnce()) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
+/// Milliseconds of each of `repeats` calls of `f`, after one call that is
+/// not timed (the warm-up: allocations, libtorch's first-call set-up).
+pub(crate) fn timed_after_warmup(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
+    f()?;
+    (0..repeats)
+        .map(|_| {
+            let t = Instant::now();
+            f().map(|()| t.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect()
+}
+
 impl DiffusionBench {
     pub fn run(&self, threads: usize) -> Result<()> {
         ensure!(self.repeats >= 1, "--repeats must be at least 1");

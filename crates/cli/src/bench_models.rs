@@ -1,6 +1,6 @@
 //! Benchmarks of the networks: step times and throughput at each preset's sizes, on random inputs.
 
-use crate::bench::{median, time_ms};
+use crate::bench::{median, timed_after_warmup};
 use anyhow::{ensure, Result};
 use clap::Args;
 use serde::Serialize;
@@ -80,28 +80,21 @@ pub fn bench_vqvae(config: &Config, batch: i64, encode_batch: i64, repeats: usiz
     let (f, s) = (config.data.clip_frames as i64, config.data.frame_size as i64);
     let clips = |b: i64| Tensor::rand([b, 3, f, s, s], (Kind::Float, dev)) - 0.5;
     let x = clips(batch);
-    let mut step = Vec::new();
-    for rep in 0..=repeats {
-        let ms = time_ms(|| {
-            let out = model.forward(&x, true).expect("clip shape");
-            opt.backward_step(&out.loss);
-            let _ = out.loss.double_value(&[]);
-        });
-        if rep > 0 {
-            step.push(ms);
-        }
-    }
+    let step = timed_after_warmup(repeats, || {
+        let out = model.forward(&x, true)?;
+        opt.backward_step(&out.loss);
+        let _ = out.loss.double_value(&[]);
+        Ok(())
+    })?;
     let x = clips(encode_batch);
-    let mut enc = Vec::new();
     let _guard = tch::no_grad_guard();
-    for rep in 0..=repeats {
-        let ms = time_ms(|| {
-            let _ = model.encode(&x).expect("clip shape").sum(Kind::Int64).int64_value(&[]);
-        });
-        if rep > 0 {
-            enc.push(encode_batch as f64 / (ms / 1e3));
-        }
-    }
+    let enc: Vec<f64> = timed_after_warmup(repeats, || {
+        let _ = model.encode(&x)?.sum(Kind::Int64).int64_value(&[]);
+        Ok(())
+    })?
+    .into_iter()
+    .map(|ms| encode_batch as f64 / (ms / 1e3))
+    .collect();
     let fig = |what: &str, batch: i64, median: f64, unit| Figure {
         preset: config.name.clone(),
         what: what.into(),
@@ -163,17 +156,12 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     let k: Vec<usize> = (0..batch as usize).map(|i| 1 + (i * 37) % d.timesteps()).collect();
     let timed = |vs: &nn::VarStore, loss: &dyn Fn() -> Tensor| -> Result<f64> {
         let mut opt = nn::Adam::default().build(vs, 1e-4)?;
-        let mut t = Vec::new();
-        for rep in 0..=repeats {
-            let ms = time_ms(|| {
-                let l = loss().mean(Kind::Float);
-                opt.backward_step(&l);
-                let _ = l.double_value(&[]);
-            });
-            if rep > 0 {
-                t.push(ms);
-            }
-        }
+        let t = timed_after_warmup(repeats, || {
+            let l = loss().mean(Kind::Float);
+            opt.backward_step(&l);
+            let _ = l.double_value(&[]);
+            Ok(())
+        })?;
         Ok(median(t))
     };
     let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0)?;
@@ -199,15 +187,7 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
         policy.steps = steps.min(config.diffusion.timesteps as usize);
         // The full sampler at the paper's sizes takes a minute per action: fewer repeats there.
         let reps = if steps >= 50 { repeats.min(2) } else { repeats };
-        let mut t = Vec::new();
-        for rep in 0..=reps {
-            let ms = time_ms(|| {
-                policy.act(&history, &state, &["bench"]).expect("a decision");
-            });
-            if rep > 0 {
-                t.push(ms);
-            }
-        }
+        let t = timed_after_warmup(reps, || policy.act(&history, &state, &["bench"]).map(drop))?;
         figures.push(fig(format!("per-action latency, {} reverse steps", policy.steps), 1, median(t), "ms", reps));
     }
     Ok(figures)

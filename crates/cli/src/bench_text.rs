@@ -1,6 +1,7 @@
 //! `vpdd bench ingest` and `vpdd bench embed`: throughput of the actionless
 //! video ingestion and of the language encoder.
 
+use crate::bench::{median, timed_after_warmup};
 use anyhow::{ensure, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
@@ -19,11 +20,6 @@ pub struct IngestBench {
     jobs: Vec<usize>,
     #[arg(long, default_value_t = 3)]
     repeats: usize,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 impl IngestBench {
@@ -89,14 +85,7 @@ impl EmbedBench {
         println!("| sentences per call | ms per call | sentences/s |\n|---:|---:|---:|");
         for &n in &self.batch {
             let texts: Vec<&str> = pool.iter().cycle().take(n).copied().collect();
-            let _warm_up = encoder.embed(&texts)?;
-            let runs = (0..self.repeats)
-                .map(|_| {
-                    let t = Instant::now();
-                    encoder.embed(&texts).map(|_| t.elapsed().as_secs_f64())
-                })
-                .collect::<Result<Vec<_>, _>>()?;
-            let secs = median(runs);
+            let secs = median(timed_after_warmup(self.repeats, || Ok(encoder.embed(&texts).map(drop)?))?) / 1e3;
             println!("| {n} | {:.1} | {:.0} |", secs * 1e3, n as f64 / secs);
         }
         Ok(())

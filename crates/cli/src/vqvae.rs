@@ -217,15 +217,13 @@ impl DecodeArgs {
         save_png(&strip, &png)?;
         save_gif(&gif, 10, &gif_path)?;
         if let Some(o) = &original {
-            let mse: f64 = (0..n)
-                .map(|c| {
-                    let a = clip_ending_at(o, frame_bytes, ends[c], f);
-                    let b = &decoded[c * clip_bytes..(c + 1) * clip_bytes];
-                    a.iter().zip(b).map(|(&x, &y)| ((x as f64 - y as f64) / 255.0).powi(2)).sum::<f64>() / a.len() as f64
-                })
-                .sum::<f64>()
-                / n as f64;
-            println!("episode {} {what}: {n} clips, reconstruction PSNR {:.2} dB", self.episode, vpdd_models::vqvae::psnr(mse));
+            // Clips of equal size: the PSNR of them all is the one over their concatenation.
+            let originals: Vec<u8> = (0..n).flat_map(|c| clip_ending_at(o, frame_bytes, ends[c], f)).collect();
+            println!(
+                "episode {} {what}: {n} clips, reconstruction PSNR {:.2} dB",
+                self.episode,
+                vpdd_data::clips::psnr(&originals, &decoded)
+            );
         } else {
             println!("episode {} {what}: {n} clips (no original frames to compare with)", self.episode);
         }

@@ -63,8 +63,30 @@ pub fn load_clip(datasets: &[EpisodeDataset], clip: ClipRef, frames: usize) -> R
     Ok(out)
 }
 
+/// PSNR of two u8 clips of equal length (255 peak); 99 dB when equal.
+pub fn psnr(a: &[u8], b: &[u8]) -> f64 {
+    assert_eq!(a.len(), b.len(), "clips of equal size");
+    let mse = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / a.len().max(1) as f64;
+    if mse == 0.0 {
+        99.0
+    } else {
+        10.0 * (255.0f64 * 255.0 / mse).log10()
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn psnr_matches_its_formula() {
+        let a = vec![0u8; 100];
+        let mut b = a.clone();
+        assert_eq!(psnr(&a, &b), 99.0);
+        b[0] = 10; // mse = 100 / 100 = 1
+        assert!((psnr(&a, &b) - 20.0 * 255f64.log10()).abs() < 1e-9);
+        let c = vec![255u8; 100]; // mse = 255²: 0 dB
+        assert!(psnr(&a, &c).abs() < 1e-9);
+    }
+
     use super::*;
     use crate::episodes::{DatasetSpec, Episode, EpisodeWriter};
 

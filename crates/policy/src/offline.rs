@@ -16,6 +16,7 @@ use crate::policy::Policy;
 use anyhow::{ensure, Result};
 use serde::Serialize;
 use std::path::Path;
+use vpdd_data::clips::psnr;
 use vpdd_data::tokens::clip_ending_at;
 use vpdd_data::visual::{frames_to_images, grid, save_png, upscale};
 use vpdd_data::EpisodeDataset;
@@ -51,17 +52,6 @@ pub struct OfflineReport {
     pub mean: OfflineTask,
     pub sample_steps: usize,
     pub strips: Vec<String>,
-}
-
-/// PSNR of two u8 clips of equal length (255 peak); 99 dB when equal.
-pub fn psnr(a: &[u8], b: &[u8]) -> f64 {
-    assert_eq!(a.len(), b.len(), "clips of equal size");
-    let mse = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / a.len().max(1) as f64;
-    if mse == 0.0 {
-        99.0
-    } else {
-        10.0 * (255.0f64 * 255.0 / mse).log10()
-    }
 }
 
 /// `n` probes spread over the episodes of `episodes` (indices into the
@@ -225,20 +215,4 @@ pub fn markdown(r: &OfflineReport) -> String {
         r.sample_steps
     );
     s
-}
-
-#[cfg(test)]
-mod tests {
-    use super::psnr;
-
-    #[test]
-    fn psnr_matches_its_formula() {
-        let a = vec![0u8; 100];
-        let mut b = a.clone();
-        assert_eq!(psnr(&a, &b), 99.0);
-        b[0] = 10; // mse = 100 / 100 = 1
-        assert!((psnr(&a, &b) - 20.0 * 255f64.log10()).abs() < 1e-9);
-        let c = vec![255u8; 100]; // mse = 255²: 0 dB
-        assert!(psnr(&a, &c).abs() < 1e-9);
-    }
 }
