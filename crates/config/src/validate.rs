@@ -51,6 +51,17 @@ impl Config {
         if self.name.trim().is_empty() {
             return fail("name", "must not be empty");
         }
+        self.validate_data()?;
+        self.validate_actions()?;
+        self.validate_vqvae()?;
+        self.validate_diffusion()?;
+        self.validate_models()?;
+        train("pretrain", &self.pretrain)?;
+        train("finetune", &self.finetune)?;
+        self.validate_eval()
+    }
+
+    fn validate_data(&self) -> Check {
         let d = &self.data;
         if d.tasks.is_empty() {
             return fail("data.tasks", "must name at least one task (or mt10 / mt50)");
@@ -75,15 +86,20 @@ impl Config {
                 );
             }
         }
+        Ok(())
+    }
 
+    fn validate_actions(&self) -> Check {
         let a = &self.actions;
         if a.layout == ActionLayout::Bins {
             at_least("actions.dims", a.dims.into(), 1)?;
             at_least("actions.bins", a.bins.into(), 2)?;
         }
-        at_least("actions.horizon", a.horizon.into(), 1)?;
+        at_least("actions.horizon", a.horizon.into(), 1)
+    }
 
-        let v = &self.vqvae;
+    fn validate_vqvae(&self) -> Check {
+        let (d, v) = (&self.data, &self.vqvae);
         at_least("vqvae.codebook_size", v.codebook_size.into(), 2)?;
         at_least("vqvae.code_dim", v.code_dim.into(), 1)?;
         at_least("vqvae.hidden", v.hidden.into(), 1)?;
@@ -113,7 +129,10 @@ impl Config {
                 ),
             );
         }
+        Ok(())
+    }
 
+    fn validate_diffusion(&self) -> Check {
         let df = &self.diffusion;
         at_least("diffusion.timesteps", df.timesteps.into(), 2)?;
         let [a1, ak] = df.alpha_bar;
@@ -133,7 +152,10 @@ impl Config {
         if df.sample_steps == 0 || df.sample_steps > df.timesteps {
             return fail("diffusion.sample_steps", format!("is {}, must be in 1..={}", df.sample_steps, df.timesteps));
         }
+        Ok(())
+    }
 
+    fn validate_models(&self) -> Check {
         let vm = &self.video_model;
         at_least("video_model.latents", vm.latents.into(), 1)?;
         at_least("video_model.blocks", vm.blocks.into(), 1)?;
@@ -144,10 +166,11 @@ impl Config {
         at_least("action_model.heads", am.heads.into(), 1)?;
         at_least("action_model.inner", am.inner.into(), 1)?;
         divides("action_model.width", am.width, am.heads, "action_model.heads")?;
+        Ok(())
+    }
 
-        train("pretrain", &self.pretrain)?;
-        train("finetune", &self.finetune)?;
-
+    fn validate_eval(&self) -> Check {
+        let df = &self.diffusion;
         let e = &self.eval;
         at_least("eval.episodes_per_task", e.episodes_per_task.into(), 1)?;
         at_least("eval.max_steps", e.max_steps.into(), 1)?;

@@ -7,7 +7,7 @@ use crate::policy::Policy;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use vpdd_data::tokens::clip_ending_at;
 use vpdd_data::visual::{frames_to_images, grid, save_gif, save_mp4, upscale};
@@ -136,16 +136,13 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     let started = Instant::now();
     let c = actor.config();
     let size = c.data.frame_size;
-    let frame_bytes = (size * size * 3) as usize;
-    let f = c.data.clip_frames as usize;
     std::fs::create_dir_all(&opts.out).with_context(|| format!("{}: cannot create", opts.out.display()))?;
     let total = opts.tasks.len() as u64 * opts.episodes as u64;
     let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} episodes {msg} ({elapsed}, eta {eta})")?.progress_chars("=> "));
     let mut envs: Vec<MetaWorld> = Vec::new();
     let (mut results, mut gifs, mut videos) = (Vec::new(), Vec::new(), Vec::new());
-    // Batched decisions, their wall time, and the actions executed.
-    let (mut decisions, mut decision_ms, mut actions) = (0usize, 0.0, 0usize);
+    let mut timing = DecisionTiming::default();
     for task in &opts.tasks {
         let instruction = vpdd_sim::tasks::instruction(task).with_context(|| format!("no instruction for task {task}"))?;
         let spec = EnvSpec { task: task.clone(), camera: c.data.camera.clone(), size, crop: c.data.view_crop, max_steps: opts.max_steps };
@@ -155,94 +152,13 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
             while envs.len() < n {
                 envs.push(MetaWorld::new(spec.clone(), &opts.python, opts.timeout)?);
             }
-            let mut running: Vec<Running> = envs
-                .drain(..n)
-                .enumerate()
-                .map(|(i, env)| {
-                    let seed = vpdd_sim::collect::episode_seed(opts.seed, task, slot + i as u32, 0);
-                    Running {
-                        env,
-                        seed,
-                        frames: Vec::new(),
-                        proprio: Vec::new(),
-                        done: None,
-                        record: (slot as usize + i) < opts.gifs,
-                        imagined: Vec::new(),
-                        queued: Default::default(),
-                        last_imagined: Vec::new(),
-                    }
-                })
-                .collect();
-            in_parallel(&mut running, |r| {
-                r.env.set_spec(spec.clone())?;
-                let first = r.env.reset(r.seed)?;
-                r.proprio = vpdd_sim::proprio_of(&first.state)?;
-                r.frames = first.frame;
-                Ok(())
-            })?;
-            for t in 0..opts.max_steps {
-                let active: Vec<usize> = (0..n).filter(|&i| running[i].done.is_none()).collect();
-                if active.is_empty() {
-                    break;
-                }
-                let chosen: Vec<(usize, Option<Vec<f32>>)> = match actor {
-                    Actor::Policy(policy) => {
-                        // Episodes whose queue of planned actions ran out decide again, in one batch.
-                        let deciding: Vec<usize> = active.iter().copied().filter(|&i| running[i].queued.is_empty()).collect();
-                        if !deciding.is_empty() {
-                            let histories: Vec<Vec<u8>> = deciding
-                                .iter()
-                                .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
-                                .collect();
-                            let proprio: Vec<Vec<f32>> = deciding.iter().map(|&i| running[i].proprio.clone()).collect();
-                            let start = Instant::now();
-                            let plan = policy.act(&histories, &proprio, &vec![instruction; deciding.len()])?;
-                            decision_ms += start.elapsed().as_secs_f64() * 1e3;
-                            decisions += 1;
-                            let execute = (policy.config.eval.execute as usize).max(1);
-                            for (&i, d) in deciding.iter().zip(plan) {
-                                running[i].queued.extend(d.plan.into_iter().take(execute));
-                                if running[i].record {
-                                    running[i].last_imagined = d.imagined;
-                                }
-                            }
-                        }
-                        actions += active.len();
-                        active
-                            .iter()
-                            .map(|&i| {
-                                let r = &mut running[i];
-                                if r.record {
-                                    r.imagined.push(r.last_imagined.clone());
-                                }
-                                (i, Some(r.queued.pop_front().expect("a decision queued actions")))
-                            })
-                            .collect()
-                    }
-                    Actor::Expert(_) => active.iter().map(|&i| (i, None)).collect(),
-                };
-                let steps = step_all(&mut running, &chosen)?;
-                for (i, success) in steps {
-                    let r = &mut running[i];
-                    if success || t + 1 == opts.max_steps {
-                        r.done = Some(EpisodeResult { task: task.clone(), seed: r.seed, success, steps: t + 1 });
-                        bar.inc(1);
-                    }
-                }
-            }
-            for (i, r) in running.iter().enumerate() {
-                if let (true, Actor::Policy(policy)) = (r.record, actor) {
-                    let path = opts.out.join(format!("rollout-{task}-{}.gif", slot as usize + i));
-                    let images = rollout_images(policy, &r.frames, &r.imagined)?;
-                    save_gif(&images, 10, &path)?;
-                    gifs.push(path.file_name().unwrap().to_string_lossy().into_owned());
-                    let mp4 = path.with_extension("mp4");
-                    // A missing or failing ffmpeg costs the videos, not the evaluation.
-                    match save_mp4(&images, 10, &mp4) {
-                        Ok(()) => videos.push(mp4.file_name().unwrap().to_string_lossy().into_owned()),
-                        Err(e) => eprintln!("warning: no mp4 of the rollout: {e}"),
-                    }
-                }
+            let seeds = (slot..slot + n as u32).map(|e| vpdd_sim::collect::episode_seed(opts.seed, task, e, 0));
+            let recorded = |i: usize| (slot as usize + i) < opts.gifs;
+            let mut running =
+                start_episodes(envs.drain(..n).zip(seeds).enumerate().map(|(i, (env, seed))| (env, seed, recorded(i))), &spec)?;
+            run_to_end(actor, &mut running, task, instruction, opts.max_steps, &mut timing, &bar)?;
+            if let Actor::Policy(policy) = actor {
+                save_rollouts(policy, &running, task, slot as usize, &opts.out, &mut gifs, &mut videos)?;
             }
             let successes = running.iter().filter(|r| r.done.as_ref().is_some_and(|d| d.success)).count();
             bar.set_message(format!("{task}: {successes}/{n} in this batch"));
@@ -262,13 +178,13 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
             Actor::Policy(p) => Some(p.steps),
             Actor::Expert(_) => None,
         },
-        ms_per_decision: decision_ms / decisions.max(1) as f64,
-        ms_per_action: decision_ms / actions.max(1) as f64,
+        ms_per_decision: timing.ms / timing.decisions.max(1) as f64,
+        ms_per_action: timing.ms / timing.actions.max(1) as f64,
         execute: match actor {
             Actor::Policy(p) => p.config.eval.execute as usize,
             Actor::Expert(_) => 1,
         },
-        decisions,
+        decisions: timing.decisions,
         wall_s,
         episodes_per_minute: results.len() as f64 / (wall_s / 60.0).max(1e-9),
         episodes: results,
@@ -278,6 +194,140 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     vpdd_data::atomic::write(&opts.out.join("eval.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     vpdd_data::atomic::write(&opts.out.join("eval.md"), markdown(&report).as_bytes())?;
     Ok(report)
+}
+
+/// Episodes reset on their simulators (`(env, seed, recorded)` each), all at once.
+fn start_episodes(episodes: impl Iterator<Item = (MetaWorld, u64, bool)>, spec: &EnvSpec) -> Result<Vec<Running>> {
+    let mut running: Vec<Running> = episodes
+        .map(|(env, seed, record)| Running {
+            env,
+            seed,
+            frames: Vec::new(),
+            proprio: Vec::new(),
+            done: None,
+            record,
+            imagined: Vec::new(),
+            queued: Default::default(),
+            last_imagined: Vec::new(),
+        })
+        .collect();
+    in_parallel(&mut running, |r| {
+        r.env.set_spec(spec.clone())?;
+        let first = r.env.reset(r.seed)?;
+        r.proprio = vpdd_sim::proprio_of(&first.state)?;
+        r.frames = first.frame;
+        Ok(())
+    })?;
+    Ok(running)
+}
+
+/// Steps every episode of `running` until it succeeds or reaches `max_steps`.
+fn run_to_end(
+    actor: &Actor,
+    running: &mut [Running],
+    task: &str,
+    instruction: &str,
+    max_steps: u32,
+    timing: &mut DecisionTiming,
+    bar: &ProgressBar,
+) -> Result<()> {
+    for t in 0..max_steps {
+        let active: Vec<usize> = (0..running.len()).filter(|&i| running[i].done.is_none()).collect();
+        if active.is_empty() {
+            break;
+        }
+        let chosen: Vec<(usize, Option<Vec<f32>>)> = match actor {
+            Actor::Policy(policy) => next_actions(policy, running, &active, instruction, timing)?,
+            Actor::Expert(_) => active.iter().map(|&i| (i, None)).collect(),
+        };
+        for (i, success) in step_all(running, &chosen)? {
+            let r = &mut running[i];
+            if success || t + 1 == max_steps {
+                r.done = Some(EpisodeResult { task: task.to_string(), seed: r.seed, success, steps: t + 1 });
+                bar.inc(1);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Batched decisions, their wall time, and the actions executed.
+#[derive(Default)]
+struct DecisionTiming {
+    decisions: usize,
+    ms: f64,
+    actions: usize,
+}
+
+/// The action each of the `active` episodes executes next: the episodes
+/// whose queue of planned actions ran out decide again, in one batch, and
+/// queue the first `eval.execute` actions of their plan.
+fn next_actions(
+    policy: &Policy,
+    running: &mut [Running],
+    active: &[usize],
+    instruction: &str,
+    timing: &mut DecisionTiming,
+) -> Result<Vec<(usize, Option<Vec<f32>>)>> {
+    let c = &policy.config;
+    let frame_bytes = (c.data.frame_size * c.data.frame_size * 3) as usize;
+    let f = c.data.clip_frames as usize;
+    let deciding: Vec<usize> = active.iter().copied().filter(|&i| running[i].queued.is_empty()).collect();
+    if !deciding.is_empty() {
+        let histories: Vec<Vec<u8>> = deciding
+            .iter()
+            .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
+            .collect();
+        let proprio: Vec<Vec<f32>> = deciding.iter().map(|&i| running[i].proprio.clone()).collect();
+        let start = Instant::now();
+        let plan = policy.act(&histories, &proprio, &vec![instruction; deciding.len()])?;
+        timing.ms += start.elapsed().as_secs_f64() * 1e3;
+        timing.decisions += 1;
+        let execute = (c.eval.execute as usize).max(1);
+        for (&i, d) in deciding.iter().zip(plan) {
+            running[i].queued.extend(d.plan.into_iter().take(execute));
+            if running[i].record {
+                running[i].last_imagined = d.imagined;
+            }
+        }
+    }
+    timing.actions += active.len();
+    Ok(active
+        .iter()
+        .map(|&i| {
+            let r = &mut running[i];
+            if r.record {
+                r.imagined.push(r.last_imagined.clone());
+            }
+            (i, Some(r.queued.pop_front().expect("a decision queued actions")))
+        })
+        .collect())
+}
+
+/// The GIF and MP4 of each recorded episode of a batch that started at
+/// episode `slot` of `task`; their file names are added to `gifs` and `videos`.
+fn save_rollouts(
+    policy: &Policy,
+    running: &[Running],
+    task: &str,
+    slot: usize,
+    out: &Path,
+    gifs: &mut Vec<String>,
+    videos: &mut Vec<String>,
+) -> Result<()> {
+    for (i, r) in running.iter().enumerate().filter(|(_, r)| r.record) {
+        let path = out.join(format!("rollout-{task}-{}.gif", slot + i));
+        let images = rollout_images(policy, &r.frames, &r.imagined)?;
+        save_gif(&images, 10, &path)?;
+        gifs.push(path.file_name().unwrap().to_string_lossy().into_owned());
+        let mp4 = path.with_extension("mp4");
+        // A missing or failing ffmpeg costs the videos, not the evaluation.
+        match save_mp4(&images, 10, &mp4) {
+            Ok(()) => videos.push(mp4.file_name().unwrap().to_string_lossy().into_owned()),
+            Err(e) => eprintln!("warning: no mp4 of the rollout: {e}"),
+        }
+    }
+    Ok(())
 }
 
 /// Runs `f` on every episode at once (the simulators are separate processes).

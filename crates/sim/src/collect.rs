@@ -168,6 +168,56 @@ enum Report {
     Failed(String),
 }
 
+/// One collecting thread: takes (task, demo slot) jobs off `queue` until it
+/// is empty or `stop` is set, runs the expert on its own simulator (up to
+/// `max_attempts` seeds per slot unless failures are kept), and reports each
+/// attempt and kept episode on `tx`; a simulator error ends the thread.
+fn collect_worker(opts: &CollectOptions, queue: &Mutex<VecDeque<(String, u32)>>, stop: &AtomicBool, tx: &mpsc::Sender<Report>) {
+    let mut env: Option<MetaWorld> = None;
+    while !stop.load(Ordering::Relaxed) {
+        let Some((task, slot)) = queue.lock().unwrap().pop_front() else { break };
+        let spec = EnvSpec {
+            task: task.clone(),
+            camera: opts.camera.clone(),
+            size: opts.frame_size,
+            crop: opts.view_crop,
+            max_steps: opts.max_steps,
+        };
+        let ready = match env.as_mut() {
+            Some(e) => e.set_spec(spec),
+            None => MetaWorld::with_env(spec, &opts.python, opts.timeout, opts.sim_env.clone()).map(|e| env = Some(e)),
+        };
+        if let Err(e) = ready {
+            let _ = tx.send(Report::Failed(format!("{task}: {e}")));
+            return;
+        }
+        let env = env.as_mut().expect("env is ready");
+        let attempts = if opts.keep_failures { 1 } else { opts.max_attempts };
+        for attempt in 0..attempts {
+            let seed = episode_seed(opts.seed, &task, slot, attempt);
+            match expert_episode(env, seed, opts.noise, opts.labels) {
+                Ok(mut ep) => {
+                    let steps = (ep.actions.len() / 4) as u64;
+                    let _ = tx.send(Report::Attempt { task: task.clone(), success: ep.success, steps });
+                    if ep.success || opts.keep_failures {
+                        ep.slot = slot;
+                        if opts.actionless {
+                            ep.actions.clear();
+                            ep.proprio.clear();
+                        }
+                        let _ = tx.send(Report::Kept(ep));
+                        break;
+                    }
+                }
+                Err(e) => {
+                    let _ = tx.send(Report::Failed(format!("{task}, demo {slot}, seed {seed}: {e}")));
+                    return;
+                }
+            }
+        }
+    }
+}
+
 /// Collects the demos into `opts.out`, resuming an unfinished collection
 /// there. Returns the per-task summary.
 pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> {
@@ -200,51 +250,7 @@ pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> 
     let mut handles = Vec::new();
     for _ in 0..workers {
         let (queue, stop, tx, opts) = (queue.clone(), stop.clone(), tx.clone(), opts.clone());
-        handles.push(std::thread::spawn(move || {
-            let mut env: Option<MetaWorld> = None;
-            while !stop.load(Ordering::Relaxed) {
-                let Some((task, slot)) = queue.lock().unwrap().pop_front() else { break };
-                let spec = EnvSpec {
-                    task: task.clone(),
-                    camera: opts.camera.clone(),
-                    size: opts.frame_size,
-                    crop: opts.view_crop,
-                    max_steps: opts.max_steps,
-                };
-                let ready = match env.as_mut() {
-                    Some(e) => e.set_spec(spec),
-                    None => MetaWorld::with_env(spec, &opts.python, opts.timeout, opts.sim_env.clone()).map(|e| env = Some(e)),
-                };
-                if let Err(e) = ready {
-                    let _ = tx.send(Report::Failed(format!("{task}: {e}")));
-                    return;
-                }
-                let env = env.as_mut().expect("env is ready");
-                let attempts = if opts.keep_failures { 1 } else { opts.max_attempts };
-                for attempt in 0..attempts {
-                    let seed = episode_seed(opts.seed, &task, slot, attempt);
-                    match expert_episode(env, seed, opts.noise, opts.labels) {
-                        Ok(mut ep) => {
-                            let steps = (ep.actions.len() / 4) as u64;
-                            let _ = tx.send(Report::Attempt { task: task.clone(), success: ep.success, steps });
-                            if ep.success || opts.keep_failures {
-                                ep.slot = slot;
-                                if opts.actionless {
-                                    ep.actions.clear();
-                                    ep.proprio.clear();
-                                }
-                                let _ = tx.send(Report::Kept(ep));
-                                break;
-                            }
-                        }
-                        Err(e) => {
-                            let _ = tx.send(Report::Failed(format!("{task}, demo {slot}, seed {seed}: {e}")));
-                            return;
-                        }
-                    }
-                }
-            }
-        }));
+        handles.push(std::thread::spawn(move || collect_worker(&opts, &queue, &stop, &tx)));
     }
     drop(tx);
 

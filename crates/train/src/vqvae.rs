@@ -95,6 +95,70 @@ fn evaluate(
     Ok((sum / picked.len() as f64, used.iter().filter(|&&u| u).count() as f64 / used.len() as f64))
 }
 
+/// Where training in `opts.out` resumes: nowhere for a new folder; the
+/// checkpoint's step when `--resume` is given and it was made from `inputs`
+/// with this architecture; an error otherwise.
+fn resume_point(opts: &VqVaeTrain, inputs: &serde_json::Value) -> Result<Option<ResumePoint>> {
+    let c = &opts.config;
+    if meta_path(&opts.out).exists() {
+        if !opts.resume {
+            bail!("{} already holds a VQ-VAE checkpoint; pass --resume to continue it or choose another --out", opts.out.display());
+        }
+        let text = std::fs::read_to_string(meta_path(&opts.out))?;
+        let meta: VqVaeCheckpoint = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a VQ-VAE checkpoint description", meta_path(&opts.out).display()))?;
+        if !same_architecture(&meta.vqvae, &c.vqvae)
+            || meta.data.frame_size != c.data.frame_size
+            || meta.data.clip_frames != c.data.clip_frames
+        {
+            bail!(
+                "the checkpoint in {} was made with another [vqvae] / frame size config; it cannot be resumed with this one",
+                opts.out.display()
+            );
+        }
+        if &meta.inputs != inputs {
+            bail!(
+                "the checkpoint in {} was trained on other clips or settings ({}); it cannot be resumed with these ({inputs})",
+                opts.out.display(),
+                meta.inputs
+            );
+        }
+        return Ok(Some(ResumePoint { step: meta.step, sampler: None }));
+    }
+    Ok(None)
+}
+
+/// The stage loop of the VQ-VAE: Adam at a constant rate, no clipping or
+/// weight EMA (the codebook's own EMA is in the model), `vqvae.json` as the record.
+fn loop_spec(c: &Config, checkpoint_every: u64, inputs: serde_json::Value) -> LoopSpec {
+    let (data, vqvae) = (c.data.clone(), c.vqvae.clone());
+    LoopSpec {
+        name: "vqvae".into(),
+        settings: TrainConfig {
+            batch_size: c.vqvae.batch_size,
+            lr: c.vqvae.lr,
+            steps: c.vqvae.steps,
+            ema: 0.0,
+            grad_clip: 0.0,
+            checkpoint_every,
+            lr_schedule: Default::default(),
+            warmup_steps: 0,
+            demos_per_task: None,
+        },
+        model_file: WEIGHTS_FILE,
+        ema: false,
+        sampler: None,
+        record: StageRecordFile {
+            file: META_FILE,
+            write: Box::new(move |step, _| {
+                let meta = VqVaeCheckpoint { step, data: data.clone(), vqvae: vqvae.clone(), inputs: inputs.clone() };
+                Ok(serde_json::to_string_pretty(&meta)?.into_bytes())
+            }),
+        },
+        curves: (format!("VQ-VAE `{}`", c.name), vec!["loss", "psnr", "held_out_psnr", "held_out_codes_used"], vec!["loss"]),
+    }
+}
+
 pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     let c = &opts.config;
     // Matrix products in the config's precision; weights and optimizer stay f32.
@@ -119,60 +183,9 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     tch::manual_seed(c.seed as i64);
     let mut model = VqVae::new(&vs.root(), c);
     let inputs = vqvae_inputs(c, &opts.datasets, opts.held_out)?;
-    let mut resume = None;
-    if meta_path(&opts.out).exists() {
-        if !opts.resume {
-            bail!("{} already holds a VQ-VAE checkpoint; pass --resume to continue it or choose another --out", opts.out.display());
-        }
-        let text = std::fs::read_to_string(meta_path(&opts.out))?;
-        let meta: VqVaeCheckpoint = serde_json::from_str(&text)
-            .with_context(|| format!("{}: not a VQ-VAE checkpoint description", meta_path(&opts.out).display()))?;
-        if !same_architecture(&meta.vqvae, &c.vqvae)
-            || meta.data.frame_size != c.data.frame_size
-            || meta.data.clip_frames != c.data.clip_frames
-        {
-            bail!(
-                "the checkpoint in {} was made with another [vqvae] / frame size config; it cannot be resumed with this one",
-                opts.out.display()
-            );
-        }
-        if meta.inputs != inputs {
-            bail!(
-                "the checkpoint in {} was trained on other clips or settings ({}); it cannot be resumed with these ({inputs})",
-                opts.out.display(),
-                meta.inputs
-            );
-        }
-        resume = Some(ResumePoint { step: meta.step, sampler: None });
-    }
+    let resume = resume_point(opts, &inputs)?;
     let total = c.vqvae.steps;
-    let (data, vqvae) = (c.data.clone(), c.vqvae.clone());
-    let spec = LoopSpec {
-        name: "vqvae".into(),
-        // Adam at a constant rate, no clipping; the codebook's own EMA is in the model.
-        settings: TrainConfig {
-            batch_size: c.vqvae.batch_size,
-            lr: c.vqvae.lr,
-            steps: total,
-            ema: 0.0,
-            grad_clip: 0.0,
-            checkpoint_every: opts.checkpoint_every,
-            lr_schedule: Default::default(),
-            warmup_steps: 0,
-            demos_per_task: None,
-        },
-        model_file: WEIGHTS_FILE,
-        ema: false,
-        sampler: None,
-        record: StageRecordFile {
-            file: META_FILE,
-            write: Box::new(move |step, _| {
-                let meta = VqVaeCheckpoint { step, data: data.clone(), vqvae: vqvae.clone(), inputs: inputs.clone() };
-                Ok(serde_json::to_string_pretty(&meta)?.into_bytes())
-            }),
-        },
-        curves: (format!("VQ-VAE `{}`", c.name), vec!["loss", "psnr", "held_out_psnr", "held_out_codes_used"], vec!["loss"]),
-    };
+    let spec = loop_spec(c, opts.checkpoint_every, inputs);
     let mut t = StageTrainer::open(spec, &mut vs, &opts.out, resume, opts.progress)?;
     let b = c.vqvae.batch_size as i64;
     let mut last = None;
