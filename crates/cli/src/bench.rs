@@ -35,12 +35,6 @@ pub struct DiffusionBench {
 }
 
 /// `batch` sequences of `layout` with uniformly random codes and action bins.
-fn random_tokens(vocab: &Vocab, layout: &SeqLayout, batch: i64) -> Tensor {
-    let video = Tensor::randint(vocab.video as i64, [batch, layout.video as i64], (Kind::Int64, Device::Cpu));
-    let action = Tensor::randint(vocab.action as i64, [batch, layout.action as i64], (Kind::Int64, Device::Cpu)) + vocab.video as i64;
-    Tensor::cat(&[video, action], 1)
-}
-
 pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -73,7 +67,7 @@ impl DiffusionBench {
         let d = Diffusion::from_config(Vocab::new(self.codes, self.bins), &dcfg);
         let layout = SeqLayout::new(self.video_tokens, self.action_tokens);
         let b = self.batch as i64;
-        let x0 = random_tokens(&d.vocab, &layout, b);
+        let x0 = vpdd_diffusion::self_check::random_tokens(&d.vocab, &layout, b);
         let video_logits = Tensor::randn([b, self.video_tokens as i64, self.codes as i64], (Kind::Float, Device::Cpu));
         let action_logits = Tensor::randn([b, self.action_tokens as i64, self.bins as i64], (Kind::Float, Device::Cpu));
         let mask = layout.positions(true, true, Device::Cpu);
@@ -125,26 +119,15 @@ impl DiffusionBench {
     }
 }
 
-/// The diffusion core at the config's real sizes: a sampler driven by an
-/// oracle must give back the data exactly, and the VLB of the oracle is 0.
+/// The diffusion core's self-check ([`vpdd_diffusion::self_check`]), reported as a stage line.
 pub fn diffusion_self_check(config: &Config) -> Result<()> {
-    let vocab = config.vocab();
-    let d = Diffusion::from_config(vocab, &config.diffusion);
-    let layout = SeqLayout::new(config.tokens_per_clip() as usize, config.action_tokens() as usize);
-    tch::manual_seed(config.seed as i64);
-    let x0 = random_tokens(&vocab, &layout, 2);
     let start = Instant::now();
-    let steps = config.diffusion.sample_steps as usize;
-    let got = d.sample(&layout, 2, steps, config.diffusion.truncation, Device::Cpu, |_, _| d.log_onehot(&x0, Kind::Float));
-    ensure!(got.equal(&x0), "diffusion self-check failed: the oracle sampler did not reproduce its data");
-    let k: Vec<usize> = vec![1, d.timesteps()];
-    let x_k = d.q_sample(&x0, &k);
-    let vlb = d.vlb_loss(&d.log_onehot(&x0, Kind::Float), &x0, &x_k, &k, &layout.positions(true, true, Device::Cpu));
-    ensure!(vlb.abs().max().double_value(&[]) < 1e-4, "diffusion self-check failed: VLB of the true x0 is not 0");
+    let c = vpdd_diffusion::self_check::self_check(config).map_err(anyhow::Error::msg)?;
     eprintln!(
-        "  stage diffusion core         ok: {} positions × {} classes, oracle sampling in {steps} steps reproduced the data ({:.2} s)",
-        layout.len(),
-        vocab.size(),
+        "  stage diffusion core         ok: {} positions × {} classes, oracle sampling in {} steps reproduced the data ({:.2} s)",
+        c.positions,
+        c.classes,
+        c.steps,
         start.elapsed().as_secs_f64()
     );
     Ok(())

@@ -20,6 +20,7 @@ mod posterior;
 mod process;
 mod sampler;
 mod schedule;
+pub mod self_check;
 
 pub use layout::SeqLayout;
 pub use loss::TimestepSampler;
