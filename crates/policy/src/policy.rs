@@ -194,6 +194,10 @@ pub fn meta_world_proprio_dims(config: &Config) -> i64 {
     }
 }
 
+/// The width of a random policy's instruction embeddings: fixed vectors, one
+/// per instruction, that only have to differ, so a small width does.
+const RANDOM_INSTRUCTION_DIM: i64 = 8;
+
 impl Policy {
     /// A policy of randomly initialised networks at `config`'s sizes, with
     /// uniform action bins over [-1, 1] and a fixed embedding for each of
@@ -215,7 +219,7 @@ impl Policy {
             hash: "random".into(),
             weights: "(random)".into(),
         };
-        let dim = 8;
+        let dim = RANDOM_INSTRUCTION_DIM;
         let codebook = vqvae.model.codebook.embeddings.detach();
         let video_vs = nn::VarStore::new(dev);
         let video = VideoDenoiser::new(&video_vs.root(), config, &codebook, dim);

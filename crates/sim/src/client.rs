@@ -159,7 +159,6 @@ pub struct Step {
     pub action: Vec<f32>,
     /// On an expert step, the expert's action before the noise (clipped); else empty.
     pub expert_action: Vec<f32>,
-    pub reward: f64,
     pub success: bool,
     pub truncated: bool,
 }
@@ -244,7 +243,6 @@ impl MetaWorld {
             state: floats("obs"),
             action: floats("action").into_iter().map(|x| x as f32).collect(),
             expert_action: floats("expert_action").into_iter().map(|x| x as f32).collect(),
-            reward: h["reward"].as_f64().unwrap_or(0.0),
             success: h["success"].as_bool().unwrap_or(false),
             truncated: h["truncated"].as_bool().unwrap_or(false),
         })
