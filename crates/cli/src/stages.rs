@@ -319,27 +319,9 @@ impl PredictArgs {
         let ep = ds.episode(self.episode)?;
         let instruction = self.instruction.clone().unwrap_or_else(|| ep.record.instruction.clone());
         let policy = self.policy.load(&[&instruction])?;
-        let c = &policy.config;
-        let size = c.data.frame_size;
-        let (fb, f) = ((size * size * 3) as usize, c.data.clip_frames as usize);
-        let n = ep.frames.len() / fb;
-        anyhow::ensure!(self.step < n, "--step {} is past the episode's {n} frames", self.step);
-        let history = vpdd_data::tokens::clip_ending_at(&ep.frames, fb, self.step, f);
-        let real = vpdd_data::tokens::clip_ending_at(&ep.frames, fb, (self.step + c.data.future_gap as usize).min(n - 1), f);
-        let dev = policy.vqvae.vs.device();
-        let codes = vpdd_models::vqvae::encode_clips(&policy.vqvae, &history)?;
-        let codes = tch::Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).unsqueeze(0).to_device(dev);
-        let language = policy.instructions.batch(&[&instruction], dev)?;
-        let future = tch::no_grad(|| vpdd_policy::predict_future(&policy.video, c, &codes, &language, policy.steps));
-        let future: Vec<u16> =
-            Vec::<i64>::try_from(future.flatten(0, -1).to_device(tch::Device::Cpu))?.into_iter().map(|c| c as u16).collect();
-        let predicted = vpdd_models::vqvae::decode_codes(&policy.vqvae, &future)?;
-        use vpdd_data::visual::{frames_to_images, grid, save_gif, upscale};
-        let (h, p, r) = (frames_to_images(&history, size), frames_to_images(&predicted, size), frames_to_images(&real, size));
-        let mut images: Vec<_> = h.iter().map(|x| upscale(&grid(&[x.clone(), x.clone()], 2), 3)).collect();
-        images.extend(p.iter().zip(&r).map(|(p, r)| upscale(&grid(&[p.clone(), r.clone()], 2), 3)));
         let path = self.out.with_extension("gif");
-        save_gif(&images, 4, &path)?;
+        vpdd_policy::predict::save_prediction_gif(&policy, &ep.frames, self.step, &instruction, &path)?;
+        let c = &policy.config;
         println!(
             "\"{instruction}\": history ending at step {}, future {} steps later; wrote {} (predicted | real)",
             self.step,

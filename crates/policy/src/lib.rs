@@ -1,9 +1,11 @@
 //! The policy side of the pipeline: the closed-loop VPDD policy
-//! ([`policy`]), its evaluation in Meta-World ([`eval`]) and video prediction.
+//! ([`policy`]), its evaluation in Meta-World ([`eval`]) and on held-out demos
+//! ([`offline`]), and video prediction ([`predict`]).
 
 pub mod eval;
 pub mod offline;
 pub mod policy;
+pub mod predict;
 
 pub use eval::{evaluate, Actor, EvalOptions, EvalReport};
 pub use policy::{predict_future, Decision, Policy};
