@@ -3,11 +3,9 @@
 use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;
-use vpdd_data::tokens::{clip_ending_at, TokenDataset};
-use vpdd_data::visual::{frames_to_images, grid, save_gif, save_png, upscale};
-use vpdd_data::EpisodeDataset;
 use vpdd_models::vqvae::device;
-use vpdd_models::vqvae::{decode_codes, encode_clips, load_vqvae};
+use vpdd_models::vqvae::load_vqvae;
+use vpdd_train::decode::{codes_of_episode, codes_of_token_episode, save_reconstruction};
 use vpdd_train::encode::{encode_dataset, EncodeOptions};
 use vpdd_train::vqvae::{train_vqvae, VqVaeTrain};
 
@@ -150,88 +148,21 @@ pub struct DecodeArgs {
 impl DecodeArgs {
     pub fn run(self) -> Result<()> {
         let vqvae = load_vqvae(&self.checkpoint, tch::Device::cuda_if_available())?;
-        let d = &vqvae.config.data;
-        let (size, f) = (d.frame_size, d.clip_frames as usize);
-        let frame_bytes = (size * size * 3) as usize;
-        // (codes of every clip, the episode's frames when known, where each clip ends)
-        let (codes, original, ends, what) = match (&self.tokens, &self.data) {
-            (Some(dir), None) => {
-                let ds = TokenDataset::open(dir)?;
-                ds.require_vqvae(&vqvae.hash, &vqvae.weights)?;
-                let ep = ds.episode(self.episode)?;
-                let ends: Vec<usize> = ds.meta.layout.clip_ends(usize::MAX).take(ep.record.clips as usize).collect();
-                let src = EpisodeDataset::open(std::path::Path::new(&ds.meta.source)).ok();
-                let original = src
-                    .filter(|s| vpdd_train::encode::source_hash(&s.dir).ok().as_deref() == Some(ds.meta.source_hash.as_str()))
-                    .and_then(|s| s.episode(ep.record.source_episode as usize).ok().map(|e| e.frames))
-                    // A shifted copy is shown beside its source's frames moved the same way.
-                    .map(|frames| match ep.record.shift {
-                        Some([dx, dy]) => vpdd_data::clips::shift_frames(&frames, size as usize, dx, dy),
-                        None => frames,
-                    });
-                let copy = ep
-                    .record
-                    .shift
-                    .map_or(String::new(), |[dx, dy]| format!(", shifted copy ({dx}, {dy}) of demo {}", ep.record.source_episode));
-                let what = format!("{} \"{}\"{copy}", ep.record.task, ep.record.instruction);
-                (ep.video, original, ends, what)
-            }
-            (None, Some(dir)) => {
-                let ds = EpisodeDataset::open(dir)?;
-                let ep = ds.episode(self.episode)?;
-                let ends: Vec<usize> = (0..ep.frames.len() / frame_bytes).collect();
-                let clips: Vec<u8> = ends.iter().flat_map(|&e| clip_ending_at(&ep.frames, frame_bytes, e, f)).collect();
-                let codes = clips.chunks(64 * f * frame_bytes).map(|c| encode_clips(&vqvae, c)).collect::<Result<Vec<_>>>()?.concat();
-                let what = format!("{} \"{}\"", ep.record.task, ep.record.instruction);
-                (codes, Some(ep.frames), ends, what)
-            }
+        let e = match (&self.tokens, &self.data) {
+            (Some(dir), None) => codes_of_token_episode(&vqvae, dir, self.episode)?,
+            (None, Some(dir)) => codes_of_episode(&vqvae, dir, self.episode)?,
             _ => anyhow::bail!("give --tokens DIR (a token dataset) or --data DIR (an episode dataset)"),
         };
-        let decoded = decode_codes(&vqvae, &codes)?;
-        let clip_bytes = f * frame_bytes;
-        let n = decoded.len() / clip_bytes;
-        let clip_images = |c: usize| frames_to_images(&decoded[c * clip_bytes..(c + 1) * clip_bytes], size);
-        let original_clip = |c: usize| original.as_ref().map(|o| frames_to_images(&clip_ending_at(o, frame_bytes, ends[c], f), size));
-        // Strip: one row per chosen clip, its original frames then the decoded ones.
-        let k = self.clips.clamp(1, n);
-        let shown: Vec<usize> = (0..k).map(|i| if k == 1 { 0 } else { i * (n - 1) / (k - 1) }).collect();
-        let mut cells = Vec::new();
-        for &c in &shown {
-            cells.extend(original_clip(c).unwrap_or_default());
-            cells.extend(clip_images(c));
-        }
-        let cols = if original.is_some() { 2 * f } else { f };
-        let strip = upscale(&grid(&cells, cols), self.scale);
-        // GIF: the last frame of each clip, i.e. the episode as the tokens see it.
-        let gif: Vec<_> = (0..n)
-            .map(|c| {
-                let dec = clip_images(c).pop().expect("a frame");
-                let img = match original_clip(c) {
-                    Some(mut o) => grid(&[o.pop().expect("a frame"), dec], 2),
-                    None => dec,
-                };
-                upscale(&img, self.scale)
-            })
-            .collect();
-        let (png, gif_path) = (self.out.with_extension("png"), self.out.with_extension("gif"));
-        save_png(&strip, &png)?;
-        save_gif(&gif, 10, &gif_path)?;
-        if let Some(o) = &original {
-            // Clips of equal size: the PSNR of them all is the one over their concatenation.
-            let originals: Vec<u8> = (0..n).flat_map(|c| clip_ending_at(o, frame_bytes, ends[c], f)).collect();
-            println!(
-                "episode {} {what}: {n} clips, reconstruction PSNR {:.2} dB",
-                self.episode,
-                vpdd_data::clips::psnr(&originals, &decoded)
-            );
-        } else {
-            println!("episode {} {what}: {n} clips (no original frames to compare with)", self.episode);
+        let r = save_reconstruction(&vqvae, &e, self.clips, self.scale, &self.out)?;
+        match r.psnr {
+            Some(psnr) => println!("episode {} {}: {} clips, reconstruction PSNR {psnr:.2} dB", self.episode, e.what, r.clips),
+            None => println!("episode {} {}: {} clips (no original frames to compare with)", self.episode, e.what, r.clips),
         }
         println!(
             "wrote {} (rows: clips; {}) and {}",
-            png.display(),
-            if original.is_some() { "original | decoded" } else { "decoded" },
-            gif_path.display()
+            r.png.display(),
+            if e.original.is_some() { "original | decoded" } else { "decoded" },
+            r.gif.display()
         );
         Ok(())
     }

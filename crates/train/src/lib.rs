@@ -5,6 +5,7 @@ pub mod adam;
 pub mod batches;
 pub mod commit;
 pub mod curves;
+pub mod decode;
 pub mod encode;
 pub mod finetune;
 pub mod pretrain;

@@ -221,6 +221,26 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
     std::fs::remove_dir_all(&foreign.source).unwrap();
     std::fs::remove_dir_all(shifted).unwrap();
 
+    // The reconstruction view: from the tokens (beside their source's frames)
+    // and from the frames themselves, the same codes and the same PSNR, which
+    // is the PSNR of the decoded clips against the clips they were cut from.
+    use vpdd_train::decode::{codes_of_episode, codes_of_token_episode, save_reconstruction};
+    let from_tokens = codes_of_token_episode(&vq, &tokens, 1).unwrap();
+    let from_frames = codes_of_episode(&vq, &data, 1).unwrap();
+    assert_eq!(from_tokens.codes, from_frames.codes);
+    assert_eq!(from_tokens.original.as_ref(), Some(&source.episode(1).unwrap().frames), "the source frames are found");
+    let view = tmp("enc-view");
+    std::fs::create_dir_all(&view).unwrap();
+    let r = save_reconstruction(&vq, &from_tokens, 4, 2, &view.join("episode1")).unwrap();
+    assert!(r.png.is_file() && r.gif.is_file());
+    let frames = source.episode(1).unwrap().frames;
+    let originals: Vec<u8> = (0..13).flat_map(|c| clip_ending_at(&frames, frame_bytes, c, 4)).collect();
+    let expected = vpdd_data::clips::psnr(&originals, &decode_codes(&vq, &from_tokens.codes).unwrap());
+    assert_eq!(r.clips, 13);
+    assert_eq!(r.psnr, Some(expected));
+    assert_eq!(save_reconstruction(&vq, &from_frames, 4, 2, &view.join("frames")).unwrap().psnr, Some(expected));
+    std::fs::remove_dir_all(view).unwrap();
+
     // Another checkpoint: its hash differs, and the old tokens are refused by name.
     train.resume = true;
     train.config = config(30);
