@@ -53,9 +53,10 @@ pub struct VqVaeBench {
     /// Presets (or config files) to measure.
     #[arg(long, value_delimiter = ',', default_value = "tiny,paper")]
     presets: Vec<String>,
-    /// Training batch of the paper preset (tiny uses its config's batch).
-    #[arg(long, default_value_t = 1)]
-    paper_batch: i64,
+    /// Training batches that replace a config's own, as NAME=BATCH by the
+    /// config's name (the paper's batch does not fit a CPU's time).
+    #[arg(long, value_delimiter = ',', default_value = "paper=1", value_parser = parse_batch)]
+    batch: Vec<(String, i64)>,
     /// Clips per encoder call.
     #[arg(long, default_value_t = 16)]
     encode_batch: i64,
@@ -113,7 +114,7 @@ impl VqVaeBench {
         let mut figures = Vec::new();
         for p in &self.presets {
             let config = crate::commands::load_config(p)?;
-            let batch = if config.name == "paper" { self.paper_batch } else { config.vqvae.batch_size as i64 };
+            let batch = batch_of(&self.batch, &config, config.vqvae.batch_size);
             for config in in_each_precision(&config, &self.precisions) {
                 figures.extend(bench_vqvae(&config, batch, self.encode_batch, self.repeats, threads)?);
             }
@@ -152,6 +153,10 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
         language: lang.shallow_clone(),
         actions: Some(bins.shallow_clone()),
         proprio: (proprio_dims > 0).then(|| Tensor::randn([batch, proprio_dims], (Kind::Float, dev))),
+        frame: action.takes_frames().then(|| {
+            let s = config.data.frame_size as i64;
+            Tensor::rand([batch, 3, s, s], (Kind::Float, dev))
+        }),
     };
     let k: Vec<usize> = (0..batch as usize).map(|i| 1 + (i * 37) % d.timesteps()).collect();
     let timed = |vs: &nn::VarStore, loss: &dyn Fn() -> Tensor| -> Result<f64> {
@@ -198,9 +203,10 @@ pub struct DenoiserBench {
     /// Presets (or config files) to measure.
     #[arg(long, value_delimiter = ',', default_value = "tiny,paper")]
     presets: Vec<String>,
-    /// Training batch of the paper preset (tiny uses its config's pre-training batch).
-    #[arg(long, default_value_t = 1)]
-    paper_batch: i64,
+    /// Training batches that replace a config's pre-training batch, as
+    /// NAME=BATCH by the config's name.
+    #[arg(long, value_delimiter = ',', default_value = "paper=1", value_parser = parse_batch)]
+    batch: Vec<(String, i64)>,
     /// Reverse steps at which the per-action latency is measured (K is capped at the config's).
     #[arg(long, value_delimiter = ',', default_value = "100,10")]
     latency_steps: Vec<usize>,
@@ -213,6 +219,20 @@ pub struct DenoiserBench {
     json: Option<std::path::PathBuf>,
 }
 
+/// `NAME=BATCH`, a training batch for the config named NAME.
+fn parse_batch(s: &str) -> Result<(String, i64), String> {
+    let (name, batch) = s.split_once('=').ok_or_else(|| format!("`{s}` is not NAME=BATCH"))?;
+    match batch.parse::<i64>() {
+        Ok(b) if b >= 1 => Ok((name.to_string(), b)),
+        _ => Err(format!("`{batch}` in `{s}` is not a batch of at least 1")),
+    }
+}
+
+/// The batch `overrides` give `config`, else its own `batch`.
+fn batch_of(overrides: &[(String, i64)], config: &Config, batch: u32) -> i64 {
+    overrides.iter().find(|(name, _)| *name == config.name).map_or(batch as i64, |o| o.1)
+}
+
 fn parse_precision(s: &str) -> Result<Precision, String> {
     serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("`{s}` is not a precision (f32 or bf16)"))
 }
@@ -222,7 +242,7 @@ impl DenoiserBench {
         let mut figures = Vec::new();
         for p in &self.presets {
             let config = crate::commands::load_config(p)?;
-            let batch = if config.name == "paper" { self.paper_batch } else { config.pretrain.batch_size as i64 };
+            let batch = batch_of(&self.batch, &config, config.pretrain.batch_size);
             for config in in_each_precision(&config, &self.precisions) {
                 figures.extend(bench_denoisers(&config, batch, self.repeats, &self.latency_steps, threads)?);
             }
@@ -240,6 +260,10 @@ pub struct SuiteBench {
     /// Presets (or config files) to measure.
     #[arg(long, value_delimiter = ',', default_value = "tiny,paper")]
     presets: Vec<String>,
+    /// Training batches that replace a config's own (VQ-VAE and pre-training
+    /// alike), as NAME=BATCH by the config's name.
+    #[arg(long, value_delimiter = ',', default_value = "paper=1", value_parser = parse_batch)]
+    batch: Vec<(String, i64)>,
     #[arg(long, default_value_t = 3)]
     repeats: usize,
     /// Where the figures go as JSON.
@@ -252,9 +276,8 @@ impl SuiteBench {
         let mut figures = Vec::new();
         for p in &self.presets {
             let config = crate::commands::load_config(p)?;
-            let paper = config.name == "paper";
-            let vq_batch = if paper { 1 } else { config.vqvae.batch_size as i64 };
-            let batch = if paper { 1 } else { config.pretrain.batch_size as i64 };
+            let vq_batch = batch_of(&self.batch, &config, config.vqvae.batch_size);
+            let batch = batch_of(&self.batch, &config, config.pretrain.batch_size);
             for config in in_each_precision(&config, &[Precision::F32, Precision::Bf16]) {
                 figures.extend(bench_vqvae(&config, vq_batch, 16, self.repeats, threads)?);
                 figures.extend(bench_denoisers(&config, batch, self.repeats, &[config.diffusion.timesteps as usize, 10], threads)?);

@@ -113,6 +113,10 @@ fn is_false(b: &bool) -> bool {
     !*b
 }
 
+fn is_zero(n: &u32) -> bool {
+    *n == 0
+}
+
 fn whole_view() -> f64 {
     1.0
 }
@@ -213,6 +217,12 @@ pub struct ActionModelConfig {
     /// Needs demos collected with proprioception.
     #[serde(default, skip_serializing_if = "is_false")]
     pub proprio: bool,
+    /// Beyond the paper: p_θ2 also sees the decision's current frame at full
+    /// resolution, through a small CNN whose spatial softmax gives this many
+    /// keypoints (0: off). The video tokens place a goal only to their 4×4-px
+    /// cell; the keypoints' expected coordinates are sub-pixel.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub frame_keypoints: u32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -166,6 +166,9 @@ impl Config {
         at_least("action_model.heads", am.heads.into(), 1)?;
         at_least("action_model.inner", am.inner.into(), 1)?;
         divides("action_model.width", am.width, am.heads, "action_model.heads")?;
+        if am.frame_keypoints > 256 {
+            return fail("action_model.frame_keypoints", format!("is {}, must be at most 256 (0: off)", am.frame_keypoints));
+        }
         Ok(())
     }
 

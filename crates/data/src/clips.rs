@@ -67,10 +67,16 @@ pub fn load_clip(datasets: &[EpisodeDataset], clip: ClipRef, frames: usize) -> R
 pub fn psnr(a: &[u8], b: &[u8]) -> f64 {
     assert_eq!(a.len(), b.len(), "clips of equal size");
     let mse = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum::<f64>() / a.len().max(1) as f64;
-    if mse == 0.0 {
+    psnr_of_mse(mse, 255.0)
+}
+
+/// PSNR of a mean squared error `mse` on values whose range is `peak`
+/// wide; 99 dB for no error.
+pub fn psnr_of_mse(mse: f64, peak: f64) -> f64 {
+    if mse <= 0.0 {
         99.0
     } else {
-        10.0 * (255.0f64 * 255.0 / mse).log10()
+        10.0 * (peak * peak / mse).log10()
     }
 }
 
@@ -85,6 +91,9 @@ mod tests {
         assert!((psnr(&a, &b) - 20.0 * 255f64.log10()).abs() < 1e-9);
         let c = vec![255u8; 100]; // mse = 255²: 0 dB
         assert!(psnr(&a, &c).abs() < 1e-9);
+        // On a unit range (the VQ-VAE's clips in [-0.5, 0.5]): 10·log10(1/mse).
+        assert!((psnr_of_mse(0.01, 1.0) - 20.0).abs() < 1e-9);
+        assert_eq!(psnr_of_mse(0.0, 1.0), 99.0);
     }
 
     use super::*;

@@ -5,9 +5,11 @@
 //! `history_input` (beyond the paper) each z position also gets the history
 //! clip's code vector at that place. With proprioception (beyond the paper)
 //! the robot's own state, standardised by the demos' statistics, is embedded
-//! and added to the language token.
+//! and added to the language token; with `frame_keypoints` (beyond the paper)
+//! so are the current frame's keypoints ([`crate::frame`]).
 
 use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
+use crate::frame::FrameEncoder;
 use crate::layers::{linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
 use crate::perceiver::VideoPrediction;
 use anyhow::{bail, Context, Result};
@@ -50,6 +52,8 @@ pub struct ActionDenoiser {
     history: Option<Linear>,
     /// With proprioception: its embedding, added to the language token.
     proprio: Option<ProprioEmbedding>,
+    /// With `frame_keypoints`: the current frame's encoder, added to the language token.
+    frame: Option<FrameEncoder>,
     action: nn::Embedding,
     position: Tensor,
     blocks: Vec<Block>,
@@ -80,6 +84,7 @@ impl ActionDenoiser {
             video: linear(vs / "video", video_width, w),
             history: m.history_input.then(|| linear(vs / "history", code_dim, w)),
             proprio: (proprio_dims > 0).then(|| ProprioEmbedding::new(vs / "proprio", proprio_dims, w)),
+            frame: (m.frame_keypoints > 0).then(|| FrameEncoder::new(vs / "frame", m.frame_keypoints as i64, w)),
             // J* bins and [MASK].
             action: nn::embedding(vs / "action", bins + 1, w, Default::default()),
             position: vs.var("position", &[2 + video_tokens + steps * dims, w], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
@@ -99,6 +104,11 @@ impl ActionDenoiser {
         self.proprio.as_ref().map_or(0, |p| p.mean.size()[0])
     }
 
+    /// Whether it takes the decision's current frame.
+    pub fn takes_frames(&self) -> bool {
+        self.frame.is_some()
+    }
+
     /// Sets the standardisation of the proprioception (`[P]` mean and std,
     /// std floored so that a constant value does not divide by zero).
     pub fn set_proprio_stats(&self, mean: &Tensor, std: &Tensor) {
@@ -113,8 +123,17 @@ impl ActionDenoiser {
     /// (unified ids: bins J.., [MASK]) at steps `k` `[B]`, given p_θ1's
     /// output on the same noisy sequence (z `[B, L, W1]` and the history's
     /// code vectors), the instruction embeddings `[B, D_l]` and, for a model
-    /// with proprioception, the robot's state `[B, P]`.
-    pub fn forward(&self, video: &VideoPrediction, x_k: &Tensor, k: &Tensor, language: &Tensor, proprio: Option<&Tensor>) -> Tensor {
+    /// with proprioception, the robot's state `[B, P]`, and for a model with
+    /// `frame_keypoints`, the current frame `[B, 3, S, S]` in [0, 1].
+    pub fn forward(
+        &self,
+        video: &VideoPrediction,
+        x_k: &Tensor,
+        k: &Tensor,
+        language: &Tensor,
+        proprio: Option<&Tensor>,
+        frame: Option<&Tensor>,
+    ) -> Tensor {
         let z = &video.hidden;
         let b = x_k.size()[0];
         let a = self.steps * self.dims;
@@ -131,6 +150,12 @@ impl ActionDenoiser {
             (None, None) => {}
             (Some(_), None) => panic!("p_θ2 was built with proprioception and is called without it"),
             (None, Some(_)) => panic!("p_θ2 was built without proprioception and is called with it"),
+        }
+        match (&self.frame, frame) {
+            (Some(encoder), Some(f)) => condition = condition + encoder.forward(f),
+            (None, None) => {}
+            (Some(_), None) => panic!("p_θ2 was built with frame keypoints and is called without a frame"),
+            (None, Some(_)) => panic!("p_θ2 was built without frame keypoints and is called with a frame"),
         }
         let seq = Tensor::cat(&[self.time.forward(k).unsqueeze(1), condition.unsqueeze(1), video_in, self.action.forward(&ids)], 1)
             + &self.position;

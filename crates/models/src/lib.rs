@@ -4,12 +4,14 @@
 //!   grid of codebook indices and back;
 //! - [`perceiver`]: p_θ1, the Perceiver video denoiser;
 //! - [`gpt2`]: p_θ2, the GPT2 action denoiser fed p_θ1's hidden states;
+//! - [`frame`]: the current frame as keypoints, an input of p_θ2 beyond the paper;
 //! - [`checkpoint`]: weights on disk and the files of a trained stage, read
 //!   by every user of a trained model (training writes them);
 //! - [`layers`]: pieces several models share (attention, blocks, embeddings);
 //! - [`precision`]: bf16 matrix products with f32 weights (mixed precision).
 
 pub mod checkpoint;
+pub mod frame;
 pub mod gpt2;
 pub mod layers;
 pub mod perceiver;

@@ -442,11 +442,6 @@ pub fn read_meta(dir: &Path) -> Option<VqVaeCheckpoint> {
     serde_json::from_str(&std::fs::read_to_string(meta_path(dir)).ok()?).ok()
 }
 
-/// PSNR of clips in [-0.5, 0.5] (peak-to-peak 1).
-pub fn psnr(mse: f64) -> f64 {
-    -10.0 * mse.max(1e-12).log10()
-}
-
 /// Clips `frames × size × size × 3` u8, several back to back, as the
 /// VQ-VAE's input `[B, 3, T, H, W]` in [-0.5, 0.5].
 pub fn clips_to_tensor(bytes: &[u8], batch: i64, frames: i64, size: i64) -> tch::Tensor {

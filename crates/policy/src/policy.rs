@@ -134,6 +134,12 @@ impl Policy {
         } else {
             None
         };
+        // The current frame is each history clip's last.
+        let frame = self.action.takes_frames().then(|| {
+            let size = self.config.data.frame_size as usize;
+            let last: Vec<u8> = histories.iter().flat_map(|h| h[h.len().saturating_sub(size * size * 3)..].iter().copied()).collect();
+            vpdd_models::frame::frames_to_tensor(&last, size, dev)
+        });
         let layout = self.layout();
         let (l, a) = (layout.video as i64, layout.action as i64);
         let codes = encode_clips(&self.vqvae, &histories.concat())?;
@@ -147,7 +153,7 @@ impl Policy {
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
             let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
             let video = self.video.forward(&history, &x_k.narrow(1, 0, l), &kt, &language);
-            let action = self.action.forward(&video, &x_k.narrow(1, l, a), &kt, &language, proprio.as_ref());
+            let action = self.action.forward(&video, &x_k.narrow(1, l, a), &kt, &language, proprio.as_ref(), frame.as_ref());
             let log_x0 = d.log_x0_from_logits(&layout, Some(&video.logits), Some(&action));
             last_action_logits = Some(action);
             log_x0

@@ -2,10 +2,10 @@
 //! instruction, and for robot data the next H actions), read through the
 //! memory-mapped shards one episode at a time.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use tch::{Device, Kind, Tensor};
-use vpdd_data::tokens::TokenDataset;
+use vpdd_data::tokens::{TokenDataset, TokenEpisode};
 use vpdd_data::ActionTokenizer;
 use vpdd_text::Instructions;
 
@@ -19,13 +19,50 @@ pub struct Item {
 
 /// A batch on `device`: history and future codes `[B, L]`, instruction
 /// embeddings `[B, D_l]`, and (robot data) action bins `[B, H·D]` and, where
-/// the datasets hold it, the proprioception at the history's last frame `[B, P]`.
+/// the datasets hold it, the proprioception at the history's last frame `[B, P]`,
+/// and where [`DemoFrames`] are given, that frame itself `[B, 3, S, S]` in [0, 1].
 pub struct Batch {
     pub history: Tensor,
     pub future: Tensor,
     pub language: Tensor,
     pub actions: Option<Tensor>,
     pub proprio: Option<Tensor>,
+    pub frame: Option<Tensor>,
+}
+
+/// The frames of the demos that token datasets were encoded from, for a p_θ2
+/// that sees the current frame (`action_model.frame_keypoints`): the token
+/// datasets hold codes only, so the frames are read from each one's source
+/// episode dataset, whole, into memory, and a shifted copy's frame is shifted
+/// as its clips were.
+pub struct DemoFrames {
+    size: usize,
+    /// Per token dataset, per source episode: its frames.
+    episodes: Vec<Vec<Vec<u8>>>,
+}
+
+impl DemoFrames {
+    pub fn load(datasets: &[TokenDataset]) -> Result<Self> {
+        let mut episodes = Vec::new();
+        for ds in datasets {
+            let demos = crate::encode::source_of(ds).context("p_θ2 with action_model.frame_keypoints reads the demos' frames")?;
+            if demos.meta.spec.frame_size != ds.meta.frame_size {
+                bail!("{} holds {}-px frames, token dataset {} {}-px", demos.dir.display(), demos.meta.spec.frame_size, ds.dir.display(), ds.meta.frame_size);
+            }
+            episodes.push((0..demos.len()).map(|i| Ok(demos.episode(i)?.frames)).collect::<Result<Vec<_>>>()?);
+        }
+        let size = datasets.first().map_or(0, |d| d.meta.frame_size as usize);
+        Ok(Self { size, episodes })
+    }
+
+    /// Frame `step` (what the robot saw before action `step`) of the episode
+    /// of dataset `dataset` that `record` describes.
+    pub fn frame(&self, dataset: usize, record: &TokenEpisode, step: usize) -> Result<Vec<u8>> {
+        let bytes = self.size * self.size * 3;
+        let frames = self.episodes[dataset].get(record.source_episode as usize).context("a token episode without its source episode")?;
+        let frame = frames.get(step * bytes..(step + 1) * bytes).context("a step past its source episode's frames")?;
+        Ok(crate::encode::frames_as_encoded(frame.to_vec(), record.shift, self.size))
+    }
 }
 
 /// Every clip of every episode (pre-training: robot and actionless alike),
@@ -97,7 +134,9 @@ pub fn draw(items: &[Item], batch: usize) -> Vec<Item> {
 
 /// The batch of `items`; the target is the clip `gap` frames after the
 /// history, and actions (when `horizon` > 0) the next `horizon` steps padded
-/// at the episode's end with `pad` (the bins of a zero action).
+/// at the episode's end with `pad` (the bins of a zero action), with the
+/// current frames when `frames` are given.
+#[allow(clippy::too_many_arguments)]
 pub fn make_batch(
     datasets: &[TokenDataset],
     items: &[Item],
@@ -105,10 +144,11 @@ pub fn make_batch(
     gap: usize,
     horizon: usize,
     pad: &[u16],
+    frames: Option<&DemoFrames>,
     device: Device,
 ) -> Result<Batch> {
     let l = datasets[0].meta.tokens_per_clip();
-    let (mut history, mut future, mut actions, mut proprio) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut history, mut future, mut actions, mut proprio, mut frame) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let proprio_dims = datasets.iter().map(|d| d.meta.proprio_dims as usize).min().unwrap_or(0);
     let with_proprio = horizon > 0 && proprio_dims > 0;
     let mut texts = Vec::new();
@@ -132,6 +172,9 @@ pub fn make_batch(
                 proprio.extend_from_slice(&p[it.clip * proprio_dims..(it.clip + 1) * proprio_dims]);
             }
         }
+        if let Some(f) = frames {
+            frame.extend(f.frame(it.dataset, record, it.clip)?);
+        }
         texts.push(record.instruction.clone());
     }
     let b = items.len() as i64;
@@ -142,6 +185,7 @@ pub fn make_batch(
         language: instructions.batch(&texts, device)?,
         actions: (horizon > 0).then(|| Tensor::from_slice(&actions).view([b, -1]).to_device(device)),
         proprio: with_proprio.then(|| Tensor::from_slice(&proprio).view([b, proprio_dims as i64]).to_device(device)),
+        frame: frames.map(|f| vpdd_models::frame::frames_to_tensor(&frame, f.size, device)),
     })
 }
 

@@ -29,15 +29,11 @@ pub fn codes_of_token_episode(vqvae: &TrainedVqVae, dir: &Path, episode: usize) 
     ds.require_vqvae(&vqvae.hash, &vqvae.weights)?;
     let ep = ds.episode(episode)?;
     let ends: Vec<usize> = ds.meta.layout.clip_ends(usize::MAX).take(ep.record.clips as usize).collect();
-    let src = EpisodeDataset::open(Path::new(&ds.meta.source)).ok();
-    let original = src
-        .filter(|s| crate::encode::source_hash(&s.dir).ok().as_deref() == Some(ds.meta.source_hash.as_str()))
+    let original = crate::encode::source_of(&ds)
+        .ok()
         .and_then(|s| s.episode(ep.record.source_episode as usize).ok().map(|e| e.frames))
         // A shifted copy is shown beside its source's frames moved the same way.
-        .map(|frames| match ep.record.shift {
-            Some([dx, dy]) => vpdd_data::clips::shift_frames(&frames, size as usize, dx, dy),
-            None => frames,
-        });
+        .map(|frames| crate::encode::frames_as_encoded(frames, ep.record.shift, size as usize));
     let copy =
         ep.record.shift.map_or(String::new(), |[dx, dy]| format!(", shifted copy ({dx}, {dy}) of demo {}", ep.record.source_episode));
     let what = format!("{} \"{}\"{copy}", ep.record.task, ep.record.instruction);

@@ -41,6 +41,28 @@ pub fn source_hash(source: &Path) -> Result<String> {
     Ok(vpdd_config::hash_bytes(&std::fs::read(&meta).with_context(|| format!("{}: cannot read", meta.display()))?))
 }
 
+/// The episode dataset that token dataset `ds` was encoded from, when it is
+/// still where the encoder read it (a path as given then, so relative to the
+/// folder the encoder ran in) and unchanged since.
+pub fn source_of(ds: &TokenDataset) -> Result<EpisodeDataset> {
+    let source = Path::new(&ds.meta.source);
+    let demos = EpisodeDataset::open(source)
+        .with_context(|| format!("token dataset {} was encoded from {}, which cannot be opened", ds.dir.display(), source.display()))?;
+    if source_hash(source)? != ds.meta.source_hash {
+        bail!("{} changed since token dataset {} was encoded from it; encode it again", source.display(), ds.dir.display());
+    }
+    Ok(demos)
+}
+
+/// Frames of a token episode's source as its clips were cut from them: a
+/// shifted copy's moved by its offset.
+pub fn frames_as_encoded(frames: Vec<u8>, shift: Option<[i32; 2]>, size: usize) -> Vec<u8> {
+    match shift {
+        Some([dx, dy]) => shift_frames(&frames, size, dx, dy),
+        None => frames,
+    }
+}
+
 /// Whether `out` already holds the tokens that `opts` would write with `vqvae`.
 pub fn is_up_to_date(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> bool {
     match (TokenDataset::open(&opts.out), source_hash(&opts.source)) {

@@ -2,7 +2,7 @@
 //! next H actions of robot demos, fed at every diffusion step the hidden
 //! states z that the frozen p_θ1 computes on the same noisy sequence.
 
-use crate::batches::{acting_clips, draw, make_batch, open_tokens, zero_action_bins, Batch};
+use crate::batches::{acting_clips, draw, make_batch, open_tokens, zero_action_bins, Batch, DemoFrames};
 use crate::pretrain::{diffusion_of, token_hashes};
 use crate::stage::StageTrainer;
 use anyhow::{bail, Context, Result};
@@ -57,7 +57,7 @@ pub fn action_loss(video: &VideoDenoiser, action: &ActionDenoiser, d: &Diffusion
     let x_k = d.q_sample(&x0, k);
     let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(future.device());
     let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language));
-    let logits = action.forward(&z, &x_k.narrow(1, l, a), &kt, language, proprio);
+    let logits = action.forward(&z, &x_k.narrow(1, l, a), &kt, language, proprio, batch.frame.as_ref());
     let layout = SeqLayout::new(0, a as usize);
     let log_x0 = d.log_x0_from_logits(&layout, None, Some(&logits));
     let x0_a = x0.narrow(1, l, a);
@@ -146,6 +146,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     }
     let pad = zero_action_bins(&tokenizer)?;
     let proprio_dims = proprio_dims_of(c, &datasets)?;
+    let frames = (c.action_model.frame_keypoints > 0).then(|| DemoFrames::load(&datasets)).transpose()?;
     // The initial weights follow from the seed alone, so a run is reproducible
     // and a resumed run continues the one it resumes.
     tch::manual_seed(c.seed as i64);
@@ -166,7 +167,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     let _precision = vpdd_models::precision::products_in(c.precision);
     while !t.done() {
         t.seed_step(c.seed);
-        let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, horizon, &pad, dev)?;
+        let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, horizon, &pad, frames.as_ref(), dev)?;
         let (k, pk) = t.sample_k(b);
         let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch, &k);
         t.update_vlb(&per_sequence, &k, &pk, accuracy)?;

@@ -107,7 +107,7 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
     let _precision = vpdd_models::precision::products_in(opts.config.precision);
     while !t.done() {
         t.seed_step(c.seed);
-        let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, 0, &[], dev)?;
+        let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, 0, &[], None, dev)?;
         let (k, pk) = t.sample_k(b);
         let (per_sequence, accuracy) = video_loss(&model, &d, &batch.history, &batch.future, &batch.language, &k);
         t.update_vlb(&per_sequence, &k, &pk, accuracy)?;

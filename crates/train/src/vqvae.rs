@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::{Kind, Tensor};
 use vpdd_config::{Config, TrainConfig, VqVaeConfig};
-use vpdd_data::clips::{load_clip, split_clips, ClipRef};
+use vpdd_data::clips::{load_clip, psnr_of_mse, split_clips, ClipRef};
 use vpdd_data::EpisodeDataset;
-use vpdd_models::vqvae::{device, meta_path, psnr, read_meta, VqVaeCheckpoint, META_FILE, WEIGHTS_FILE};
+use vpdd_models::vqvae::{device, meta_path, read_meta, VqVaeCheckpoint, META_FILE, WEIGHTS_FILE};
 use vpdd_models::VqVae;
 
 #[derive(Debug, Clone)]
@@ -202,7 +202,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
             step,
             loss: applied.loss,
             mse,
-            psnr: psnr(mse),
+            psnr: psnr_of_mse(mse, 1.0),
             perplexity: out.perplexity,
             codes_used: out.used,
             held_out_psnr: None,
@@ -210,7 +210,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
         };
         if !held.is_empty() && (step % opts.eval_every == 0 || step == total) {
             let (mse, used) = evaluate(&mut model, &datasets, &held, frames, size, dev)?;
-            m.held_out_psnr = Some(psnr(mse));
+            m.held_out_psnr = Some(psnr_of_mse(mse, 1.0));
             m.held_out_codes_used = Some(used);
         }
         let serde_json::Value::Object(row) = serde_json::to_value(&m)? else { unreachable!("metrics serialise to an object") };

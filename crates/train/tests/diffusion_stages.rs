@@ -112,6 +112,7 @@ fn bf16_comparison_child() {
         language: Tensor::randn([8, 8], (Kind::Float, Device::Cpu)),
         actions: Some(Tensor::randint(c.actions.bins as i64, [8, a], (Kind::Int64, Device::Cpu))),
         proprio: None,
+        frame: None,
     };
     let k = [1usize, 10, 25, 40, 55, 70, 85, 100];
     let step = |precision: Precision| {
@@ -163,7 +164,7 @@ fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
     let bins = Tensor::randint(c.actions.bins as i64, [4, a], (Kind::Int64, Device::Cpu));
     let lang = Tensor::randn([4, 8], (Kind::Float, Device::Cpu));
     let k = [1usize, 25, 60, 100];
-    let batch = Batch { history, future, language: lang, actions: Some(bins), proprio: None };
+    let batch = Batch { history, future, language: lang, actions: Some(bins), proprio: None, frame: None };
     // p_θ2 receives gradient; p_θ1 receives none.
     let probe = action_loss(&video, &action, &d, &batch, &k).0.mean(Kind::Float);
     probe.backward();
@@ -183,46 +184,70 @@ fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
     }
 }
 
-/// Two sequences alike in everything (clips, instruction, all-[MASK]
-/// actions at k = T) but the robot's state, with different target actions:
-/// only a model that reads the proprioception can get both right.
-#[test]
-fn action_denoiser_tells_apart_by_proprioception_alone() {
+/// p_θ2's masked accuracy, after overfitting, on two sequences alike in
+/// everything (clips, instruction, all-[MASK] actions at k = T) but the
+/// robot's state `states` `[2, P]` or the current frame `frames` `[2, 3, S, S]`,
+/// with different target actions: only a model that reads what differs can
+/// get both right.
+fn accuracy_on_two_told_apart_by(c: &Config, states: Option<&Tensor>, frames: Option<&Tensor>) -> f64 {
     tch::manual_seed(3);
-    let c = small_diffusion_config();
     let l = c.tokens_per_clip() as i64;
     let mut video_vs = nn::VarStore::new(Device::Cpu);
-    let video = VideoDenoiser::new(&video_vs.root(), &c, &codebook(&c), 8);
+    let video = VideoDenoiser::new(&video_vs.root(), c, &codebook(c), 8);
     video_vs.freeze();
-    let d = diffusion_of(&c);
+    let d = diffusion_of(c);
     let a = (c.actions.horizon * c.actions.dims) as i64;
     let j = c.vqvae.codebook_size as i64;
     let one = |t: Tensor| t.repeat([2, 1]);
     let targets = Tensor::stack(&[Tensor::full([a], 1, (Kind::Int64, Device::Cpu)), Tensor::full([a], 6, (Kind::Int64, Device::Cpu))], 0);
     let k = [100usize, 100];
-    let accuracy_after_training = |proprio_dims: i64| {
-        let vs = nn::VarStore::new(Device::Cpu);
-        let action = ActionDenoiser::new(&vs.root(), &c, video.width(), 8, proprio_dims);
-        // States far apart in raw units; the standardisation brings them to ±1.
-        let states = Tensor::from_slice(&[0.1f32, 0.5, 0.2, 1.0, 0.3, 0.7, 0.05, 0.0]).view([2, 4]);
-        if proprio_dims > 0 {
-            action.set_proprio_stats(&states.mean_dim(0, false, Kind::Float), &states.std_dim(0, false, false));
-        }
-        let batch = Batch {
-            history: one(Tensor::randint(j, [1, l], (Kind::Int64, Device::Cpu))),
-            future: one(Tensor::randint(j, [1, l], (Kind::Int64, Device::Cpu))),
-            language: one(Tensor::randn([1, 8], (Kind::Float, Device::Cpu))),
-            actions: Some(targets.shallow_clone()),
-            proprio: (proprio_dims > 0).then(|| states.shallow_clone()),
-        };
-        let _ = overfit(&vs, 60, || action_loss(&video, &action, &d, &batch, &k).0);
-        tch::manual_seed(7);
-        action_loss(&video, &action, &d, &batch, &k).1
+    let vs = nn::VarStore::new(Device::Cpu);
+    let proprio_dims = states.map_or(0, |s| s.size()[1]);
+    let action = ActionDenoiser::new(&vs.root(), c, video.width(), 8, proprio_dims);
+    if let Some(s) = states {
+        action.set_proprio_stats(&s.mean_dim(0, false, Kind::Float), &s.std_dim(0, false, false));
+    }
+    let batch = Batch {
+        history: one(Tensor::randint(j, [1, l], (Kind::Int64, Device::Cpu))),
+        future: one(Tensor::randint(j, [1, l], (Kind::Int64, Device::Cpu))),
+        language: one(Tensor::randn([1, 8], (Kind::Float, Device::Cpu))),
+        actions: Some(targets.shallow_clone()),
+        proprio: states.map(Tensor::shallow_clone),
+        frame: frames.filter(|_| action.takes_frames()).map(Tensor::shallow_clone),
     };
-    let with = accuracy_after_training(4);
-    let without = accuracy_after_training(0);
+    let _ = overfit(&vs, 60, || action_loss(&video, &action, &d, &batch, &k).0);
+    tch::manual_seed(7);
+    action_loss(&video, &action, &d, &batch, &k).1
+}
+
+#[test]
+fn action_denoiser_tells_apart_by_proprioception_alone() {
+    let c = small_diffusion_config();
+    // States far apart in raw units; the standardisation brings them to ±1.
+    let states = Tensor::from_slice(&[0.1f32, 0.5, 0.2, 1.0, 0.3, 0.7, 0.05, 0.0]).view([2, 4]);
+    let with = accuracy_on_two_told_apart_by(&c, Some(&states), None);
+    let without = accuracy_on_two_told_apart_by(&c, None, None);
     eprintln!("masked accuracy with proprioception {with:.2}, without {without:.2}");
     assert!(with > 0.99, "with proprioception the two targets are learnable: accuracy {with:.2}");
+    assert!(without < 0.75, "without it they are indistinguishable: accuracy {without:.2}");
+}
+
+/// The same with frames that differ only by where one bright pixel is, two
+/// pixels apart: a p_θ2 with frame keypoints tells them apart, one without
+/// (which sees the same clip codes for both) cannot.
+#[test]
+fn action_denoiser_tells_apart_by_the_current_frame_alone() {
+    let mut c = small_diffusion_config();
+    let s = c.data.frame_size as i64;
+    let frames = Tensor::zeros([2, 3, s, s], (Kind::Float, Device::Cpu));
+    let _ = frames.get(0).narrow(1, 7, 1).narrow(2, 7, 1).fill_(1.0);
+    let _ = frames.get(1).narrow(1, 7, 1).narrow(2, 9, 1).fill_(1.0);
+    c.action_model.frame_keypoints = 8;
+    let with = accuracy_on_two_told_apart_by(&c, None, Some(&frames));
+    c.action_model.frame_keypoints = 0;
+    let without = accuracy_on_two_told_apart_by(&c, None, Some(&frames));
+    eprintln!("masked accuracy with frame keypoints {with:.2}, without {without:.2}");
+    assert!(with > 0.99, "with the frame the two targets are learnable: accuracy {with:.2}");
     assert!(without < 0.75, "without it they are indistinguishable: accuracy {without:.2}");
 }
 

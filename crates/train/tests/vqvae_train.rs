@@ -213,6 +213,19 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
     assert_eq!(all_clips(sets, None).unwrap().len(), 3 * 13, "pre-training sees the demos only");
     assert_eq!(acting_clips(sets, None).unwrap().len(), 9 * 12, "fine-tuning sees the demos and their copies");
     assert_eq!(used_episodes(&aug, Some(1)).unwrap(), vec![0, 1, 2], "the first demo with its two copies");
+    // A p_θ2 that sees the current frame gets, at acting clip c, frame c of
+    // the source demo, moved as that copy's clips were.
+    let frames = vpdd_train::batches::DemoFrames::load(sets).unwrap();
+    for (e, c) in [(0usize, 0usize), (4, 5), (8, 11)] {
+        let record = &aug.meta.episodes[e];
+        let source_frames = source.episode(record.source_episode as usize).unwrap().frames;
+        let moved = match record.shift {
+            Some([dx, dy]) => vpdd_data::clips::shift_frames(&source_frames, 16, dx, dy),
+            None => source_frames,
+        };
+        assert_eq!(frames.frame(0, record, c).unwrap(), moved[c * frame_bytes..(c + 1) * frame_bytes], "episode {e} step {c}");
+    }
+    assert!(frames.frame(0, &aug.meta.episodes[0], 13).is_err(), "a step past the episode's 13 frames");
     let mut foreign = with_copies.clone();
     foreign.source = tmp("enc-no-actions");
     actionless_dataset(&foreign.source, 1);
