@@ -17,8 +17,41 @@ use serde_json::json;
 use std::path::Path;
 use tch::nn::{self, Module};
 use tch::{Device, Tensor};
-use vpdd_config::Config;
+use vpdd_config::{ActionModelConfig, Config};
 use vpdd_data::ActionTokenizer;
+
+/// What p_θ2 is built from: `[action_model]` and the shapes it meets, taken
+/// from a [`Config`] in one place (`From<&Config>`), so that the action
+/// tokens per step are the layout's (`Config::action_dims`) everywhere.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionDenoiserConfig {
+    pub model: ActionModelConfig,
+    /// d, the VQ-VAE's code vectors (the history's, with `history_input`).
+    pub code_dim: i64,
+    /// Tokens of one clip: z's length.
+    pub video_tokens: i64,
+    /// H planned steps of D action tokens, each over J* bins.
+    pub horizon: i64,
+    pub action_dims: i64,
+    pub bins: i64,
+    /// J: unified action ids start here.
+    pub first_action_id: i64,
+}
+
+impl From<&Config> for ActionDenoiserConfig {
+    fn from(c: &Config) -> Self {
+        let vocab = c.vocab();
+        Self {
+            model: c.action_model.clone(),
+            code_dim: c.vqvae.code_dim as i64,
+            video_tokens: c.tokens_per_clip() as i64,
+            horizon: c.actions.horizon as i64,
+            action_dims: c.action_dims() as i64,
+            bins: vocab.action as i64,
+            first_action_id: vocab.video as i64,
+        }
+    }
+}
 
 /// The robot's state `[B, P]` → `[B, W]`: standardised by the mean and std
 /// of the demos (kept in the checkpoint, not trained), then an MLP.
@@ -68,16 +101,13 @@ pub struct ActionDenoiser {
 }
 
 impl ActionDenoiser {
-    /// p_θ2 of `config.action_model`, fed z of width `video_width` and,
-    /// when `proprio_dims` > 0, the robot's state of that many values.
-    pub fn new(vs: &nn::Path, config: &Config, video_width: i64, language_dim: i64, proprio_dims: i64) -> Self {
-        let code_dim = config.vqvae.code_dim as i64;
-        let m = &config.action_model;
+    /// p_θ2 of `config` (a [`Config`] converts), fed z of width
+    /// `video_width` and, when `proprio_dims` > 0, the robot's state of that many values.
+    pub fn new(vs: &nn::Path, config: impl Into<ActionDenoiserConfig>, video_width: i64, language_dim: i64, proprio_dims: i64) -> Self {
+        let config = config.into();
+        let (code_dim, m) = (config.code_dim, &config.model);
         let w = m.width as i64;
-        let vocab = config.vocab();
-        let (steps, dims) = (config.actions.horizon as i64, config.actions.dims as i64);
-        let video_tokens = config.tokens_per_clip() as i64;
-        let bins = vocab.action as i64;
+        let (steps, dims, video_tokens, bins) = (config.horizon, config.action_dims, config.video_tokens, config.bins);
         Self {
             time: TimeEmbedding::new(vs / "time", w),
             language: LanguageEmbedding::new(vs / "language", language_dim, w),
@@ -91,7 +121,7 @@ impl ActionDenoiser {
             blocks: (0..m.layers).map(|i| Block::new(vs / "blocks" / i, w, m.heads as i64, m.inner as i64)).collect(),
             ln_f: nn::layer_norm(vs / "ln_f", vec![w], Default::default()),
             heads: (0..dims).map(|d| linear(vs / "heads" / d, w, bins)).collect(),
-            first_action_id: vocab.video as i64,
+            first_action_id: config.first_action_id,
             bins,
             steps,
             dims,

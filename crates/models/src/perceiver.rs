@@ -19,7 +19,24 @@ use serde_json::json;
 use std::path::Path;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
-use vpdd_config::Config;
+use vpdd_config::{Config, VideoModelConfig};
+
+/// What p_θ1 is built from: `[video_model]` and the clip's token count, taken
+/// from a [`Config`] in one place (`From<&Config>`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoDenoiserConfig {
+    pub model: VideoModelConfig,
+    /// Tokens of one clip (t·h·w of the VQ-VAE's grid).
+    pub tokens: i64,
+    /// J, the VQ-VAE's codes.
+    pub codebook_size: i64,
+}
+
+impl From<&Config> for VideoDenoiserConfig {
+    fn from(c: &Config) -> Self {
+        Self { model: c.video_model.clone(), tokens: c.tokens_per_clip() as i64, codebook_size: c.vqvae.codebook_size as i64 }
+    }
+}
 
 #[derive(Debug)]
 pub struct VideoDenoiser {
@@ -55,14 +72,15 @@ pub struct VideoPrediction {
 }
 
 impl VideoDenoiser {
-    /// p_θ1 of `config.video_model` for clips of `config.token_grid()`, over
-    /// the VQ-VAE codebook `codebook` `[J, d]` and sentence embeddings of `language_dim`.
-    pub fn new(vs: &nn::Path, config: &Config, codebook: &Tensor, language_dim: i64) -> Self {
-        let m = &config.video_model;
+    /// p_θ1 of `config` (a [`Config`] converts), over the VQ-VAE codebook
+    /// `codebook` `[J, d]` and sentence embeddings of `language_dim`.
+    pub fn new(vs: &nn::Path, config: impl Into<VideoDenoiserConfig>, codebook: &Tensor, language_dim: i64) -> Self {
+        let config = config.into();
+        let m = &config.model;
         let (w, heads) = (m.width as i64, m.heads as i64);
         let (j, d) = codebook.size2().expect("codebook [J, d]");
-        assert_eq!(j, config.vqvae.codebook_size as i64, "codebook rows vs vqvae.codebook_size");
-        let tokens = config.tokens_per_clip() as i64;
+        assert_eq!(j, config.codebook_size, "codebook rows vs vqvae.codebook_size");
+        let tokens = config.tokens;
         let mut buffer = vs.zeros_no_train("codebook", &[j, d]);
         tch::no_grad(|| buffer.copy_(codebook));
         let init = nn::Init::Randn { mean: 0.0, stdev: 0.02 };

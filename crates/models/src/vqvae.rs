@@ -213,6 +213,28 @@ pub struct VqOutput {
     pub used: f64,
 }
 
+/// What the VQ-VAE is built from: `[vqvae]` and the clips it reads, taken
+/// from a [`Config`] in one place (`From<&Config>`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VqVaeModelConfig {
+    pub vqvae: VqVaeConfig,
+    pub clip_frames: i64,
+    pub frame_size: i64,
+    /// (t, h, w) of one clip's codes.
+    pub grid: [i64; 3],
+}
+
+impl From<&Config> for VqVaeModelConfig {
+    fn from(c: &Config) -> Self {
+        Self {
+            vqvae: c.vqvae.clone(),
+            clip_frames: c.data.clip_frames as i64,
+            frame_size: c.data.frame_size as i64,
+            grid: c.token_grid().map(|x| x as i64),
+        }
+    }
+}
+
 #[derive(Debug)]
 pub struct VqVae {
     encoder: Vec<Conv3d>,
@@ -230,8 +252,9 @@ pub struct VqVae {
 }
 
 impl VqVae {
-    /// The model of `config.vqvae` for clips of `config.data` (frames, size).
-    pub fn new(vs: &nn::Path, config: &Config) -> Self {
+    /// The model of `config` (a [`Config`] converts).
+    pub fn new(vs: &nn::Path, config: impl Into<VqVaeModelConfig>) -> Self {
+        let config = config.into();
         let v = &config.vqvae;
         let (h, d, j) = (v.hidden as i64, v.code_dim as i64, v.codebook_size as i64);
         let halvings: Vec<u32> = v.downsample.iter().map(|f| f.trailing_zeros()).collect();
@@ -250,7 +273,7 @@ impl VqVae {
                 Conv3d::new(&dec / i, h, if i + 1 == layers { 3 } else { h }, kernel(s), s, [1, 1, 1], true, true)
             })
             .collect();
-        let grid = config.token_grid().map(|x| x as i64);
+        let grid = config.grid;
         Self {
             encoder,
             enc_last: Conv3d::new(&enc / "last", h, h, [3, 3, 3], [1, 1, 1], [1, 1, 1], true, false),
@@ -260,8 +283,8 @@ impl VqVae {
             post_vq: Conv3d::new(vs / "post_vq", d, h, [1, 1, 1], [1, 1, 1], [0, 0, 0], true, false),
             dec_res: ResStack::new(&dec / "res", h, v.res_blocks as i64),
             decoder,
-            frames: config.data.clip_frames as i64,
-            size: config.data.frame_size as i64,
+            frames: config.clip_frames,
+            size: config.frame_size,
             grid,
             commitment: v.commitment,
         }
