@@ -127,12 +127,10 @@ impl VqVaeBench {
     }
 }
 
-/// Train-step times (ms) of p_θ1 and p_θ2, and per-action latency (ms) of the
-/// policy at `latency_steps` reverse steps each, at `config`'s sizes.
-pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_steps: &[usize], threads: usize) -> Result<Vec<Figure>> {
+/// Median train-step times (ms) of p_θ1 and p_θ2 on random batches of `batch`.
+fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64, f64)> {
     use vpdd_train::finetune::action_loss;
     use vpdd_train::pretrain::{diffusion_of, video_loss};
-    ensure!(repeats >= 1 && batch >= 1, "repeats and batch must be at least 1");
     let _precision = vpdd_models::precision::products_in(config.precision);
     let dev = vpdd_models::vqvae::device(config);
     let (j, l) = (config.vqvae.codebook_size as i64, config.tokens_per_clip() as i64);
@@ -172,6 +170,14 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0)?;
     video_vs.freeze();
     let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &robot, &k).0)?;
+    Ok((p1, p2))
+}
+
+/// Train-step times (ms) of p_θ1 and p_θ2, and per-action latency (ms) of the
+/// policy at `latency_steps` reverse steps each, at `config`'s sizes.
+pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_steps: &[usize], threads: usize) -> Result<Vec<Figure>> {
+    ensure!(repeats >= 1 && batch >= 1, "repeats and batch must be at least 1");
+    let (p1, p2) = train_step_times(config, batch, repeats)?;
     let fig = |what: String, batch: i64, median: f64, unit, repeats| Figure {
         preset: config.name.clone(),
         what,

@@ -226,30 +226,10 @@ pub fn run(cli: Cli) -> Result<()> {
     }
     SETS.set(cli.set).expect("set once, before any command runs");
     match cli.command {
-        Command::Run { config: config_arg, out, videos, parallel, encoder } => {
-            let config = load_config(&config_arg)?;
-            // The report's commands carry the edits, so they rebuild this config.
-            let config_arg = std::iter::once(config_arg).chain(sets().iter().map(|s| format!("--set '{s}'"))).collect::<Vec<_>>().join(" ");
-            let out = out.unwrap_or_else(|| std::path::Path::new("runs").join(&config.name));
-            crate::bench::diffusion_self_check(&config)?;
-            let opts = vpdd_pipeline::RunOptions { config, config_arg, out, videos, encoder: encoder.choice(), parallel, progress: true };
-            vpdd_pipeline::run(&opts)
-        }
+        Command::Run { config, out, videos, parallel, encoder } => run_pipeline(config, out, videos, parallel, encoder),
         Command::Experiment { what: ExperimentCommand::FewDemos(args) } => args.run(),
         Command::Experiment { what: ExperimentCommand::UnseenTasks(args) } => args.run(),
-        Command::Config { config } => {
-            let c = load_config(&config)?;
-            print!("{}", c.to_toml());
-            eprintln!(
-                "config `{}` is valid: {} tokens per clip, vocabulary {} video + {} action + [MASK], hash {}",
-                c.name,
-                c.tokens_per_clip(),
-                c.vocab().video,
-                c.vocab().action,
-                Config::hash_of(&c)
-            );
-            Ok(())
-        }
+        Command::Config { config } => show_config(&config),
         Command::Bench { what: BenchCommand::Diffusion(b) } => b.run(threads),
         Command::Bench { what: BenchCommand::Collect(b) } => b.run(),
         Command::Bench { what: BenchCommand::Vqvae(b) } => b.run(threads),
@@ -260,8 +240,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::Serve(b) } => b.run(threads),
         Command::Collect { what: CollectCommand::Metaworld(args) } => args.run(),
         Command::Plot { metrics, fields, log, out } => {
-            let fields: Vec<&str> = fields.iter().map(String::as_str).collect();
-            let log: Vec<&str> = log.iter().map(String::as_str).collect();
+            let (fields, log): (Vec<&str>, Vec<&str>) = (fields.iter().map(String::as_str).collect(), log.iter().map(String::as_str).collect());
             vpdd_train::curves::plot_metrics(&metrics, &out, &metrics.display().to_string(), &fields, &log)?;
             println!("wrote {}", out.display());
             Ok(())
@@ -270,15 +249,7 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", vpdd_data::EpisodeDataset::open(&dir)?.report());
             Ok(())
         }
-        Command::Dataset { what: DatasetCommand::Show { dir, episode, out } } => {
-            let ds = vpdd_data::EpisodeDataset::open(&dir)?;
-            let prefix = out.unwrap_or_else(|| dir.join(format!("episode-{episode}")));
-            let (png, gif) = ds.write_pictures(episode, &prefix)?;
-            let r = &ds.meta.episodes[episode];
-            println!("episode {episode}: {} \"{}\", {} steps, success {}, seed {}", r.task, r.instruction, r.length, r.success, r.seed);
-            println!("wrote {} and {}", png.display(), gif.display());
-            Ok(())
-        }
+        Command::Dataset { what: DatasetCommand::Show { dir, episode, out } } => show_episode(&dir, episode, out),
         Command::Dataset { what: DatasetCommand::Import { what: crate::lerobot::ImportCommand::Lerobot(args) } } => args.run(),
         Command::Dataset { what: DatasetCommand::Export { what: crate::lerobot::ExportCommand::Lerobot(args) } } => args.run(),
         Command::Ingest { what } => what.run(),
@@ -294,4 +265,47 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Embed(args) => args.run(),
         Command::Serve(args) => args.run(),
     }
+}
+
+/// `vpdd run`: the whole pipeline on one config.
+fn run_pipeline(
+    config_arg: String,
+    out: Option<std::path::PathBuf>,
+    videos: Option<std::path::PathBuf>,
+    parallel: Option<usize>,
+    encoder: crate::embed::EncoderArgs,
+) -> Result<()> {
+    let config = load_config(&config_arg)?;
+    // The report's commands carry the edits, so they rebuild this config.
+    let config_arg = std::iter::once(config_arg).chain(sets().iter().map(|s| format!("--set '{s}'"))).collect::<Vec<_>>().join(" ");
+    let out = out.unwrap_or_else(|| std::path::Path::new("runs").join(&config.name));
+    crate::bench::diffusion_self_check(&config)?;
+    let opts = vpdd_pipeline::RunOptions { config, config_arg, out, videos, encoder: encoder.choice(), parallel, progress: true };
+    vpdd_pipeline::run(&opts)
+}
+
+/// `vpdd config`: the resolved config as TOML, and what it implies.
+fn show_config(config: &str) -> Result<()> {
+    let c = load_config(config)?;
+    print!("{}", c.to_toml());
+    eprintln!(
+        "config `{}` is valid: {} tokens per clip, vocabulary {} video + {} action + [MASK], hash {}",
+        c.name,
+        c.tokens_per_clip(),
+        c.vocab().video,
+        c.vocab().action,
+        Config::hash_of(&c)
+    );
+    Ok(())
+}
+
+/// `vpdd dataset show`: an episode as a PNG strip and a GIF.
+fn show_episode(dir: &std::path::Path, episode: usize, out: Option<std::path::PathBuf>) -> Result<()> {
+    let ds = vpdd_data::EpisodeDataset::open(dir)?;
+    let prefix = out.unwrap_or_else(|| dir.join(format!("episode-{episode}")));
+    let (png, gif) = ds.write_pictures(episode, &prefix)?;
+    let r = &ds.meta.episodes[episode];
+    println!("episode {episode}: {} \"{}\", {} steps, success {}, seed {}", r.task, r.instruction, r.length, r.success, r.seed);
+    println!("wrote {} and {}", png.display(), gif.display());
+    Ok(())
 }

@@ -71,7 +71,7 @@ where
     let probs = Vec::<T>::try_from(flat.exp()).expect("float values");
     let mut out = vec![T::from_f64(LOG_ZERO); values.len()];
     let mut kept: Vec<usize> = Vec::with_capacity(n);
-    let mut cut: Vec<u64> = Vec::with_capacity(n);
+    let mut cut: Vec<u128> = Vec::with_capacity(n);
     for ((row, p), o) in values.chunks(n).zip(probs.chunks(n)).zip(out.chunks_mut(n)) {
         let v = |i: usize| -> f64 { row[i].into() };
         let q = |i: usize| -> f64 { p[i].into() };
@@ -108,7 +108,7 @@ where
             if mass >= r {
                 break;
             }
-            let i = key as u32 as usize;
+            let i = key as u64 as usize;
             mass += q(i);
             kept.push(i);
         }
@@ -135,13 +135,15 @@ impl FromF64 for f64 {
     }
 }
 
-/// A key whose ascending order is class `i`'s descending log-probability
-/// (as f32), then its index: plain integer sorts are several times faster
-/// than sorting indices through a comparator.
-fn descending_key(log_p: f64, i: usize) -> u64 {
-    let bits = (log_p as f32).to_bits();
-    let ascending = if bits >> 31 == 1 { !bits } else { bits | 0x8000_0000 };
-    (u64::from(!ascending) << 32) | i as u64
+/// A key whose ascending order is class `i`'s descending log-probability,
+/// then its index: plain integer sorts are several times faster than sorting
+/// indices through a comparator. All 64 bits of the f64 are kept: rounding to
+/// f32 would tie classes that an f64 sort orders (a long tail of nearly equal
+/// classes differs by less than an f32 step).
+fn descending_key(log_p: f64, i: usize) -> u128 {
+    let bits = log_p.to_bits();
+    let ascending = if bits >> 63 == 1 { !bits } else { bits | (1 << 63) };
+    (u128::from(!ascending) << 64) | i as u128
 }
 
 #[cfg(test)]
@@ -153,25 +155,29 @@ mod tests {
     /// the tensor keeps.
     #[test]
     fn row_wise_truncation_equals_the_sorted_one_on_long_tails() {
-        tch::manual_seed(1);
-        let n = 3000;
-        let noise = Tensor::rand([n], (Kind::Double, Device::Cpu)) * 1e-3;
-        let long_tail = (Tensor::full([n], (0.5f64 / (n - 1) as f64).ln(), (Kind::Double, Device::Cpu)) + &noise).index_put_(
-            &[Some(Tensor::from_slice(&[7i64]))],
-            &Tensor::from_slice(&[0.5f64.ln()]),
-            false,
-        );
-        let scales = Tensor::from_slice(&[0.3f64, 1.0, 3.0, 8.0, 20.0]).view([5, 1]);
-        let random = (Tensor::randn([5, n], (Kind::Double, Device::Cpu)) * scales).log_softmax(-1, Kind::Double);
-        let log_p = Tensor::cat(&[long_tail.log_softmax(-1, Kind::Double).view([1, n]), random], 0).view([1, 6, n]);
-        let rows = truncate_top_r_rows(&log_p, 0.88);
-        let sorted = truncate_top_r_sorted(&log_p, 0.88);
-        let kept_rows = rows.gt(LOG_ZERO / 2.0);
-        assert!(kept_rows.equal(&sorted.gt(LOG_ZERO / 2.0)), "the same classes are kept");
-        let long_tail_kept = i64::try_from(kept_rows.get(0).get(0).sum(Kind::Int64)).unwrap();
-        assert!(long_tail_kept > 1000, "the long-tail row needs most of its tail: {long_tail_kept}");
-        let diff = f64::try_from((rows.exp() - sorted.exp()).abs().max()).unwrap();
-        assert!(diff < 1e-9, "{diff}");
+        // Several draws: the tail's classes differ by less than an f32 step
+        // in some of them (an f32 sort key once kept other classes there).
+        for seed in 0..8 {
+            tch::manual_seed(seed);
+            let n = 3000;
+            let noise = Tensor::rand([n], (Kind::Double, Device::Cpu)) * 1e-3;
+            let long_tail = (Tensor::full([n], (0.5f64 / (n - 1) as f64).ln(), (Kind::Double, Device::Cpu)) + &noise).index_put_(
+                &[Some(Tensor::from_slice(&[7i64]))],
+                &Tensor::from_slice(&[0.5f64.ln()]),
+                false,
+            );
+            let scales = Tensor::from_slice(&[0.3f64, 1.0, 3.0, 8.0, 20.0]).view([5, 1]);
+            let random = (Tensor::randn([5, n], (Kind::Double, Device::Cpu)) * scales).log_softmax(-1, Kind::Double);
+            let log_p = Tensor::cat(&[long_tail.log_softmax(-1, Kind::Double).view([1, n]), random], 0).view([1, 6, n]);
+            let rows = truncate_top_r_rows(&log_p, 0.88);
+            let sorted = truncate_top_r_sorted(&log_p, 0.88);
+            let kept_rows = rows.gt(LOG_ZERO / 2.0);
+            assert!(kept_rows.equal(&sorted.gt(LOG_ZERO / 2.0)), "seed {seed}: the same classes are kept");
+            let long_tail_kept = i64::try_from(kept_rows.get(0).get(0).sum(Kind::Int64)).unwrap();
+            assert!(long_tail_kept > 1000, "the long-tail row needs most of its tail: {long_tail_kept}");
+            let diff = f64::try_from((rows.exp() - sorted.exp()).abs().max()).unwrap();
+            assert!(diff < 1e-9, "{diff}");
+        }
     }
 }
 

@@ -195,7 +195,21 @@ fn frames_from_images(images: &[Vec<u8>], size: u32) -> Result<Vec<u8>> {
 }
 
 /// A LeRobot dataset (v3.0 or v2.1) in `dir` written as a vpdd episode dataset in `out`.
-pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
+/// What `meta/info.json` says of a LeRobot dataset, checked against the options.
+struct Source {
+    version: String,
+    v3: bool,
+    camera: String,
+    width: u32,
+    height: u32,
+    /// Action and state values per row.
+    dims: usize,
+    state_dims: usize,
+    fps: f64,
+    episodes: Vec<EpisodeEntry>,
+}
+
+fn read_source(dir: &Path, opts: &ImportOptions) -> Result<Source> {
     let info_path = dir.join("meta/info.json");
     ensure!(info_path.is_file(), "{}: no meta/info.json, so not a LeRobot dataset", dir.display());
     let info = read_json(&info_path)?;
@@ -211,38 +225,75 @@ pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
     let shape: Vec<u32> =
         features[&camera]["shape"].as_array().map(|a| a.iter().filter_map(|x| x.as_u64()).map(|x| x as u32).collect()).unwrap_or_default();
     ensure!(shape.len() == 3, "{}: camera `{camera}` has shape {shape:?}, not [height, width, channels]", info_path.display());
-    let (height, width) = (shape[0], shape[1]);
     let dims = vector_feature(&info, &opts.action)?;
     let state_dims = opts.state.as_deref().map(|s| vector_feature(&info, s)).transpose()?.unwrap_or(0);
     let fps = info["fps"].as_f64().with_context(|| format!("{}: no fps", info_path.display()))?;
     let video_key = is_video.then_some(camera.as_str());
     let episodes = if v3 { v3_episodes(dir, &info, video_key)? } else { v21_episodes(dir, &info, video_key)? };
     ensure!(!episodes.is_empty(), "{}: lists no episodes", dir.display());
+    Ok(Source { version, v3, width: shape[1], height: shape[0], camera, dims, state_dims, fps, episodes })
+}
 
+/// The episode dataset's spec: vpdd's task names of the episodes in order of
+/// first appearance, and the import's settings.
+fn import_spec(dir: &Path, source: &Source, opts: &ImportOptions) -> DatasetSpec {
     let mut names: Vec<String> = Vec::new();
-    for e in &episodes {
+    for e in &source.episodes {
         let name = e.vpdd.as_ref().map(|v| v.0.clone()).unwrap_or_else(|| (opts.task_of)(&e.task));
         if !names.contains(&name) {
             names.push(name);
         }
     }
-    let spec = DatasetSpec {
+    DatasetSpec {
         producer: "vpdd dataset import lerobot".into(),
         frame_size: opts.frame_size,
-        camera: camera.clone(),
+        camera: source.camera.clone(),
         tasks: names,
-        action_dims: dims as u32,
-        proprio_dims: state_dims as u32,
-        settings: json!({"source": dir.display().to_string(), "codebase_version": version, "fps": fps,
+        action_dims: source.dims as u32,
+        proprio_dims: source.state_dims as u32,
+        settings: json!({"source": dir.display().to_string(), "codebase_version": source.version, "fps": source.fps,
                          "action": opts.action, "state": opts.state}),
-    };
-    let mut writer = EpisodeWriter::create_or_resume(out, spec)?;
+    }
+}
+
+/// Frames `from·fps ..` of `n` of an episode's video, the decoded video kept
+/// in `videos` (one at a time: v3.0 videos hold many episodes, in order).
+fn frames_from_video(
+    opts: &ImportOptions,
+    source: &Source,
+    e: &EpisodeEntry,
+    (path, from): (&Path, f64),
+    n: usize,
+    videos: &mut BTreeMap<PathBuf, Vec<u8>>,
+) -> Result<Vec<u8>> {
+    let frame = (opts.frame_size * opts.frame_size * 3) as usize;
+    if !videos.contains_key(path) {
+        videos.clear();
+        ensure!(path.is_file(), "episode {}: its video {} is missing", e.index, path.display());
+        videos.insert(path.to_path_buf(), video::decode(&opts.ffmpeg, path, source.width, source.height, opts.frame_size)?);
+    }
+    let all = &videos[path];
+    let start = (from * source.fps).round() as usize;
+    let have = all.len() / frame;
+    ensure!(
+        start + n <= have,
+        "episode {}: {} has {have} frames, the episode needs frames {start}..{} (mismatched frame counts)",
+        e.index,
+        path.display(),
+        start + n
+    );
+    Ok(all[start * frame..(start + n) * frame].to_vec())
+}
+
+pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
+    let source = read_source(dir, opts)?;
+    let (dims, state_dims) = (source.dims, source.state_dims);
+    let mut writer = EpisodeWriter::create_or_resume(out, import_spec(dir, &source, opts))?;
     let done = writer.done().len();
     // Each data table with its episode_index column, read once.
     let mut tables: BTreeMap<PathBuf, (RecordBatch, Vec<i64>)> = BTreeMap::new();
     let mut videos: BTreeMap<PathBuf, Vec<u8>> = BTreeMap::new();
-    let frame = (opts.frame_size * opts.frame_size * 3) as usize;
-    for (i, e) in episodes.iter().enumerate().skip(done) {
+    for (i, e) in source.episodes.iter().enumerate().skip(done) {
         if !tables.contains_key(&e.data_file) {
             // One data file at a time: v3.0 files hold many episodes, in order.
             tables.clear();
@@ -258,7 +309,7 @@ pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
             rows.len() == e.length,
             "episode {}: {} lists {} frames, {} holds {} rows of it (mismatched frame counts)",
             e.index,
-            if v3 { "meta/episodes" } else { "meta/episodes.jsonl" },
+            if source.v3 { "meta/episodes" } else { "meta/episodes.jsonl" },
             e.length,
             f.display(),
             rows.len()
@@ -271,26 +322,12 @@ pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
             Some(s) => vectors(&take(column(b, s, f)?), state_dims, s)?,
             None => Vec::new(),
         };
-        let frames = if let Some((path, from)) = &e.video {
-            if !videos.contains_key(path) {
-                videos.clear();
-                ensure!(path.is_file(), "episode {}: its video {} is missing", e.index, path.display());
-                videos.insert(path.clone(), video::decode(&opts.ffmpeg, path, width, height, opts.frame_size)?);
+        let frames = match &e.video {
+            Some((path, from)) => frames_from_video(opts, &source, e, (path, *from), n, &mut videos)?,
+            None => {
+                let pngs = image_bytes(&take(column(b, &source.camera, f)?), &source.camera)?;
+                frames_from_images(&pngs, opts.frame_size).with_context(|| format!("episode {}", e.index))?
             }
-            let all = &videos[path];
-            let start = (from * fps).round() as usize;
-            let have = all.len() / frame;
-            ensure!(
-                start + n <= have,
-                "episode {}: {} has {have} frames, the episode needs frames {start}..{} (mismatched frame counts)",
-                e.index,
-                path.display(),
-                start + n
-            );
-            all[start * frame..(start + n) * frame].to_vec()
-        } else {
-            let pngs = image_bytes(&take(column(b, &camera, f)?), &camera)?;
-            frames_from_images(&pngs, opts.frame_size).with_context(|| format!("episode {}", e.index))?
         };
         let (task, seed, slot, success) = e.vpdd.clone().unwrap_or_else(|| ((opts.task_of)(&e.task), e.index as u64, i as u32, true));
         writer.push(Episode {

@@ -23,10 +23,13 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use vpdd_config::Config;
 use vpdd_models::vqvae::TrainedVqVae;
-use vpdd_policy::eval::{wilson95, EvalReport};
+use vpdd_policy::eval::EvalReport;
 use vpdd_text::TextEncoder;
 
+mod results;
 mod unseen;
+pub use results::{markdown, write_results};
+use results::percent;
 pub use unseen::{run_unseen_tasks, unseen_markdown, UnseenResults, UnseenTasksSpec, UNSEEN_VARIANTS};
 
 /// A p_θ1 of the grid.
@@ -327,6 +330,39 @@ fn human_videos(given: &Option<PathBuf>) -> Result<PathBuf> {
     }
 }
 
+/// The actionless video the `actionless` variant pre-trains on, collected or
+/// ingested: (episode dataset, its token folder, which clips to encode) each.
+fn collect_actionless(
+    st: &mut Stages,
+    file: &FewDemosSpec,
+    grid: &FewDemosSpec,
+    base: &Config,
+    own_tasks: &[String],
+    at: &Shared,
+    opts: &ExperimentOptions,
+) -> Result<Vec<(PathBuf, PathBuf, Clips)>> {
+    let mut sets = Vec::new();
+    let a = &file.actionless;
+    if a.per_task > 0 {
+        stages::collect(st, "collect actionless", &actionless_collect(base, own_tasks.to_vec(), a.per_task, &at.own), false)?;
+        sets.push((at.own.clone(), at.own_tokens.clone(), Clips::EveryStep));
+    }
+    let others: Vec<String> =
+        vpdd_sim::tasks::expand(&a.other_tasks).map_err(anyhow::Error::msg)?.into_iter().filter(|t| !own_tasks.contains(t)).collect();
+    if a.other_per_task > 0 && !others.is_empty() {
+        stages::collect(st, "collect actionless other", &actionless_collect(base, others, a.other_per_task, &at.other), false)?;
+        sets.push((at.other.clone(), at.other_tokens.clone(), Clips::EveryStep));
+    }
+    if a.human {
+        stages::ingest(st, base, &human_videos(&opts.videos)?, &at.human, opts.progress)?;
+        sets.push((at.human.clone(), at.human_tokens.clone(), Clips::Every8));
+    }
+    if sets.is_empty() && grid.variants.contains(&Variant::Actionless) {
+        bail!("the actionless variant has no actionless video: actionless.other_tasks are all the config's own tasks, and per_task is 0 and human off");
+    }
+    Ok(sets)
+}
+
 /// Runs the cells of `grid` (the experiment file `file` with the command
 /// line's cuts). The data, VQ-VAE and tokens that every cell shares follow
 /// the file (and the largest n of either), so that a cut grid reuses them.
@@ -346,29 +382,13 @@ pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, op
 
     stages::collect(&mut st, "collect", &vpdd_sim::CollectOptions::from_config(&base, at.demos.clone()), true)?;
     stages::collect(&mut st, "collect held-out", &heldout_collect(&base, at.heldout.clone()), false)?;
+    let actionless_sets = if file.variants.iter().chain(&grid.variants).any(|v| *v == Variant::Actionless) {
+        collect_actionless(&mut st, file, grid, &base, &own_tasks, &at, opts)?
+    } else {
+        Vec::new()
+    };
     let mut clip_sets = vec![at.demos.clone()];
-    let mut actionless_sets: Vec<(PathBuf, PathBuf, Clips)> = Vec::new();
-    if file.variants.iter().chain(&grid.variants).any(|v| *v == Variant::Actionless) {
-        let a = &file.actionless;
-        if a.per_task > 0 {
-            stages::collect(&mut st, "collect actionless", &actionless_collect(&base, own_tasks.clone(), a.per_task, &at.own), false)?;
-            actionless_sets.push((at.own.clone(), at.own_tokens.clone(), Clips::EveryStep));
-        }
-        let others: Vec<String> =
-            vpdd_sim::tasks::expand(&a.other_tasks).map_err(anyhow::Error::msg)?.into_iter().filter(|t| !own_tasks.contains(t)).collect();
-        if a.other_per_task > 0 && !others.is_empty() {
-            stages::collect(&mut st, "collect actionless other", &actionless_collect(&base, others, a.other_per_task, &at.other), false)?;
-            actionless_sets.push((at.other.clone(), at.other_tokens.clone(), Clips::EveryStep));
-        }
-        if a.human {
-            stages::ingest(&mut st, &base, &human_videos(&opts.videos)?, &at.human, opts.progress)?;
-            actionless_sets.push((at.human.clone(), at.human_tokens.clone(), Clips::Every8));
-        }
-        clip_sets.extend(actionless_sets.iter().map(|s| s.0.clone()));
-        if actionless_sets.is_empty() && grid.variants.contains(&Variant::Actionless) {
-            bail!("the actionless variant has no actionless video: actionless.other_tasks are all the config's own tasks, and per_task is 0 and human off");
-        }
-    }
+    clip_sets.extend(actionless_sets.iter().map(|s| s.0.clone()));
     // One VQ-VAE for every cell, over all the video of the experiment.
     let vqvae = stages::vqvae(&mut st, &base, &clip_sets, &at.vqvae, opts.progress)?;
     stages::encode(&mut st, &base, &vqvae, &at.demos, &at.tokens, Clips::EveryStep, opts.progress)?;
@@ -417,94 +437,4 @@ pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, op
     }
     eprintln!("  results: {}", out.join("results.md").display());
     Ok(r)
-}
-
-fn percent(k: u32, n: u32) -> String {
-    let [lo, hi] = wilson95(k, n);
-    format!("{:.0} % ({:.0}–{:.0})", 100.0 * k as f64 / n.max(1) as f64, 100.0 * lo, 100.0 * hi)
-}
-
-/// The results as Markdown: mean success per cell (Wilson 95 %), then per task.
-pub fn markdown(r: &ExperimentResults) -> String {
-    let cell = |v: Variant, n: u32| r.cells.iter().find(|c| c.variant == v.name() && c.demos_per_task == n);
-    let mut md = format!(
-        "# Experiment: few demos (config hash `{}`)\n\nMean success over {} episodes per task on {}, Wilson 95 % intervals.\n\n",
-        r.config_hash,
-        r.spec.episodes_per_task,
-        r.tasks.join(", ")
-    );
-    md += "| p_θ1 |";
-    for n in &r.spec.demos {
-        md += &format!(" {n} demo{} / task |", if *n == 1 { "" } else { "s" });
-    }
-    md += "\n|---|";
-    md += &"---:|".repeat(r.spec.demos.len());
-    md += "\n";
-    for &v in &r.spec.variants {
-        md += &format!("| {} |", v.describe());
-        for &n in &r.spec.demos {
-            md += &match cell(v, n) {
-                Some(c) => format!(" {} |", percent(c.eval.mean.successes, c.eval.mean.episodes)),
-                None => " — |".into(),
-            };
-        }
-        md += "\n";
-    }
-    md += "\n## Per task\n\n| p_θ1 | demos / task |";
-    for t in &r.tasks {
-        md += &format!(" {t} |");
-    }
-    md += " offline action error | predicted future vs copying the history | CPU min |\n|---|---:|";
-    md += &"---:|".repeat(r.tasks.len() + 3);
-    md += "\n";
-    for c in &r.cells {
-        md += &format!("| {} | {} |", c.variant, c.demos_per_task);
-        for t in &r.tasks {
-            md += &match c.eval.tasks.iter().find(|x| &x.task == t) {
-                Some(x) => format!(" {}/{} |", x.successes, x.episodes),
-                None => " — |".into(),
-            };
-        }
-        let db = match (c.psnr_predicted, c.psnr_copy_history) {
-            (Some(p), Some(h)) => format!("{p:.2} vs {h:.2} dB"),
-            _ => "—".into(),
-        };
-        md += &format!(" {} | {db} | {:.1} |\n", c.action_error.map_or("—".into(), |e| format!("{e:.3}")), c.cpu_minutes);
-    }
-    md += &format!("\nShared stages (collection, VQ-VAE, encoding, the random p_θ1): {:.0} CPU minutes.\n", r.shared_cpu_minutes);
-    md
-}
-
-/// `results.md`, `results.json` and `success.png` in `out`.
-pub fn write_results(out: &Path, r: &ExperimentResults) -> Result<()> {
-    vpdd_data::atomic::write(&out.join("results.json"), serde_json::to_string_pretty(r)?.as_bytes())?;
-    vpdd_data::atomic::write(&out.join("results.md"), markdown(r).as_bytes())?;
-    let series: Vec<vpdd_train::curves::BandSeries> = r
-        .spec
-        .variants
-        .iter()
-        .map(|&v| vpdd_train::curves::BandSeries {
-            name: v.describe().into(),
-            points: r
-                .cells
-                .iter()
-                .filter(|c| c.variant == v.name())
-                .map(|c| {
-                    let [lo, hi] = c.eval.mean.ci95;
-                    (c.demos_per_task as f64, c.eval.mean.rate, lo, hi)
-                })
-                .collect(),
-        })
-        .filter(|s| !s.points.is_empty())
-        .collect();
-    if !series.is_empty() {
-        vpdd_train::curves::plot_bands(
-            &out.join("success.png"),
-            "Mean success against labelled demos",
-            "demos per task",
-            "success",
-            &series,
-        )?;
-    }
-    Ok(())
 }

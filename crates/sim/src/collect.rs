@@ -220,6 +220,44 @@ fn collect_worker(opts: &CollectOptions, queue: &Mutex<VecDeque<(String, u32)>>,
 
 /// Collects the demos into `opts.out`, resuming an unfinished collection
 /// there. Returns the per-task summary.
+/// Takes the workers' reports until they are all done: kept episodes are
+/// written, attempts counted; the first failure (theirs or the writer's)
+/// stops every worker and is returned.
+fn write_reports(
+    rx: mpsc::Receiver<Report>,
+    writer: &mut EpisodeWriter,
+    summary: &mut [TaskSummary],
+    stop: &AtomicBool,
+    bar: &ProgressBar,
+) -> Option<String> {
+    let mut failure = None;
+    for report in rx {
+        match report {
+            Report::Attempt { task, success, steps } => {
+                let s = summary.iter_mut().find(|s| s.task == task).expect("known task");
+                s.attempts += 1;
+                s.successes += success as u32;
+                s.steps += steps;
+            }
+            Report::Kept(ep) => {
+                let task = ep.task.clone();
+                if let Err(e) = writer.push(ep) {
+                    failure.get_or_insert_with(|| e.to_string());
+                    stop.store(true, Ordering::Relaxed);
+                }
+                summary.iter_mut().find(|s| s.task == task).expect("known task").kept += 1;
+                bar.set_message(task);
+                bar.inc(1);
+            }
+            Report::Failed(msg) => {
+                failure.get_or_insert(msg);
+                stop.store(true, Ordering::Relaxed);
+            }
+        }
+    }
+    failure
+}
+
 pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> {
     let spec = opts.dataset_spec()?;
     let task_names = spec.tasks.clone();
@@ -254,31 +292,7 @@ pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> 
     }
     drop(tx);
 
-    let mut failure = None;
-    for report in rx {
-        match report {
-            Report::Attempt { task, success, steps } => {
-                let s = summary.iter_mut().find(|s| s.task == task).expect("known task");
-                s.attempts += 1;
-                s.successes += success as u32;
-                s.steps += steps;
-            }
-            Report::Kept(ep) => {
-                let task = ep.task.clone();
-                if let Err(e) = writer.push(ep) {
-                    failure.get_or_insert_with(|| e.to_string());
-                    stop.store(true, Ordering::Relaxed);
-                }
-                summary.iter_mut().find(|s| s.task == task).expect("known task").kept += 1;
-                bar.set_message(task);
-                bar.inc(1);
-            }
-            Report::Failed(msg) => {
-                failure.get_or_insert(msg);
-                stop.store(true, Ordering::Relaxed);
-            }
-        }
-    }
+    let failure = write_reports(rx, &mut writer, &mut summary, &stop, &bar);
     for h in handles {
         let _ = h.join();
     }

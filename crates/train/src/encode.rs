@@ -115,6 +115,33 @@ fn encode_episode(vqvae: &TrainedVqVae, frames: &[u8], layout: ClipLayout, batch
     Ok(codes)
 }
 
+/// The token dataset's record before any episode: what it was made from and how.
+fn token_meta(
+    opts: &EncodeOptions,
+    vqvae: &TrainedVqVae,
+    ds: &EpisodeDataset,
+    layout: ClipLayout,
+    tokenizer: Option<&ActionTokenizer>,
+    proprio_dims: u32,
+) -> Result<TokenMeta> {
+    Ok(TokenMeta {
+        schema: TOKEN_SCHEMA,
+        vqvae_hash: vqvae.hash.clone(),
+        source: opts.source.display().to_string(),
+        source_hash: source_hash(&opts.source)?,
+        grid: vqvae.config.token_grid(),
+        codebook_size: vqvae.config.vqvae.codebook_size,
+        layout,
+        frame_size: vqvae.config.data.frame_size,
+        action_dims: ds.meta.spec.action_dims,
+        action_bins: tokenizer.map_or(0, |t| t.vocab_size() as u32),
+        proprio_dims,
+        shift_augment: opts.shift_augment,
+        episodes: vec![],
+        shards: 0,
+    })
+}
+
 /// Encodes `opts.source` into `opts.out` and returns what it wrote.
 pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<TokenMeta> {
     let ds = EpisodeDataset::open(&opts.source)?;
@@ -134,23 +161,7 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
     let copies = opts.shift_augment.map_or(0, |a| a.copies as u64);
     // Proprioception goes with the actions: the state at each step's frame.
     let proprio_dims = if tokenizer.is_some() { ds.meta.spec.proprio_dims } else { 0 };
-    let grid = vqvae.config.token_grid();
-    let meta = TokenMeta {
-        schema: TOKEN_SCHEMA,
-        vqvae_hash: vqvae.hash.clone(),
-        source: opts.source.display().to_string(),
-        source_hash: source_hash(&opts.source)?,
-        grid,
-        codebook_size: vqvae.config.vqvae.codebook_size,
-        layout,
-        frame_size: data.frame_size,
-        action_dims: ds.meta.spec.action_dims,
-        action_bins: tokenizer.as_ref().map_or(0, |t| t.vocab_size() as u32),
-        proprio_dims,
-        shift_augment: opts.shift_augment,
-        episodes: vec![],
-        shards: 0,
-    };
+    let meta = token_meta(opts, vqvae, &ds, layout, tokenizer.as_ref(), proprio_dims)?;
     let frame_bytes = (data.frame_size as usize).pow(2) * 3;
     let total: u64 =
         (0..ds.len()).map(|i| layout.clip_ends(ds.meta.episodes[i].length as usize + 1).count() as u64).sum::<u64>() * (1 + copies);
@@ -174,8 +185,8 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
             });
             let video = match shift {
                 None => encode_episode(vqvae, &ep.frames, layout, opts.batch, &bar)?,
-                Some([dx, dy]) => {
-                    let moved = shift_frames(&ep.frames, data.frame_size as usize, dx, dy);
+                Some(_) => {
+                    let moved = frames_as_encoded(ep.frames.clone(), shift, data.frame_size as usize);
                     encode_episode(vqvae, &moved, layout, opts.batch, &bar)?
                 }
             };

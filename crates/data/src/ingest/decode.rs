@@ -93,15 +93,7 @@ pub(super) fn decode_video(job: &Job, out: &SyncSender<Event>) {
             return;
         }
     };
-    // ffmpeg may write many errors for a damaged file: drain them on a thread
-    // so a full stderr pipe never stalls the frames, keeping the tail.
-    let mut stderr = child.0.stderr.take().expect("piped");
-    let errors = std::thread::spawn(move || {
-        let mut text = Vec::new();
-        let _ = stderr.read_to_end(&mut text);
-        let text = String::from_utf8_lossy(&text);
-        text.lines().map(str::trim).filter(|l| !l.is_empty()).last().unwrap_or("").to_string()
-    });
+    let errors = last_error_line(child.0.stderr.take().expect("piped"));
     let mut stdout = child.0.stdout.take().expect("piped");
     let mut cutter =
         ClipCutter::new(frame_bytes, opts.clip_frames, opts.clip_stride, opts.static_threshold, opts.max_episode_clips, job.first_frame);
@@ -137,6 +129,13 @@ pub(super) fn decode_video(job: &Job, out: &SyncSender<Event>) {
             return;
         }
     }
+    let status = video_status(exit, last_error, frames);
+    let _ = out.send(Event::Done { status, frames, kept, dropped });
+}
+
+/// What became of a video, from ffmpeg's exit, the last line it printed and
+/// the frames read.
+fn video_status(exit: std::io::Result<std::process::ExitStatus>, last_error: String, frames: u64) -> VideoStatus {
     // At `-v error` whatever ffmpeg prints is an error: a decoder that hit
     // corrupt data may still exit 0.
     let failed = match exit {
@@ -145,11 +144,22 @@ pub(super) fn decode_video(job: &Job, out: &SyncSender<Event>) {
         Ok(s) => Some(if last_error.is_empty() { format!("ffmpeg {s}") } else { last_error }),
         Err(e) => Some(e.to_string()),
     };
-    let status = match failed {
+    match failed {
         None if frames > 0 => VideoStatus::Read,
         None => VideoStatus::Unreadable("no video frames".into()),
         Some(why) if frames == 0 => VideoStatus::Unreadable(why),
         Some(why) => VideoStatus::Damaged(format!("{why} (after {frames} frames)")),
-    };
-    let _ = out.send(Event::Done { status, frames, kept, dropped });
+    }
+}
+
+/// ffmpeg may write many errors for a damaged file: they are drained on a
+/// thread, so that a full stderr pipe never stalls the frames, keeping the
+/// last non-empty line.
+fn last_error_line(mut stderr: std::process::ChildStderr) -> std::thread::JoinHandle<String> {
+    std::thread::spawn(move || {
+        let mut text = Vec::new();
+        let _ = stderr.read_to_end(&mut text);
+        let text = String::from_utf8_lossy(&text);
+        text.lines().map(str::trim).filter(|l| !l.is_empty()).last().unwrap_or("").to_string()
+    })
 }

@@ -1,0 +1,96 @@
+//! The few-demos grid's results: Markdown tables and the success plot.
+
+use super::{ExperimentResults, Variant};
+use anyhow::Result;
+use std::path::Path;
+use vpdd_policy::eval::wilson95;
+
+pub(super) fn percent(k: u32, n: u32) -> String {
+    let [lo, hi] = wilson95(k, n);
+    format!("{:.0} % ({:.0}–{:.0})", 100.0 * k as f64 / n.max(1) as f64, 100.0 * lo, 100.0 * hi)
+}
+
+/// The results as Markdown: mean success per cell (Wilson 95 %), then per task.
+pub fn markdown(r: &ExperimentResults) -> String {
+    let cell = |v: Variant, n: u32| r.cells.iter().find(|c| c.variant == v.name() && c.demos_per_task == n);
+    let mut md = format!(
+        "# Experiment: few demos (config hash `{}`)\n\nMean success over {} episodes per task on {}, Wilson 95 % intervals.\n\n",
+        r.config_hash,
+        r.spec.episodes_per_task,
+        r.tasks.join(", ")
+    );
+    md += "| p_θ1 |";
+    for n in &r.spec.demos {
+        md += &format!(" {n} demo{} / task |", if *n == 1 { "" } else { "s" });
+    }
+    md += "\n|---|";
+    md += &"---:|".repeat(r.spec.demos.len());
+    md += "\n";
+    for &v in &r.spec.variants {
+        md += &format!("| {} |", v.describe());
+        for &n in &r.spec.demos {
+            md += &match cell(v, n) {
+                Some(c) => format!(" {} |", percent(c.eval.mean.successes, c.eval.mean.episodes)),
+                None => " — |".into(),
+            };
+        }
+        md += "\n";
+    }
+    md += "\n## Per task\n\n| p_θ1 | demos / task |";
+    for t in &r.tasks {
+        md += &format!(" {t} |");
+    }
+    md += " offline action error | predicted future vs copying the history | CPU min |\n|---|---:|";
+    md += &"---:|".repeat(r.tasks.len() + 3);
+    md += "\n";
+    for c in &r.cells {
+        md += &format!("| {} | {} |", c.variant, c.demos_per_task);
+        for t in &r.tasks {
+            md += &match c.eval.tasks.iter().find(|x| &x.task == t) {
+                Some(x) => format!(" {}/{} |", x.successes, x.episodes),
+                None => " — |".into(),
+            };
+        }
+        let db = match (c.psnr_predicted, c.psnr_copy_history) {
+            (Some(p), Some(h)) => format!("{p:.2} vs {h:.2} dB"),
+            _ => "—".into(),
+        };
+        md += &format!(" {} | {db} | {:.1} |\n", c.action_error.map_or("—".into(), |e| format!("{e:.3}")), c.cpu_minutes);
+    }
+    md += &format!("\nShared stages (collection, VQ-VAE, encoding, the random p_θ1): {:.0} CPU minutes.\n", r.shared_cpu_minutes);
+    md
+}
+
+/// `results.md`, `results.json` and `success.png` in `out`.
+pub fn write_results(out: &Path, r: &ExperimentResults) -> Result<()> {
+    vpdd_data::atomic::write(&out.join("results.json"), serde_json::to_string_pretty(r)?.as_bytes())?;
+    vpdd_data::atomic::write(&out.join("results.md"), markdown(r).as_bytes())?;
+    let series: Vec<vpdd_train::curves::BandSeries> = r
+        .spec
+        .variants
+        .iter()
+        .map(|&v| vpdd_train::curves::BandSeries {
+            name: v.describe().into(),
+            points: r
+                .cells
+                .iter()
+                .filter(|c| c.variant == v.name())
+                .map(|c| {
+                    let [lo, hi] = c.eval.mean.ci95;
+                    (c.demos_per_task as f64, c.eval.mean.rate, lo, hi)
+                })
+                .collect(),
+        })
+        .filter(|s| !s.points.is_empty())
+        .collect();
+    if !series.is_empty() {
+        vpdd_train::curves::plot_bands(
+            &out.join("success.png"),
+            "Mean success against labelled demos",
+            "demos per task",
+            "success",
+            &series,
+        )?;
+    }
+    Ok(())
+}
