@@ -111,14 +111,9 @@ pub fn bench_vqvae(config: &Config, batch: i64, encode_batch: i64, repeats: usiz
 
 impl VqVaeBench {
     pub fn run(&self, threads: usize) -> Result<()> {
-        let mut figures = Vec::new();
-        for p in &self.presets {
-            let config = crate::commands::load_config(p)?;
-            let batch = batch_of(&self.batch, &config, config.vqvae.batch_size);
-            for config in in_each_precision(&config, &self.precisions) {
-                figures.extend(bench_vqvae(&config, batch, self.encode_batch, self.repeats, threads)?);
-            }
-        }
+        let figures = per_preset_and_precision(&self.presets, &self.precisions, |config| {
+            bench_vqvae(config, batch_of(&self.batch, config, config.vqvae.batch_size), self.encode_batch, self.repeats, threads)
+        })?;
         print_figures(&format!("VQ-VAE (random clips, device {:?})", Device::cuda_if_available()), &figures);
         if let Some(path) = &self.json {
             write_json(path, &figures)?;
@@ -225,6 +220,21 @@ pub struct DenoiserBench {
     json: Option<std::path::PathBuf>,
 }
 
+/// `bench` on every preset (or config file) of `presets`, once per precision.
+fn per_preset_and_precision(
+    presets: &[String],
+    precisions: &[Precision],
+    bench: impl Fn(&Config) -> Result<Vec<Figure>>,
+) -> Result<Vec<Figure>> {
+    let mut figures = Vec::new();
+    for p in presets {
+        for config in in_each_precision(&crate::commands::load_config(p)?, precisions) {
+            figures.extend(bench(&config)?);
+        }
+    }
+    Ok(figures)
+}
+
 /// `NAME=BATCH`, a training batch for the config named NAME.
 fn parse_batch(s: &str) -> Result<(String, i64), String> {
     let (name, batch) = s.split_once('=').ok_or_else(|| format!("`{s}` is not NAME=BATCH"))?;
@@ -245,14 +255,9 @@ fn parse_precision(s: &str) -> Result<Precision, String> {
 
 impl DenoiserBench {
     pub fn run(&self, threads: usize) -> Result<()> {
-        let mut figures = Vec::new();
-        for p in &self.presets {
-            let config = crate::commands::load_config(p)?;
-            let batch = batch_of(&self.batch, &config, config.pretrain.batch_size);
-            for config in in_each_precision(&config, &self.precisions) {
-                figures.extend(bench_denoisers(&config, batch, self.repeats, &self.latency_steps, threads)?);
-            }
-        }
+        let figures = per_preset_and_precision(&self.presets, &self.precisions, |config| {
+            bench_denoisers(config, batch_of(&self.batch, config, config.pretrain.batch_size), self.repeats, &self.latency_steps, threads)
+        })?;
         print_figures("p_θ1 / p_θ2 and the policy (random weights)", &figures);
         if let Some(path) = &self.json {
             write_json(path, &figures)?;
