@@ -61,7 +61,7 @@ impl DemoFrames {
         let bytes = self.size * self.size * 3;
         let frames = self.episodes[dataset].get(record.source_episode as usize).context("a token episode without its source episode")?;
         let frame = frames.get(step * bytes..(step + 1) * bytes).context("a step past its source episode's frames")?;
-        Ok(crate::encode::frames_as_encoded(frame.to_vec(), record.shift, self.size))
+        Ok(crate::encode::frames_as_encoded(frame, record.shift, self.size).into_owned())
     }
 }
 

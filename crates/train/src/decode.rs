@@ -33,7 +33,7 @@ pub fn codes_of_token_episode(vqvae: &TrainedVqVae, dir: &Path, episode: usize) 
         .ok()
         .and_then(|s| s.episode(ep.record.source_episode as usize).ok().map(|e| e.frames))
         // A shifted copy is shown beside its source's frames moved the same way.
-        .map(|frames| crate::encode::frames_as_encoded(frames, ep.record.shift, size as usize));
+        .map(|frames| crate::encode::frames_as_encoded(&frames, ep.record.shift, size as usize).into_owned());
     let copy =
         ep.record.shift.map_or(String::new(), |[dx, dy]| format!(", shifted copy ({dx}, {dy}) of demo {}", ep.record.source_episode));
     let what = format!("{} \"{}\"{copy}", ep.record.task, ep.record.instruction);

@@ -56,10 +56,10 @@ pub fn source_of(ds: &TokenDataset) -> Result<EpisodeDataset> {
 
 /// Frames of a token episode's source as its clips were cut from them: a
 /// shifted copy's moved by its offset.
-pub fn frames_as_encoded(frames: Vec<u8>, shift: Option<[i32; 2]>, size: usize) -> Vec<u8> {
+pub fn frames_as_encoded(frames: &[u8], shift: Option<[i32; 2]>, size: usize) -> std::borrow::Cow<'_, [u8]> {
     match shift {
-        Some([dx, dy]) => shift_frames(&frames, size, dx, dy),
-        None => frames,
+        Some([dx, dy]) => shift_frames(frames, size, dx, dy).into(),
+        None => frames.into(),
     }
 }
 
@@ -183,13 +183,7 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
                 let (dx, dy) = shift_offset(a.seed, i as u64, copy, a.pixels);
                 [dx, dy]
             });
-            let video = match shift {
-                None => encode_episode(vqvae, &ep.frames, layout, opts.batch, &bar)?,
-                Some(_) => {
-                    let moved = frames_as_encoded(ep.frames.clone(), shift, data.frame_size as usize);
-                    encode_episode(vqvae, &moved, layout, opts.batch, &bar)?
-                }
-            };
+            let video = encode_episode(vqvae, &frames_as_encoded(&ep.frames, shift, data.frame_size as usize), layout, opts.batch, &bar)?;
             writer.push(TokenEpisodeData {
                 task: ep.record.task.clone(),
                 instruction: ep.record.instruction.clone(),
