@@ -23,6 +23,13 @@ pub struct Figure {
     pub repeats: usize,
 }
 
+impl Figure {
+    /// A figure of a network at `config`'s sizes and precision.
+    fn of(config: &Config, what: String, batch: i64, median: f64, unit: &'static str, threads: usize, repeats: usize) -> Figure {
+        Figure { preset: config.name.clone(), what, precision: precision_name(config.precision), batch, median, unit, threads, repeats }
+    }
+}
+
 pub fn print_figures(title: &str, figures: &[Figure]) {
     println!("{title}");
     println!("| preset | what | precision | batch | median | unit | threads | repeats |");
@@ -96,16 +103,7 @@ pub fn bench_vqvae(config: &Config, batch: i64, encode_batch: i64, repeats: usiz
     .into_iter()
     .map(|ms| encode_batch as f64 / (ms / 1e3))
     .collect();
-    let fig = |what: &str, batch: i64, median: f64, unit| Figure {
-        preset: config.name.clone(),
-        what: what.into(),
-        precision: precision_name(config.precision),
-        batch,
-        median,
-        unit,
-        threads,
-        repeats,
-    };
+    let fig = |what: &str, batch, median, unit| Figure::of(config, what.into(), batch, median, unit, threads, repeats);
     Ok(vec![fig("vqvae train step", batch, self::median(step), "ms"), fig("vqvae encode", encode_batch, self::median(enc), "clips/s")])
 }
 
@@ -173,16 +171,7 @@ fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64,
 pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_steps: &[usize], threads: usize) -> Result<Vec<Figure>> {
     ensure!(repeats >= 1 && batch >= 1, "repeats and batch must be at least 1");
     let (p1, p2) = train_step_times(config, batch, repeats)?;
-    let fig = |what: String, batch: i64, median: f64, unit, repeats| Figure {
-        preset: config.name.clone(),
-        what,
-        precision: precision_name(config.precision),
-        batch,
-        median,
-        unit,
-        threads,
-        repeats,
-    };
+    let fig = |what, batch, median, unit, repeats| Figure::of(config, what, batch, median, unit, threads, repeats);
     let mut figures =
         vec![fig("p_θ1 train step".into(), batch, p1, "ms", repeats), fig("p_θ2 train step".into(), batch, p2, "ms", repeats)];
     let mut policy = vpdd_policy::Policy::random(config, &["bench"])?;

@@ -3,7 +3,7 @@
 use crate::embed::EncoderArgs;
 use anyhow::{Context, Result};
 use clap::Args;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use vpdd_config::Config;
 use vpdd_data::EpisodeDataset;
@@ -90,18 +90,9 @@ impl PretrainArgs {
             tokens.extend(self.actionless);
         }
         let instructions = instructions_of(&self.stage.encoder.load()?, &tokens, &[])?;
-        let opts = vpdd_train::pretrain::PretrainOptions {
-            tokens,
-            out: self.stage.training.out,
-            config,
-            instructions,
-            resume: self.stage.training.resume,
-            progress: true,
-        };
-        let start = std::time::Instant::now();
-        vpdd_train::pretrain::pretrain(&opts, &vqvae)?;
-        println!("p_θ1 trained to step {} in {:.0} s → {}", opts.config.pretrain.steps, start.elapsed().as_secs_f64(), opts.out.display());
-        Ok(())
+        let (out, resume, steps) = (self.stage.training.out, self.stage.training.resume, config.pretrain.steps);
+        let opts = vpdd_train::pretrain::PretrainOptions { tokens, out, config, instructions, resume, progress: true };
+        timed("p_θ1", steps, &opts.out, || vpdd_train::pretrain::pretrain(&opts, &vqvae))
     }
 }
 
@@ -121,20 +112,19 @@ impl FinetuneArgs {
     pub fn run(self) -> Result<()> {
         let config = self.stage.config(|c| &mut c.finetune)?;
         let instructions = instructions_of(&self.stage.encoder.load()?, &self.tokens, &[])?;
-        let opts = vpdd_train::finetune::FinetuneOptions {
-            tokens: self.tokens,
-            video_model: self.pretrained,
-            out: self.stage.training.out,
-            config,
-            instructions,
-            resume: self.stage.training.resume,
-            progress: true,
-        };
-        let start = std::time::Instant::now();
-        vpdd_train::finetune::finetune(&opts)?;
-        println!("p_θ2 trained to step {} in {:.0} s → {}", opts.config.finetune.steps, start.elapsed().as_secs_f64(), opts.out.display());
-        Ok(())
+        let (out, resume, steps) = (self.stage.training.out, self.stage.training.resume, config.finetune.steps);
+        let (tokens, video_model) = (self.tokens, self.pretrained);
+        let opts = vpdd_train::finetune::FinetuneOptions { tokens, video_model, out, config, instructions, resume, progress: true };
+        timed("p_θ2", steps, &opts.out, || vpdd_train::finetune::finetune(&opts))
     }
+}
+
+/// Runs a training stage and says how long it took and where its weights are.
+fn timed(network: &str, steps: u64, out: &Path, train: impl FnOnce() -> Result<()>) -> Result<()> {
+    let start = std::time::Instant::now();
+    train()?;
+    println!("{network} trained to step {steps} in {:.0} s → {}", start.elapsed().as_secs_f64(), out.display());
+    Ok(())
 }
 
 /// Where the trained parts of a policy are.
@@ -240,6 +230,11 @@ pub struct EpisodeArgs {
     out: PathBuf,
     #[arg(long, default_value_t = 120)]
     timeout: u64,
+    /// The base seed of the episodes' goals (default: the config's seed + 1 000 003, disjoint from
+    /// the demos'). The config's seed itself replays the demos' goals: success there and not on new
+    /// goals is a policy that fits its demos and does not generalise.
+    #[arg(long)]
+    seed: Option<u64>,
 }
 
 impl EpisodeArgs {
@@ -262,7 +257,7 @@ impl EpisodeArgs {
             episodes: self.episodes.unwrap_or(config.eval.episodes_per_task),
             max_steps: self.max_steps.unwrap_or(config.eval.max_steps),
             parallel: self.parallel.unwrap_or(config.eval.processes as usize),
-            seed: config.seed + EVAL_SEED_OFFSET,
+            seed: self.seed.unwrap_or(config.seed + EVAL_SEED_OFFSET),
             out: self.out,
             gifs: self.gifs,
             python: vpdd_sim::find_python(),
