@@ -52,6 +52,9 @@ class Server:
         self.rng = None
         # Fault injection for tests: die like a crashed simulator after this many steps.
         self.die_after = int(os.environ.get("VPDD_SIM_DIE_AFTER_STEPS", "0"))
+        # With it, the simulated crash closes its pipes and lingers this long
+        # before exiting, as a dying process does on a loaded machine.
+        self.linger = float(os.environ.get("VPDD_SIM_LINGER_SECONDS", "0"))
         self.steps_done = 0
 
     def reply(self, header, frame=None):
@@ -157,6 +160,12 @@ class Server:
         self.steps_done += 1
         if self.die_after and self.steps_done >= self.die_after:
             print("fault injection: simulated crash", file=sys.stderr, flush=True)
+            if self.linger > 0:
+                import time
+
+                os.close(0)
+                self.out.close()
+                time.sleep(self.linger)
             os._exit(3)
         self.obs, reward, _, truncated, info = self.env.step(action)
         header = {

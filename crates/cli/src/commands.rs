@@ -180,6 +180,9 @@ pub enum EvalCommand {
     /// Offline, on held-out demos: the executed action's error against the expert's and the
     /// imagined future's PSNR against copying the history (seconds, no simulator).
     Offline(crate::stages::OfflineEvalArgs),
+    /// Where an evaluation's episodes failed: success against the start position of the task's
+    /// object and goal (replayed in the simulator for reports written before it was recorded).
+    Placements(crate::placements::PlacementArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -261,6 +264,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval { what: EvalCommand::Metaworld(args) } => args.run(),
         Command::Eval { what: EvalCommand::Expert(args) } => args.run(),
         Command::Eval { what: EvalCommand::Offline(args) } => args.run(),
+        Command::Eval { what: EvalCommand::Placements(args) } => args.run(),
         Command::Predict(args) => args.run(),
         Command::Embed(args) => args.run(),
         Command::Serve(args) => args.run(),

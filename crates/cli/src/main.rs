@@ -8,6 +8,7 @@ mod commands;
 mod embed;
 mod ingest;
 mod lerobot;
+mod placements;
 mod serve;
 mod stages;
 mod vqvae;

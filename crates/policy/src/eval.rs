@@ -52,6 +52,12 @@ pub struct EpisodeResult {
     pub success: bool,
     /// Steps until success (or the step limit).
     pub steps: u32,
+    /// Where the task's object and the goal were at the start (privileged
+    /// simulator state, for [`placement_table`]; absent in older files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object: Option<[f32; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<[f32; 3]>,
 }
 
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
@@ -119,6 +125,8 @@ struct Running {
     frames: Vec<u8>,
     /// The robot's state at the last frame.
     proprio: Vec<f32>,
+    /// The object's and the goal's place at the start.
+    placement: Option<([f32; 3], [f32; 3])>,
     done: Option<EpisodeResult>,
     record: bool,
     /// The imagined future clip behind each executed action.
@@ -204,6 +212,7 @@ fn start_episodes(episodes: impl Iterator<Item = (MetaWorld, u64, bool)>, spec: 
             seed,
             frames: Vec::new(),
             proprio: Vec::new(),
+            placement: None,
             done: None,
             record,
             imagined: Vec::new(),
@@ -215,6 +224,7 @@ fn start_episodes(episodes: impl Iterator<Item = (MetaWorld, u64, bool)>, spec: 
         r.env.set_spec(spec.clone())?;
         let first = r.env.reset(r.seed)?;
         r.proprio = vpdd_sim::proprio_of(&first.state)?;
+        r.placement = vpdd_sim::object_and_goal(&first.state);
         r.frames = first.frame;
         Ok(())
     })?;
@@ -243,7 +253,8 @@ fn run_to_end(
         for (i, success) in step_all(running, &chosen)? {
             let r = &mut running[i];
             if success || t + 1 == max_steps {
-                r.done = Some(EpisodeResult { task: task.to_string(), seed: r.seed, success, steps: t + 1 });
+                let (object, goal) = (r.placement.map(|p| p.0), r.placement.map(|p| p.1));
+                r.done = Some(EpisodeResult { task: task.to_string(), seed: r.seed, success, steps: t + 1, object, goal });
                 bar.inc(1);
             }
         }
@@ -402,5 +413,5 @@ pub fn markdown(r: &EvalReport) -> String {
             r.execute, r.ms_per_decision, r.ms_per_action, r.episodes_per_minute
         ),
     };
-    s
+    s + &crate::placement::placement_table(&r.episodes)
 }

@@ -1,9 +1,11 @@
 //! The policy side of the pipeline: the closed-loop VPDD policy
 //! ([`policy`]), its evaluation in Meta-World ([`eval`]) and on held-out demos
-//! ([`offline`]), and video prediction ([`predict`]).
+//! ([`offline`]), where in the scene it fails ([`placement`]), and video
+//! prediction ([`predict`]).
 
 pub mod eval;
 pub mod offline;
+pub mod placement;
 pub mod policy;
 pub mod predict;
 

@@ -217,7 +217,11 @@ impl MetaWorld {
             return self.start();
         }
         let spec = self.spec.clone();
-        Self::make(self.live()?, &spec)
+        let made = Self::make(self.live()?, &spec);
+        if matches!(made, Err(SimError::Died { .. } | SimError::Timeout { .. })) {
+            self.process = None;
+        }
+        made
     }
 
     pub fn process(&mut self) -> Option<&mut SimProcess> {
@@ -253,19 +257,31 @@ impl MetaWorld {
         if !self.process.as_mut().is_some_and(SimProcess::is_alive) {
             self.start()?;
         }
-        let reply = self.live()?.request(&json!({"cmd": "reset", "seed": seed}))?;
+        let reply = self.request(&json!({"cmd": "reset", "seed": seed}))?;
         self.parse(reply)
     }
 
     pub fn step(&mut self, action: &[f32]) -> Result<Step, SimError> {
-        let reply = self.live()?.request(&json!({"cmd": "step", "action": action}))?;
+        let reply = self.request(&json!({"cmd": "step", "action": action}))?;
         self.parse(reply)
+    }
+
+    /// One request to the live process. A process that died, or hung and was
+    /// killed, is let go here: its pipes close before the kernel reports its
+    /// exit, and on a loaded machine `try_wait` can still call it running at
+    /// the next reset, which would then talk to the dying process again.
+    fn request(&mut self, req: &Value) -> Result<Reply, SimError> {
+        let reply = self.live()?.request(req);
+        if matches!(reply, Err(SimError::Died { .. } | SimError::Timeout { .. })) {
+            self.process = None;
+        }
+        reply
     }
 
     /// A step of Meta-World's scripted expert, with Gaussian noise of std
     /// `noise` added to its action (then clipped to [-1, 1]).
     pub fn step_expert(&mut self, noise: f64) -> Result<Step, SimError> {
-        let reply = self.live()?.request(&json!({"cmd": "step", "expert": true, "noise": noise}))?;
+        let reply = self.request(&json!({"cmd": "step", "expert": true, "noise": noise}))?;
         self.parse(reply)
     }
 }

@@ -24,6 +24,14 @@ pub const SERVER_SCRIPT: &str = include_str!("../../../python/metaworld_server.p
 /// never given to a policy.
 pub const PROPRIO_DIMS: usize = 4;
 
+/// Where a Meta-World state vector puts the task's (first) object and the
+/// goal: entries 4..7 and 36..39 of its 39. Privileged: reports use it to
+/// show where a policy fails, a policy never sees it.
+pub fn object_and_goal(state: &[f64]) -> Option<([f32; 3], [f32; 3])> {
+    let at = |i: usize| -> Option<[f32; 3]> { Some([*state.get(i)? as f32, *state.get(i + 1)? as f32, *state.get(i + 2)? as f32]) };
+    (state.len() == 39).then(|| Some((at(4)?, at(36)?))).flatten()
+}
+
 /// The proprioception of a Meta-World state vector.
 pub fn proprio_of(state: &[f64]) -> Result<Vec<f32>, SimError> {
     match state.get(..PROPRIO_DIMS) {

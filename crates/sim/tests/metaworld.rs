@@ -112,6 +112,23 @@ fn a_killed_process_is_restarted_at_the_next_episode_and_bad_names_are_listed() 
     assert!(e.contains("corner2"), "{e}");
 }
 
+#[test]
+fn a_process_whose_pipes_closed_is_replaced_even_before_it_exits() {
+    // The simulated crash closes its pipes and lives on for 20 s, so the
+    // reset after it cannot learn from the process table that it died.
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 0.5, max_steps: 50 };
+    let env_vars = vec![("VPDD_SIM_DIE_AFTER_STEPS".into(), "2".into()), ("VPDD_SIM_LINGER_SECONDS".into(), "20".into())];
+    let mut env = MetaWorld::with_env(spec, &find_python(), Duration::from_secs(60), env_vars).unwrap();
+    env.reset(1).unwrap();
+    env.step(&[0.1, 0.0, 0.0, 0.0]).unwrap();
+    let e = env.step(&[0.1, 0.0, 0.0, 0.0]).unwrap_err();
+    assert!(matches!(e, SimError::Died { .. }), "{e}");
+    // Talking to the lingering process again would be another `Died`.
+    let first = env.reset(1).expect("a new process for the next episode");
+    assert_eq!(first.frame.len(), 32 * 32 * 3);
+    env.step(&[0.1, 0.0, 0.0, 0.0]).unwrap();
+}
+
 /// A cropped view is the centre of the whole view rendered at the larger
 /// size: `crop` 0.5 at 32 px renders at 64 and keeps [16, 48) of each axis.
 #[test]
