@@ -129,6 +129,15 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("| button-press-v3 |") && report.contains("curves.png") && report.contains(".gif"), "{report}");
     assert!(report.contains("copy history clip") && report.contains("offline-button-press-v3.png"), "{report}");
+    // Every episode records where its object and goal started; `eval placements` reads them back
+    // (no simulator needed) and names a file that is not an evaluation report.
+    let eval: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("eval/eval.json")).unwrap()).unwrap();
+    assert!(eval["episodes"].as_array().unwrap().iter().all(|e| e["object"].as_array().is_some_and(|o| o.len() == 3)), "{eval}");
+    let (code, table, why) = vpdd(&["eval", "placements", &format!("{o}/eval/eval.json"), "--config", "micro"]);
+    assert_eq!(code, 0, "{why}");
+    assert!(table.contains("| task | coordinate |") || table.contains("no split to show"), "{table}");
+    let (code, _, why) = vpdd(&["eval", "placements", &format!("{o}/report.md")]);
+    assert!(code != 0 && why.contains("not an evaluation report") && !why.contains("panicked"), "{why}");
     // Opened in headless Chromium: every picture and video loads, nothing runs off the window.
     assert!(err.contains("report opened in Chromium at 1200 px") && err.contains("2 videos, no errors"), "{err}");
 
