@@ -6,7 +6,6 @@ use std::path::PathBuf;
 use std::time::Duration;
 use vpdd_policy::eval::EvalReport;
 use vpdd_policy::placement::{fill_placements, placement_table};
-use vpdd_sim::EnvSpec;
 
 #[derive(Args, Debug)]
 pub struct PlacementArgs {
@@ -25,15 +24,8 @@ impl PlacementArgs {
         let text = std::fs::read_to_string(&self.eval).with_context(|| format!("{}: cannot read", self.eval.display()))?;
         let mut report: EvalReport =
             serde_json::from_str(&text).with_context(|| format!("{}: not an evaluation report (eval.json)", self.eval.display()))?;
-        let c = crate::commands::load_config(&self.config)?;
-        let spec = EnvSpec {
-            task: String::new(),
-            camera: c.data.camera.clone(),
-            size: c.data.frame_size,
-            crop: c.data.view_crop,
-            max_steps: c.eval.max_steps,
-        };
-        fill_placements(&mut report.episodes, &spec, &vpdd_sim::find_python(), Duration::from_secs(self.timeout))?;
+        let config = crate::commands::load_config(&self.config)?;
+        fill_placements(&mut report.episodes, &config, &vpdd_sim::find_python(), Duration::from_secs(self.timeout))?;
         let table = placement_table(&report.episodes);
         if table.is_empty() {
             println!("every task of {} succeeded or failed in all its episodes: no split to show", self.eval.display());

@@ -194,7 +194,6 @@ fn frames_from_images(images: &[Vec<u8>], size: u32) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-/// A LeRobot dataset (v3.0 or v2.1) in `dir` written as a vpdd episode dataset in `out`.
 /// What `meta/info.json` says of a LeRobot dataset, checked against the options.
 struct Source {
     version: String,
@@ -285,6 +284,7 @@ fn frames_from_video(
     Ok(all[start * frame..(start + n) * frame].to_vec())
 }
 
+/// A LeRobot dataset (v3.0 or v2.1) in `dir` written as a vpdd episode dataset in `out`.
 pub fn import(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Meta> {
     let source = read_source(dir, opts)?;
     let (dims, state_dims) = (source.dims, source.state_dims);

@@ -143,7 +143,6 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     );
     let started = Instant::now();
     let c = actor.config();
-    let size = c.data.frame_size;
     std::fs::create_dir_all(&opts.out).with_context(|| format!("{}: cannot create", opts.out.display()))?;
     let total = opts.tasks.len() as u64 * opts.episodes as u64;
     let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };
@@ -153,7 +152,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     let mut timing = DecisionTiming::default();
     for task in &opts.tasks {
         let instruction = vpdd_sim::tasks::instruction(task).with_context(|| format!("no instruction for task {task}"))?;
-        let spec = EnvSpec { task: task.clone(), camera: c.data.camera.clone(), size, crop: c.data.view_crop, max_steps: opts.max_steps };
+        let spec = env_spec(c, task, opts.max_steps);
         let mut slot = 0u32;
         while slot < opts.episodes {
             let n = (opts.episodes - slot).min(opts.parallel as u32) as usize;
@@ -202,6 +201,11 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     vpdd_data::atomic::write(&opts.out.join("eval.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     vpdd_data::atomic::write(&opts.out.join("eval.md"), markdown(&report).as_bytes())?;
     Ok(report)
+}
+
+/// The simulator of `task` as `c` renders it (camera, frame size, crop).
+pub fn env_spec(c: &vpdd_config::Config, task: &str, max_steps: u32) -> EnvSpec {
+    EnvSpec { task: task.into(), camera: c.data.camera.clone(), size: c.data.frame_size, crop: c.data.view_crop, max_steps }
 }
 
 /// Episodes reset on their simulators (`(env, seed, recorded)` each), all at once.

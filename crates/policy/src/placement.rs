@@ -4,11 +4,12 @@
 //! succeeds near the middle of the range its demos covered and fails towards
 //! its ends; the mean success rate cannot show that, this table can.
 
-use crate::eval::EpisodeResult;
+use crate::eval::{env_spec, EpisodeResult};
 use anyhow::Result;
 use std::path::Path;
 use std::time::Duration;
-use vpdd_sim::{EnvSpec, MetaWorld};
+use vpdd_config::Config;
+use vpdd_sim::MetaWorld;
 
 const COORDINATES: [&str; 6] = ["object x", "object y", "object z", "goal x", "goal y", "goal z"];
 
@@ -92,12 +93,13 @@ fn task_placement(task: &str, eps: Vec<&EpisodeResult>) -> Option<Placement> {
 }
 
 /// Fills in the start placements of episodes recorded without them (files
-/// written before they were recorded) by resetting a simulator of `spec`
-/// at each episode's task and seed: Meta-World draws the goal from the seed.
-pub fn fill_placements(episodes: &mut [EpisodeResult], spec: &EnvSpec, python: &Path, timeout: Duration) -> Result<()> {
+/// written before they were recorded) by resetting a simulator rendered as
+/// `config` renders at each episode's task and seed: Meta-World draws the
+/// goal from the seed.
+pub fn fill_placements(episodes: &mut [EpisodeResult], config: &Config, python: &Path, timeout: Duration) -> Result<()> {
     let mut env: Option<MetaWorld> = None;
     for e in episodes.iter_mut().filter(|e| e.object.is_none() || e.goal.is_none()) {
-        let spec = EnvSpec { task: e.task.clone(), ..spec.clone() };
+        let spec = env_spec(config, &e.task, config.eval.max_steps);
         match &mut env {
             Some(env) => env.set_spec(spec)?,
             None => env = Some(MetaWorld::new(spec, python, timeout)?),

@@ -28,8 +28,11 @@ pub const PROPRIO_DIMS: usize = 4;
 /// goal: entries 4..7 and 36..39 of its 39. Privileged: reports use it to
 /// show where a policy fails, a policy never sees it.
 pub fn object_and_goal(state: &[f64]) -> Option<([f32; 3], [f32; 3])> {
-    let at = |i: usize| -> Option<[f32; 3]> { Some([*state.get(i)? as f32, *state.get(i + 1)? as f32, *state.get(i + 2)? as f32]) };
-    (state.len() == 39).then(|| Some((at(4)?, at(36)?))).flatten()
+    if state.len() != 39 {
+        return None;
+    }
+    let at = |i: usize| [state[i] as f32, state[i + 1] as f32, state[i + 2] as f32];
+    Some((at(4), at(36)))
 }
 
 /// The proprioception of a Meta-World state vector.
