@@ -243,7 +243,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::Serve(b) } => b.run(threads),
         Command::Collect { what: CollectCommand::Metaworld(args) } => args.run(),
         Command::Plot { metrics, fields, log, out } => {
-            let (fields, log): (Vec<&str>, Vec<&str>) = (fields.iter().map(String::as_str).collect(), log.iter().map(String::as_str).collect());
+            let (fields, log): (Vec<&str>, Vec<&str>) =
+                (fields.iter().map(String::as_str).collect(), log.iter().map(String::as_str).collect());
             vpdd_train::curves::plot_metrics(&metrics, &out, &metrics.display().to_string(), &fields, &log)?;
             println!("wrote {}", out.display());
             Ok(())

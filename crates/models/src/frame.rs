@@ -66,11 +66,7 @@ pub fn expected_coordinates(maps: &Tensor) -> Tensor {
 pub fn frames_to_tensor(frames: &[u8], size: usize, device: Device) -> Tensor {
     let n = frames.len() / (size * size * 3);
     assert_eq!(frames.len(), n * size * size * 3, "whole {size}×{size} RGB frames");
-    Tensor::from_slice(frames)
-        .view([n as i64, size as i64, size as i64, 3])
-        .permute([0, 3, 1, 2])
-        .to_kind(Kind::Float)
-        .to_device(device)
+    Tensor::from_slice(frames).view([n as i64, size as i64, size as i64, 3]).permute([0, 3, 1, 2]).to_kind(Kind::Float).to_device(device)
         / 255.0
 }
 
@@ -122,7 +118,8 @@ mod tests {
         let batch = || {
             let g = Tensor::randint(16 * 16, [32], (Kind::Int64, Device::Cpu));
             let mut frames = Tensor::zeros([32, 3, 16 * 16], (Kind::Float, Device::Cpu));
-            let _ = frames.scatter_(2, &g.view([32, 1, 1]).expand([32, 3, 1], false), &Tensor::ones([32, 3, 1], (Kind::Float, Device::Cpu)));
+            let _ =
+                frames.scatter_(2, &g.view([32, 1, 1]).expand([32, 3, 1], false), &Tensor::ones([32, 3, 1], (Kind::Float, Device::Cpu)));
             let xy = Tensor::stack(&[g.remainder(16), g.divide_scalar_mode(16, "floor")], 1).to_kind(Kind::Float) / 7.5 - 1.0;
             (frames.view([32, 3, 16, 16]), xy)
         };

@@ -15,8 +15,8 @@ use thiserror::Error;
 use vpdd_config::{Config, DataConfig, VqVaeConfig};
 
 mod codebook;
-pub use codebook::Codebook;
 use codebook::random_rows;
+pub use codebook::Codebook;
 
 #[derive(Debug, Error)]
 pub enum VqVaeError {

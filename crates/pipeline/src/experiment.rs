@@ -28,8 +28,8 @@ use vpdd_text::TextEncoder;
 
 mod results;
 mod unseen;
-pub use results::{markdown, write_results};
 use results::percent;
+pub use results::{markdown, write_results};
 pub use unseen::{run_unseen_tasks, unseen_markdown, UnseenResults, UnseenTasksSpec, UNSEEN_VARIANTS};
 
 /// A p_θ1 of the grid.

@@ -42,7 +42,11 @@ fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     let n = s.len();
-    if n % 2 == 1 { s[n / 2] } else { (s[n / 2 - 1] + s[n / 2]) / 2.0 }
+    if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        (s[n / 2 - 1] + s[n / 2]) / 2.0
+    }
 }
 
 /// Per task (in order of first appearance), the split of success by the
@@ -139,14 +143,7 @@ mod tests {
     use super::*;
 
     fn episode(task: &str, object_x: f32, goal_y: f32, success: bool) -> EpisodeResult {
-        EpisodeResult {
-            task: task.into(),
-            seed: 0,
-            success,
-            steps: 1,
-            object: Some([object_x, 0.6, 0.1]),
-            goal: Some([0.0, goal_y, 0.2]),
-        }
+        EpisodeResult { task: task.into(), seed: 0, success, steps: 1, object: Some([object_x, 0.6, 0.1]), goal: Some([0.0, goal_y, 0.2]) }
     }
 
     #[test]

@@ -47,7 +47,13 @@ impl DemoFrames {
         for ds in datasets {
             let demos = crate::encode::source_of(ds).context("p_θ2 with action_model.frame_keypoints reads the demos' frames")?;
             if demos.meta.spec.frame_size != ds.meta.frame_size {
-                bail!("{} holds {}-px frames, token dataset {} {}-px", demos.dir.display(), demos.meta.spec.frame_size, ds.dir.display(), ds.meta.frame_size);
+                bail!(
+                    "{} holds {}-px frames, token dataset {} {}-px",
+                    demos.dir.display(),
+                    demos.meta.spec.frame_size,
+                    ds.dir.display(),
+                    ds.meta.frame_size
+                );
             }
             episodes.push((0..demos.len()).map(|i| Ok(demos.episode(i)?.frames)).collect::<Result<Vec<_>>>()?);
         }

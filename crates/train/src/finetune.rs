@@ -167,7 +167,8 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     let _precision = vpdd_models::precision::products_in(c.precision);
     while !t.done() {
         t.seed_step(c.seed);
-        let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, horizon, &pad, frames.as_ref(), dev)?;
+        let batch =
+            make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, horizon, &pad, frames.as_ref(), dev)?;
         let (k, pk) = t.sample_k(b);
         let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch, &k);
         t.update_vlb(&per_sequence, &k, &pk, accuracy)?;

@@ -45,8 +45,8 @@ mod summary;
 
 pub use cutter::{clip_motion, ClipCutter};
 pub use decode::{check_ffmpeg, ffmpeg_args};
-pub use summary::IngestSummary;
 use summary::write_report;
+pub use summary::IngestSummary;
 
 /// The official default instruction for a human video without a caption.
 pub const DEFAULT_INSTRUCTION: &str = "There are observations about human hands interacting with objects";
@@ -284,7 +284,14 @@ impl DecodeWindow {
 
 /// A decoder thread: claims videos and sends the writer, for each, the
 /// receiver its events come on.
-fn run_decoder(opts: &IngestOptions, videos: &Videos, todo: &[(u32, usize)], threads: usize, window: &DecodeWindow, announce: Sender<(usize, Receiver<Event>)>) {
+fn run_decoder(
+    opts: &IngestOptions,
+    videos: &Videos,
+    todo: &[(u32, usize)],
+    threads: usize,
+    window: &DecodeWindow,
+    announce: Sender<(usize, Receiver<Event>)>,
+) {
     while let Some(k) = window.claim() {
         let (slot, first_frame) = todo[k];
         let (tx, rx) = sync_channel(2);
@@ -341,7 +348,12 @@ fn write_in_order(
         }
         window.written(k);
         bar.inc(1);
-        bar.set_message(format!("{} clips kept, {} dropped, {} problems", summary.clips_kept, summary.clips_dropped, summary.problems.len()));
+        bar.set_message(format!(
+            "{} clips kept, {} dropped, {} problems",
+            summary.clips_kept,
+            summary.clips_dropped,
+            summary.problems.len()
+        ));
     }
     Ok(())
 }
