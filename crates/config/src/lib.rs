@@ -81,6 +81,18 @@ pub struct DataConfig {
     #[serde(default)]
     pub action_labels: ActionLabels,
     pub max_episode_steps: u32,
+    /// Record each expert demo for at least this many steps, going on past
+    /// its first success (the paper's demos are 150 steps each), so that the
+    /// demos also show what to do at and near the goal. Absent: a demo stops
+    /// at its first success.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demo_length: Option<u32>,
+    /// Where the demos' goals come from: `random` (one random goal per demo
+    /// slot, the paper) or `spread` (beyond the paper: the goals of
+    /// 8 times as many random slots, chosen by farthest-point
+    /// selection, so that the demos cover the ends of the goal range).
+    #[serde(default, skip_serializing_if = "DemoGoals::is_random")]
+    pub demo_goals: DemoGoals,
     /// The paper's h: the target clip starts this many steps after the history clip.
     pub future_gap: u32,
     /// Beyond the paper: random-shift augmentation of the demos, made when
@@ -107,6 +119,21 @@ pub enum ActionLabels {
     #[default]
     Executed,
     Expert,
+}
+
+/// `data.demo_goals`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DemoGoals {
+    #[default]
+    Random,
+    Spread,
+}
+
+impl DemoGoals {
+    fn is_random(&self) -> bool {
+        *self == DemoGoals::Random
+    }
 }
 
 fn is_false(b: &bool) -> bool {
@@ -196,6 +223,50 @@ pub struct VideoModelConfig {
     /// so the network has to learn only what changes.
     #[serde(default, skip_serializing_if = "is_false")]
     pub history_skip: bool,
+    /// Width of each attention head; absent: `width / heads`, the heads
+    /// together as wide as the model. The official p_θ1 has 1 head of 32 at
+    /// width 256 (`paper`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head_dim: Option<u32>,
+    /// The blocks' feed-forward (hidden width 4 × width): `gelu` (Linear,
+    /// GELU, Linear) or `geglu` (the official p_θ1's).
+    #[serde(default, skip_serializing_if = "FeedForwardKind::is_gelu")]
+    pub feed_forward: FeedForwardKind,
+    /// How z is read out of the latents at the future positions: `block` (a
+    /// cross-attention block with residual and feed-forward) or `attention`
+    /// (the official p_θ1's: the cross-attention's output alone).
+    #[serde(default, skip_serializing_if = "ReadOut::is_block")]
+    pub read_out: ReadOut,
+}
+
+/// `video_model.feed_forward`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FeedForwardKind {
+    #[default]
+    Gelu,
+    Geglu,
+}
+
+impl FeedForwardKind {
+    fn is_gelu(&self) -> bool {
+        *self == FeedForwardKind::Gelu
+    }
+}
+
+/// `video_model.read_out`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ReadOut {
+    #[default]
+    Block,
+    Attention,
+}
+
+impl ReadOut {
+    fn is_block(&self) -> bool {
+        *self == ReadOut::Block
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -223,6 +294,12 @@ pub struct ActionModelConfig {
     /// cell; the keypoints' expected coordinates are sub-pixel.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub frame_keypoints: u32,
+    /// Beyond the paper: each z position also gets Fourier features of its
+    /// (frame, row, column) in the token grid. Learned position embeddings
+    /// are independent per cell, so a goal at a cell the demos seldom put it
+    /// in maps to an untrained vector; coordinates make place a smooth input.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub token_coordinates: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -76,6 +76,11 @@ impl Config {
         in_range("data.action_noise", d.action_noise, 0.0, 10.0, "in [0, 10]")?;
         at_least("data.max_episode_steps", d.max_episode_steps.into(), 1)?;
         at_least("data.future_gap", d.future_gap.into(), 1)?;
+        if let Some(n) = d.demo_length {
+            if n == 0 || n > d.max_episode_steps {
+                return fail("data.demo_length", format!("is {n}, must be in 1..=data.max_episode_steps ({})", d.max_episode_steps));
+            }
+        }
         if let Some(a) = d.shift_augment {
             at_least("data.shift_augment.copies", a.copies.into(), 1)?;
             at_least("data.shift_augment.pixels", a.pixels.into(), 1)?;
@@ -160,7 +165,10 @@ impl Config {
         at_least("video_model.latents", vm.latents.into(), 1)?;
         at_least("video_model.blocks", vm.blocks.into(), 1)?;
         at_least("video_model.heads", vm.heads.into(), 1)?;
-        divides("video_model.width", vm.width, vm.heads, "video_model.heads")?;
+        match vm.head_dim {
+            Some(d) => at_least("video_model.head_dim", d.into(), 1)?,
+            None => divides("video_model.width", vm.width, vm.heads, "video_model.heads")?,
+        }
         let am = &self.action_model;
         at_least("action_model.layers", am.layers.into(), 1)?;
         at_least("action_model.heads", am.heads.into(), 1)?;

@@ -6,11 +6,13 @@
 //! clip's code vector at that place. With proprioception (beyond the paper)
 //! the robot's own state, standardised by the demos' statistics, is embedded
 //! and added to the language token; with `frame_keypoints` (beyond the paper)
-//! so are the current frame's keypoints ([`crate::frame`]).
+//! so are the current frame's keypoints ([`crate::frame`]). With
+//! `token_coordinates` (beyond the paper) each z position also gets its place
+//! in the token grid as Fourier features ([`grid_coordinate_features`]).
 
 use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
 use crate::frame::FrameEncoder;
-use crate::layers::{linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
+use crate::layers::{grid_coordinate_features, linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
 use crate::perceiver::VideoPrediction;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
@@ -30,6 +32,8 @@ pub struct ActionDenoiserConfig {
     pub code_dim: i64,
     /// Tokens of one clip: z's length.
     pub video_tokens: i64,
+    /// The clip's token grid `[t, h, w]` (z's positions in row-major order).
+    pub grid: [i64; 3],
     /// H planned steps of D action tokens, each over J* bins.
     pub horizon: i64,
     pub action_dims: i64,
@@ -45,6 +49,7 @@ impl From<&Config> for ActionDenoiserConfig {
             model: c.action_model.clone(),
             code_dim: c.vqvae.code_dim as i64,
             video_tokens: c.tokens_per_clip() as i64,
+            grid: c.token_grid().map(i64::from),
             horizon: c.actions.horizon as i64,
             action_dims: c.action_dims() as i64,
             bins: vocab.action as i64,
@@ -87,6 +92,9 @@ pub struct ActionDenoiser {
     proprio: Option<ProprioEmbedding>,
     /// With `frame_keypoints`: the current frame's encoder, added to the language token.
     frame: Option<FrameEncoder>,
+    /// With `token_coordinates`: the grid's features `[L, F]` (a constant) and
+    /// their projection, added at each z position.
+    coordinates: Option<(Tensor, Linear)>,
     action: nn::Embedding,
     position: Tensor,
     blocks: Vec<Block>,
@@ -115,6 +123,11 @@ impl ActionDenoiser {
             history: m.history_input.then(|| linear(vs / "history", code_dim, w)),
             proprio: (proprio_dims > 0).then(|| ProprioEmbedding::new(vs / "proprio", proprio_dims, w)),
             frame: (m.frame_keypoints > 0).then(|| FrameEncoder::new(vs / "frame", m.frame_keypoints as i64, w)),
+            coordinates: m.token_coordinates.then(|| {
+                let features = grid_coordinate_features(config.grid, vs.device());
+                let projection = linear(vs / "coordinates", features.size()[1], w);
+                (features, projection)
+            }),
             // J* bins and [MASK].
             action: nn::embedding(vs / "action", bins + 1, w, Default::default()),
             position: vs.var("position", &[2 + video_tokens + steps * dims, w], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
@@ -173,6 +186,9 @@ impl ActionDenoiser {
         let mut video_in = self.video.forward(&z.detach());
         if let Some(history) = &self.history {
             video_in = video_in + history.forward(&video.history.detach());
+        }
+        if let Some((features, projection)) = &self.coordinates {
+            video_in = video_in + projection.forward(features);
         }
         let mut condition = self.language.forward(language);
         match (&self.proprio, proprio) {

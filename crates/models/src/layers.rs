@@ -21,18 +21,42 @@ impl Module for Linear {
     }
 }
 
+/// An attention's heads: `count` of width `dim` each. Their inner width
+/// `count·dim` may differ from the model's (the official p_θ1: 1 head of 32
+/// in a width of 256).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Heads {
+    pub count: i64,
+    pub dim: i64,
+}
+
+impl Heads {
+    /// `count` heads splitting the model width `width` between them.
+    pub fn splitting(width: i64, count: i64) -> Self {
+        assert_eq!(width % count, 0, "attention width {width} must be a multiple of its {count} heads");
+        Self { count, dim: width / count }
+    }
+
+    fn inner(self) -> i64 {
+        self.count * self.dim
+    }
+}
+
 /// Multi-head self-attention over `[N, L, C]`.
 #[derive(Debug)]
 pub struct SelfAttention {
     qkv: Linear,
     out: Linear,
-    heads: i64,
+    heads: Heads,
 }
 
 impl SelfAttention {
     pub fn new(vs: nn::Path, dim: i64, heads: i64) -> Self {
-        assert_eq!(dim % heads, 0, "attention width {dim} must be a multiple of its {heads} heads");
-        Self { qkv: linear(&vs / "qkv", dim, 3 * dim), out: linear(&vs / "out", dim, dim), heads }
+        Self::shaped(vs, dim, Heads::splitting(dim, heads))
+    }
+
+    pub fn shaped(vs: nn::Path, dim: i64, heads: Heads) -> Self {
+        Self { qkv: linear(&vs / "qkv", dim, 3 * heads.inner()), out: linear(&vs / "out", heads.inner(), dim), heads }
     }
 
     pub fn forward(&self, x: &Tensor) -> Tensor {
@@ -41,8 +65,8 @@ impl SelfAttention {
 
     /// With `causal`, position i attends to positions ≤ i only.
     pub fn forward_masked(&self, x: &Tensor, causal: bool) -> Tensor {
-        let (n, l, c) = x.size3().expect("[N, L, C]");
-        let qkv = self.qkv.forward(x).view([n, l, 3, self.heads, c / self.heads]).permute([2, 0, 3, 1, 4]);
+        let (n, l, _) = x.size3().expect("[N, L, C]");
+        let qkv = self.qkv.forward(x).view([n, l, 3, self.heads.count, self.heads.dim]).permute([2, 0, 3, 1, 4]);
         self.out.forward(&attend(&qkv.get(0), &qkv.get(1), &qkv.get(2), causal))
     }
 }
@@ -63,21 +87,21 @@ pub struct CrossAttention {
     q: Linear,
     kv: Linear,
     out: Linear,
-    heads: i64,
+    heads: Heads,
 }
 
 impl CrossAttention {
-    pub fn new(vs: nn::Path, dim: i64, heads: i64) -> Self {
-        assert_eq!(dim % heads, 0, "attention width {dim} must be a multiple of its {heads} heads");
-        Self { q: linear(&vs / "q", dim, dim), kv: linear(&vs / "kv", dim, 2 * dim), out: linear(&vs / "out", dim, dim), heads }
+    pub fn new(vs: nn::Path, dim: i64, heads: Heads) -> Self {
+        let inner = heads.inner();
+        Self { q: linear(&vs / "q", dim, inner), kv: linear(&vs / "kv", dim, 2 * inner), out: linear(&vs / "out", inner, dim), heads }
     }
 
     pub fn forward(&self, x: &Tensor, context: &Tensor) -> Tensor {
-        let (n, lq, c) = x.size3().expect("[N, Lq, C]");
+        let (n, lq, _) = x.size3().expect("[N, Lq, C]");
         let lk = context.size()[1];
-        let dh = c / self.heads;
-        let q = self.q.forward(x).view([n, lq, self.heads, dh]).transpose(1, 2);
-        let kv = self.kv.forward(context).view([n, lk, 2, self.heads, dh]).permute([2, 0, 3, 1, 4]);
+        let Heads { count, dim: dh } = self.heads;
+        let q = self.q.forward(x).view([n, lq, count, dh]).transpose(1, 2);
+        let kv = self.kv.forward(context).view([n, lk, 2, count, dh]).permute([2, 0, 3, 1, 4]);
         self.out.forward(&attend(&q, &kv.get(0), &kv.get(1), false))
     }
 }
@@ -115,55 +139,103 @@ impl Mlp {
     }
 }
 
-/// A pre-LayerNorm transformer block: x + attn(LN x), then x + mlp(LN x).
+/// A block's feed-forward of hidden width `inner`: Linear → GELU → Linear
+/// (`mlp`, GPT2's), or the official p_θ1's GEGLU: Linear to 2·inner, the
+/// first half times GELU of the second, Linear back (Shazeer 2020).
+#[derive(Debug)]
+pub enum FeedForward {
+    Gelu(Mlp),
+    Geglu { a: Linear, b: Linear },
+}
+
+impl FeedForward {
+    pub fn new(vs: &nn::Path, kind: vpdd_config::FeedForwardKind, dim: i64, inner: i64) -> Self {
+        match kind {
+            vpdd_config::FeedForwardKind::Gelu => FeedForward::Gelu(Mlp::new(vs / "mlp", dim, inner, dim, Activation::Gelu)),
+            vpdd_config::FeedForwardKind::Geglu => {
+                FeedForward::Geglu { a: linear(vs / "geglu" / "a", dim, 2 * inner), b: linear(vs / "geglu" / "b", inner, dim) }
+            }
+        }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        match self {
+            FeedForward::Gelu(mlp) => mlp.forward(x),
+            FeedForward::Geglu { a, b } => {
+                let h = a.forward(x).chunk(2, -1);
+                b.forward(&(&h[0] * h[1].gelu("none")))
+            }
+        }
+    }
+}
+
+/// A pre-LayerNorm transformer block: x + attn(LN x), then x + ff(LN x).
 #[derive(Debug)]
 pub struct Block {
     ln1: nn::LayerNorm,
     attn: SelfAttention,
     ln2: nn::LayerNorm,
-    mlp: Mlp,
+    ff: FeedForward,
 }
 
 impl Block {
+    /// `heads` splitting `dim`, a GELU MLP of `inner`.
     pub fn new(vs: nn::Path, dim: i64, heads: i64, inner: i64) -> Self {
+        Self::shaped(vs, dim, Heads::splitting(dim, heads), vpdd_config::FeedForwardKind::Gelu, inner)
+    }
+
+    pub fn shaped(vs: nn::Path, dim: i64, heads: Heads, ff: vpdd_config::FeedForwardKind, inner: i64) -> Self {
         Self {
             ln1: nn::layer_norm(&vs / "ln1", vec![dim], Default::default()),
-            attn: SelfAttention::new(&vs / "attn", dim, heads),
+            attn: SelfAttention::shaped(&vs / "attn", dim, heads),
             ln2: nn::layer_norm(&vs / "ln2", vec![dim], Default::default()),
-            mlp: Mlp::new(&vs / "mlp", dim, inner, dim, Activation::Gelu),
+            ff: FeedForward::new(&vs, ff, dim, inner),
         }
     }
 
     pub fn forward(&self, x: &Tensor, causal: bool) -> Tensor {
         let x = x + self.attn.forward_masked(&self.ln1.forward(x), causal);
-        &x + self.mlp.forward(&self.ln2.forward(&x))
+        &x + self.ff.forward(&self.ln2.forward(&x))
     }
 }
 
-/// A pre-LayerNorm cross-attention block: queries attend to a context, then an MLP.
+/// A pre-LayerNorm cross-attention block: queries attend to a context
+/// (both LayerNormed), with a residual, then a feed-forward with a residual;
+/// or, built by [`CrossBlock::attention_only`], the attention's output alone
+/// (the official p_θ1's read-out).
 #[derive(Debug)]
 pub struct CrossBlock {
     ln_q: nn::LayerNorm,
     ln_kv: nn::LayerNorm,
     attn: CrossAttention,
-    ln2: nn::LayerNorm,
-    mlp: Mlp,
+    ff: Option<(nn::LayerNorm, FeedForward)>,
 }
 
 impl CrossBlock {
-    pub fn new(vs: nn::Path, dim: i64, heads: i64, inner: i64) -> Self {
+    pub fn new(vs: nn::Path, dim: i64, heads: Heads, ff: vpdd_config::FeedForwardKind, inner: i64) -> Self {
+        let mut block = Self::attention_only(&vs, dim, heads);
+        block.ff = Some((nn::layer_norm(&vs / "ln2", vec![dim], Default::default()), FeedForward::new(&vs, ff, dim, inner)));
+        block
+    }
+
+    pub fn attention_only(vs: &nn::Path, dim: i64, heads: Heads) -> Self {
         Self {
-            ln_q: nn::layer_norm(&vs / "ln_q", vec![dim], Default::default()),
-            ln_kv: nn::layer_norm(&vs / "ln_kv", vec![dim], Default::default()),
-            attn: CrossAttention::new(&vs / "attn", dim, heads),
-            ln2: nn::layer_norm(&vs / "ln2", vec![dim], Default::default()),
-            mlp: Mlp::new(&vs / "mlp", dim, inner, dim, Activation::Gelu),
+            ln_q: nn::layer_norm(vs / "ln_q", vec![dim], Default::default()),
+            ln_kv: nn::layer_norm(vs / "ln_kv", vec![dim], Default::default()),
+            attn: CrossAttention::new(vs / "attn", dim, heads),
+            ff: None,
         }
     }
 
     pub fn forward(&self, x: &Tensor, context: &Tensor) -> Tensor {
-        let x = x + self.attn.forward(&self.ln_q.forward(x), &self.ln_kv.forward(context));
-        &x + self.mlp.forward(&self.ln2.forward(&x))
+        let y = self.attn.forward(&self.ln_q.forward(x), &self.ln_kv.forward(context));
+        match &self.ff {
+            Some((ln, ff)) => {
+                let x = x + y;
+                &x + ff.forward(&ln.forward(&x))
+            }
+            None => y,
+        }
     }
 }
 
@@ -190,6 +262,38 @@ pub fn sinusoidal(k: &Tensor, dim: i64) -> Tensor {
     let freqs = (Tensor::arange(half, (Kind::Float, k.device())) * (-(10000f64.ln()) / (half - 1).max(1) as f64)).exp();
     let args = k.to_kind(Kind::Float).unsqueeze(-1) * freqs.unsqueeze(0);
     Tensor::cat(&[args.sin(), args.cos()], -1)
+}
+
+/// Octaves of [`grid_coordinate_features`]: periods of 2, 1, 1/2 and 1/4
+/// of the grid's span, the finest about 4 cells of a 16-cell axis.
+pub const COORDINATE_OCTAVES: i64 = 4;
+
+/// `[t·h·w, 3·(1 + 2·COORDINATE_OCTAVES)]`: for each cell of a `[t, h, w]`
+/// grid in row-major order, its coordinate on each axis scaled to [-1, 1]
+/// (0 on an axis of one cell) and sin/cos of (π/2)·2^o times it, o <
+/// octaves (NeRF's positional encoding). Nearby cells get nearby features,
+/// which a table of learned position vectors does not give. The coarsest
+/// period is twice the span: at π·x the two ends of an axis would share
+/// every sinusoid, and the ends are where the policy needs them apart.
+pub fn grid_coordinate_features(grid: [i64; 3], device: tch::Device) -> Tensor {
+    let axis = |n: i64| {
+        if n == 1 {
+            Tensor::zeros([1], (Kind::Float, device))
+        } else {
+            Tensor::linspace(-1.0, 1.0, n, (Kind::Float, device))
+        }
+    };
+    let [t, h, w] = grid;
+    let (at, ah, aw) = (axis(t).view([t, 1, 1]), axis(h).view([1, h, 1]), axis(w).view([1, 1, w]));
+    let coords =
+        Tensor::stack(&[at.expand([t, h, w], false), ah.expand([t, h, w], false), aw.expand([t, h, w], false)], -1).view([t * h * w, 3]);
+    let mut parts = vec![coords.shallow_clone()];
+    for o in 0..COORDINATE_OCTAVES {
+        let arg = &coords * (std::f64::consts::FRAC_PI_2 * 2f64.powi(o as i32));
+        parts.push(arg.sin());
+        parts.push(arg.cos());
+    }
+    Tensor::cat(&parts, -1)
 }
 
 /// The instruction's sentence embedding: LayerNorm → Linear → Mish → Linear.
@@ -242,5 +346,116 @@ impl AxialAttention {
         };
         let y = along(1, &self.axes[0]) + along(2, &self.axes[1]) + along(3, &self.axes[2]);
         y.permute([0, 4, 1, 2, 3])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    fn row(t: &Tensor, i: i64) -> Vec<f32> {
+        Vec::<f32>::try_from(t.get(i)).unwrap()
+    }
+
+    fn weights(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+        let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    fn var(vs: &nn::VarStore, name: &str) -> Tensor {
+        weights(vs).into_iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no variable {name}")).1
+    }
+
+    /// GEGLU against its formula: (x·A + a) split in halves h₁, h₂, then
+    /// (h₁ ⊙ GELU(h₂))·B + b, GELU exact (erf).
+    #[test]
+    fn geglu_feed_forward_is_the_formula() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let ff = FeedForward::new(&vs.root(), vpdd_config::FeedForwardKind::Geglu, 6, 10);
+        let x = Tensor::randn([3, 6], (Kind::Float, Device::Cpu));
+        let (wa, ba) = (var(&vs, "geglu.a.weight"), var(&vs, "geglu.a.bias"));
+        let (wb, bb) = (var(&vs, "geglu.b.weight"), var(&vs, "geglu.b.bias"));
+        assert_eq!((wa.size(), wb.size()), (vec![20, 6], vec![6, 10]));
+        let h = x.matmul(&wa.tr()) + ba;
+        let (h1, h2) = (h.narrow(1, 0, 10), h.narrow(1, 10, 10));
+        let erf_gelu = &h2 * 0.5 * ((&h2 / 2f64.sqrt()).erf() + 1.0);
+        let expected = (h1 * erf_gelu).matmul(&wb.tr()) + bb;
+        assert!(ff.forward(&x).allclose(&expected, 1e-5, 1e-6, false));
+    }
+
+    /// Attention whose heads are narrower than the model (1 head of 4 in a
+    /// width of 8, the official shape) against a dense computation:
+    /// softmax(q·kᵀ/√4)·v, then the output projection back to 8.
+    #[test]
+    fn narrow_head_attention_is_the_dense_formula() {
+        tch::manual_seed(1);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let attn = CrossAttention::new(vs.root() / "x", 8, Heads { count: 1, dim: 4 });
+        let (x, ctx) = (Tensor::randn([2, 3, 8], (Kind::Float, Device::Cpu)), Tensor::randn([2, 5, 8], (Kind::Float, Device::Cpu)));
+        let lin = |t: &Tensor, n: &str| t.matmul(&var(&vs, &format!("x.{n}.weight")).tr()) + var(&vs, &format!("x.{n}.bias"));
+        let q = lin(&x, "q");
+        let kv = lin(&ctx, "kv");
+        let (k, v) = (kv.narrow(2, 0, 4), kv.narrow(2, 4, 4));
+        let p = (q.matmul(&k.transpose(1, 2)) / 2.0).softmax(-1, Kind::Float);
+        let expected = lin(&p.matmul(&v), "out");
+        assert!(attn.forward(&x, &ctx).allclose(&expected, 1e-5, 1e-6, false));
+    }
+
+    /// Each query of a cross-attention read-out depends on its own row only,
+    /// so reading out the future positions alone gives the rows that the
+    /// official code's read-out over every position gives there.
+    #[test]
+    fn an_attention_only_read_out_of_some_rows_equals_those_rows_of_all() {
+        tch::manual_seed(2);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let read_out = CrossBlock::attention_only(&vs.root(), 8, Heads { count: 1, dim: 4 });
+        let (x, latents) = (Tensor::randn([2, 6, 8], (Kind::Float, Device::Cpu)), Tensor::randn([2, 4, 8], (Kind::Float, Device::Cpu)));
+        let all = read_out.forward(&x, &latents);
+        let some = read_out.forward(&x.narrow(1, 3, 3), &latents);
+        assert!(some.allclose(&all.narrow(1, 3, 3), 1e-5, 1e-6, false));
+        // and no residual: the output is not the input plus something small
+        assert!(!all.allclose(&x, 0.5, 0.5, false));
+    }
+
+    /// Each cell's features are its coordinates and their sinusoids, by the
+    /// formula; an axis of one cell is 0; cells are in row-major order.
+    #[test]
+    fn grid_coordinates_follow_the_formula_in_row_major_order() {
+        let f = grid_coordinate_features([1, 3, 5], Device::Cpu);
+        assert_eq!(f.size(), [15, 3 * (1 + 2 * COORDINATE_OCTAVES)]);
+        for (cell, (r, c)) in [(0, (0, 0)), (7, (1, 2)), (14, (2, 4))] {
+            let coords = [0.0f64, -1.0 + r as f64, -1.0 + c as f64 * 0.5];
+            let mut expected: Vec<f64> = coords.to_vec();
+            for o in 0..COORDINATE_OCTAVES {
+                let s = std::f64::consts::FRAC_PI_2 * 2f64.powi(o as i32);
+                expected.extend(coords.iter().map(|x| (s * x).sin()));
+                expected.extend(coords.iter().map(|x| (s * x).cos()));
+            }
+            for (got, want) in row(&f, cell).iter().zip(&expected) {
+                assert!((*got as f64 - want).abs() < 1e-5, "cell {cell}: {got} against {want}");
+            }
+        }
+    }
+
+    /// What the features are for: on 8 × 8 to 32 × 32 grids every cell's
+    /// nearest other cell in feature space is one of its four neighbours, so
+    /// a place seldom seen in training still gets an input near ones that
+    /// were. (At π·x instead of (π/2)·x the two ends of an axis coincide in
+    /// every sinusoid and cell (0, 0) is nearest to (0, 15): the test fails.)
+    #[test]
+    fn grid_coordinates_put_each_cell_nearest_to_a_neighbour() {
+        for n in [8, 16, 32] {
+            let f = grid_coordinate_features([1, n, n], Device::Cpu);
+            let d = (f.unsqueeze(1) - f.unsqueeze(0)).square().sum_dim_intlist([-1].as_slice(), false, Kind::Float);
+            let d = d + Tensor::eye(n * n, (Kind::Float, Device::Cpu)) * 1e9;
+            let nearest = Vec::<i64>::try_from(d.argmin(1, false)).unwrap();
+            for (cell, near) in nearest.into_iter().enumerate() {
+                let (r, c, nr, nc) = (cell as i64 / n, cell as i64 % n, near / n, near % n);
+                assert_eq!((r - nr).abs() + (c - nc).abs(), 1, "{n}×{n}: cell ({r}, {c}) is nearest to ({nr}, {nc})");
+            }
+        }
     }
 }

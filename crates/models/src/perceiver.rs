@@ -13,13 +13,13 @@
 //! same place, so that "unchanged" is the easy answer.
 
 use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
-use crate::layers::{linear, Activation, Block, CrossBlock, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
+use crate::layers::{linear, Activation, Block, CrossBlock, Heads, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::Path;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
-use vpdd_config::{Config, VideoModelConfig};
+use vpdd_config::{Config, ReadOut, VideoModelConfig};
 
 /// What p_θ1 is built from: `[video_model]` and the clip's token count, taken
 /// from a [`Config`] in one place (`From<&Config>`).
@@ -77,7 +77,12 @@ impl VideoDenoiser {
     pub fn new(vs: &nn::Path, config: impl Into<VideoDenoiserConfig>, codebook: &Tensor, language_dim: i64) -> Self {
         let config = config.into();
         let m = &config.model;
-        let (w, heads) = (m.width as i64, m.heads as i64);
+        let w = m.width as i64;
+        let heads = match m.head_dim {
+            Some(d) => Heads { count: m.heads as i64, dim: d as i64 },
+            None => Heads::splitting(w, m.heads as i64),
+        };
+        let ff = m.feed_forward;
         let (j, d) = codebook.size2().expect("codebook [J, d]");
         assert_eq!(j, config.codebook_size, "codebook rows vs vqvae.codebook_size");
         let tokens = config.tokens;
@@ -94,9 +99,12 @@ impl VideoDenoiser {
             position: vs.var("position", &[2 + 2 * tokens, w], init),
             ln_in: nn::layer_norm(vs / "ln_in", vec![w], Default::default()),
             latents: vs.var("latents", &[m.latents as i64, w], init),
-            read_in: CrossBlock::new(vs / "read_in", w, heads, 4 * w),
-            blocks: (0..m.blocks).map(|i| Block::new(vs / "blocks" / i, w, heads, 4 * w)).collect(),
-            read_out: CrossBlock::new(vs / "read_out", w, heads, 4 * w),
+            read_in: CrossBlock::new(vs / "read_in", w, heads, ff, 4 * w),
+            blocks: (0..m.blocks).map(|i| Block::shaped(vs / "blocks" / i, w, heads, ff, 4 * w)).collect(),
+            read_out: match m.read_out {
+                ReadOut::Block => CrossBlock::new(vs / "read_out", w, heads, ff, 4 * w),
+                ReadOut::Attention => CrossBlock::attention_only(&(vs / "read_out"), w, heads),
+            },
             ln_out: nn::layer_norm(vs / "ln_out", vec![w], Default::default()),
             head: linear(vs / "head", w, j),
             tokens,

@@ -318,6 +318,8 @@ fn actionless_collect(base: &Config, tasks: Vec<String>, per_task: u32, dir: &Pa
     o.demos_per_task = per_task;
     o.actionless = true;
     o.seed = base.seed + vpdd_sim::collect::ACTIONLESS_SEED_OFFSET;
+    // Spreading goals is a choice of labelled demos; videos keep random ones.
+    o.demo_goals = vpdd_config::DemoGoals::Random;
     o
 }
 

@@ -157,10 +157,15 @@ fn look_at_report(report: &std::path::Path, screenshot: &std::path::Path) {
 }
 
 /// The held-out demos of the offline diagnostic: other goals than the demos' and evaluation's.
+/// They are random and stop at their first success whatever the demos do
+/// (`data.demo_goals`, `data.demo_length`), so that every recipe is measured
+/// on the same steps.
 pub fn heldout_collect(c: &Config, out: PathBuf) -> vpdd_sim::CollectOptions {
     let mut heldout = vpdd_sim::CollectOptions::from_config(c, out);
     heldout.demos_per_task = HELDOUT_DEMOS;
     heldout.seed = c.seed + HELDOUT_SEED_OFFSET;
+    heldout.demo_goals = vpdd_config::DemoGoals::Random;
+    heldout.demo_length = None;
     heldout
 }
 

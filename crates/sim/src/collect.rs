@@ -5,7 +5,7 @@ use crate::client::{EnvSpec, MetaWorld};
 use crate::protocol::SimError;
 use crate::tasks;
 use indicatif::{ProgressBar, ProgressStyle};
-use std::collections::{HashSet, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
@@ -27,6 +27,11 @@ pub struct CollectOptions {
     /// The centre fraction of the view kept (config `data.view_crop`).
     pub view_crop: f64,
     pub max_steps: u32,
+    /// Record at least this many steps, past the first success (config
+    /// `data.demo_length`); `None`: stop at the first success.
+    pub demo_length: Option<u32>,
+    /// Random goals per demo slot, or spread ones (config `data.demo_goals`).
+    pub demo_goals: vpdd_config::DemoGoals,
     /// Std of the Gaussian noise added to the expert's actions (then clipped).
     pub noise: f64,
     /// Record the executed (noisy) action or the expert's clean one.
@@ -60,6 +65,8 @@ impl CollectOptions {
             camera: d.camera.clone(),
             view_crop: d.view_crop,
             max_steps: d.max_episode_steps,
+            demo_length: d.demo_length,
+            demo_goals: d.demo_goals,
             noise: d.action_noise,
             labels: d.action_labels,
             seed: config.seed,
@@ -89,6 +96,12 @@ impl CollectOptions {
         }
         if self.actionless {
             settings["actionless"] = serde_json::json!(true);
+        }
+        if let Some(n) = self.demo_length {
+            settings["demo_length"] = serde_json::json!(n);
+        }
+        if self.demo_goals != vpdd_config::DemoGoals::Random {
+            settings["demo_goals"] = serde_json::json!(self.demo_goals);
         }
         Ok(DatasetSpec {
             producer: "vpdd collect metaworld".into(),
@@ -135,14 +148,22 @@ pub fn episode_seed(base: u64, task: &str, slot: u32, attempt: u32) -> u64 {
 
 /// One episode of the scripted expert from `seed`, with noise of std
 /// `noise` on the executed actions, recording the executed action or the
-/// expert's clean one (`labels`).
-pub fn expert_episode(env: &mut MetaWorld, seed: u64, noise: f64, labels: vpdd_config::ActionLabels) -> Result<Episode, SimError> {
+/// expert's clean one (`labels`). It ends at the first success, or with
+/// `demo_length` once that many steps are also done (or at the spec's
+/// `max_steps`); `success` says whether any step succeeded.
+pub fn expert_episode(
+    env: &mut MetaWorld,
+    seed: u64,
+    noise: f64,
+    labels: vpdd_config::ActionLabels,
+    demo_length: Option<u32>,
+) -> Result<Episode, SimError> {
     let first = env.reset(seed)?;
     let mut proprio = crate::proprio_of(&first.state)?;
     let mut frames = first.frame;
     let mut actions = Vec::new();
     let mut success = false;
-    for _ in 0..env.spec.max_steps {
+    for t in 1..=env.spec.max_steps {
         let step = env.step_expert(noise)?;
         frames.extend_from_slice(&step.frame);
         proprio.extend(crate::proprio_of(&step.state)?);
@@ -150,8 +171,8 @@ pub fn expert_episode(env: &mut MetaWorld, seed: u64, noise: f64, labels: vpdd_c
             vpdd_config::ActionLabels::Expert => &step.expert_action,
             vpdd_config::ActionLabels::Executed => &step.action,
         });
-        if step.success {
-            success = true;
+        success |= step.success;
+        if success && demo_length.map_or(true, |n| t >= n) {
             break;
         }
         if step.truncated {
@@ -168,14 +189,93 @@ enum Report {
     Failed(String),
 }
 
+/// One demo to collect: its slot in the dataset, and the slot whose seeds
+/// give its goal (the same slot, unless the goals are spread).
+struct Job {
+    task: String,
+    slot: u32,
+    seed_slot: u32,
+}
+
+/// Candidate goals per demo with `demo_goals = "spread"`.
+pub const SPREAD_CANDIDATES: u32 = 8;
+
+/// For each task, the seed slot of each of its demo slots: the slot itself
+/// for random goals; for spread ones, `SPREAD_CANDIDATES` × demos candidate
+/// slots are reset in the simulator and their goal positions (privileged
+/// state, used to choose demos, never shown to a policy) chosen by
+/// [`farthest_point_selection`]. Deterministic, so a resumed collection
+/// continues the same choice.
+fn demo_seed_slots(opts: &CollectOptions, tasks: &[String]) -> anyhow::Result<HashMap<String, Vec<u32>>> {
+    let n = opts.demos_per_task;
+    if opts.demo_goals == vpdd_config::DemoGoals::Random {
+        return Ok(tasks.iter().map(|t| (t.clone(), (0..n).collect())).collect());
+    }
+    let mut out = HashMap::new();
+    let mut env: Option<MetaWorld> = None;
+    for task in tasks {
+        let spec = EnvSpec { task: task.clone(), camera: opts.camera.clone(), size: 16, crop: 1.0, max_steps: opts.max_steps };
+        match env.as_mut() {
+            Some(e) => e.set_spec(spec)?,
+            None => env = Some(MetaWorld::with_env(spec, &opts.python, opts.timeout, opts.sim_env.clone())?),
+        }
+        let env = env.as_mut().expect("env is ready");
+        let candidates = n * SPREAD_CANDIDATES;
+        let mut goals = Vec::with_capacity(candidates as usize);
+        for slot in 0..candidates {
+            let first = env.reset(episode_seed(opts.seed, task, slot, 0))?;
+            let (_, goal) = crate::object_and_goal(&first.state)
+                .ok_or_else(|| anyhow::anyhow!("{task}: a state of {} values, expected Meta-World's 39", first.state.len()))?;
+            goals.push(goal);
+        }
+        out.insert(task.clone(), farthest_point_selection(&goals, n as usize).into_iter().map(|i| i as u32).collect());
+    }
+    Ok(out)
+}
+
+/// `n` of `points` spread over their range: each coordinate standardised
+/// over the points (one that does not vary is left out), the point nearest
+/// the mean first, then each time the point farthest from all chosen ones
+/// (ties to the lower index). Returns their indices in that order.
+pub fn farthest_point_selection(points: &[[f32; 3]], n: usize) -> Vec<usize> {
+    let m = points.len();
+    assert!(n <= m, "{n} of {m} points");
+    let mut scaled = vec![[0f64; 3]; m];
+    for d in 0..3 {
+        let mean = points.iter().map(|p| p[d] as f64).sum::<f64>() / m as f64;
+        let std = (points.iter().map(|p| (p[d] as f64 - mean).powi(2)).sum::<f64>() / m as f64).sqrt();
+        if std > 1e-6 {
+            for (s, p) in scaled.iter_mut().zip(points) {
+                s[d] = (p[d] as f64 - mean) / std;
+            }
+        }
+    }
+    let dist = |a: &[f64; 3], b: &[f64; 3]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
+    let argmax = |score: &[f64]| (0..m).fold(0, |best, i| if score[i] > score[best] { i } else { best });
+    let mut nearest: Vec<f64> = scaled.iter().map(|s| -dist(s, &[0.0; 3])).collect();
+    let mut chosen = Vec::with_capacity(n);
+    while chosen.len() < n {
+        let next = argmax(&nearest);
+        chosen.push(next);
+        for (i, s) in scaled.iter().enumerate() {
+            nearest[i] = if chosen.len() == 1 { dist(s, &scaled[next]) } else { nearest[i].min(dist(s, &scaled[next])) };
+        }
+        nearest[next] = f64::NEG_INFINITY;
+        for &c in &chosen {
+            nearest[c] = f64::NEG_INFINITY;
+        }
+    }
+    chosen
+}
+
 /// One collecting thread: takes (task, demo slot) jobs off `queue` until it
 /// is empty or `stop` is set, runs the expert on its own simulator (up to
 /// `max_attempts` seeds per slot unless failures are kept), and reports each
 /// attempt and kept episode on `tx`; a simulator error ends the thread.
-fn collect_worker(opts: &CollectOptions, queue: &Mutex<VecDeque<(String, u32)>>, stop: &AtomicBool, tx: &mpsc::Sender<Report>) {
+fn collect_worker(opts: &CollectOptions, queue: &Mutex<VecDeque<Job>>, stop: &AtomicBool, tx: &mpsc::Sender<Report>) {
     let mut env: Option<MetaWorld> = None;
     while !stop.load(Ordering::Relaxed) {
-        let Some((task, slot)) = queue.lock().unwrap().pop_front() else { break };
+        let Some(Job { task, slot, seed_slot }) = queue.lock().unwrap().pop_front() else { break };
         let spec = EnvSpec {
             task: task.clone(),
             camera: opts.camera.clone(),
@@ -194,8 +294,8 @@ fn collect_worker(opts: &CollectOptions, queue: &Mutex<VecDeque<(String, u32)>>,
         let env = env.as_mut().expect("env is ready");
         let attempts = if opts.keep_failures { 1 } else { opts.max_attempts };
         for attempt in 0..attempts {
-            let seed = episode_seed(opts.seed, &task, slot, attempt);
-            match expert_episode(env, seed, opts.noise, opts.labels) {
+            let seed = episode_seed(opts.seed, &task, seed_slot, attempt);
+            match expert_episode(env, seed, opts.noise, opts.labels, opts.demo_length) {
                 Ok(mut ep) => {
                     let steps = (ep.actions.len() / 4) as u64;
                     let _ = tx.send(Report::Attempt { task: task.clone(), success: ep.success, steps });
@@ -269,8 +369,12 @@ pub fn collect_demos(opts: &CollectOptions) -> anyhow::Result<Vec<TaskSummary>> 
             s.kept += 1;
         }
     }
-    let jobs: VecDeque<(String, u32)> =
-        task_names.iter().flat_map(|t| (0..opts.demos_per_task).map(move |slot| (t.clone(), slot))).filter(|j| !done.contains(j)).collect();
+    let seed_slots = demo_seed_slots(opts, &task_names)?;
+    let jobs: VecDeque<Job> = task_names
+        .iter()
+        .flat_map(|t| (0..opts.demos_per_task).map(|slot| Job { task: t.clone(), slot, seed_slot: seed_slots[t][slot as usize] }))
+        .filter(|j| !done.contains(&(j.task.clone(), j.slot)))
+        .collect();
     let total = jobs.len() as u64;
     let queue = Arc::new(Mutex::new(jobs));
     let stop = Arc::new(AtomicBool::new(false));
@@ -393,4 +497,43 @@ fn in_parallel<T: Send>(envs: &mut [MetaWorld], f: impl Fn(&mut MetaWorld) -> Re
         let handles: Vec<_> = envs.iter_mut().map(|env| scope.spawn(|| f(env))).collect();
         handles.into_iter().map(|h| h.join().expect("bench thread")).collect()
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::farthest_point_selection;
+
+    fn line(scale: f32) -> Vec<[f32; 3]> {
+        (0..=8).map(|i| [i as f32 * scale, 0.3, -1.0]).collect()
+    }
+
+    fn sorted(mut v: Vec<usize>) -> Vec<usize> {
+        v.sort();
+        v
+    }
+
+    /// On 9 evenly spaced points: the middle first, then both ends, then the
+    /// middles of the two halves (within a step, equal distances tie).
+    #[test]
+    fn farthest_points_start_in_the_middle_and_fill_the_ends() {
+        let order = farthest_point_selection(&line(1.0), 5);
+        assert_eq!(order[0], 4);
+        assert_eq!(sorted(order[1..3].to_vec()), vec![0, 8]);
+        assert_eq!(sorted(order[3..5].to_vec()), vec![2, 6]);
+        assert_eq!(farthest_point_selection(&line(1.0), 1), vec![4]);
+    }
+
+    /// Standardised coordinates: the units of an axis do not change the
+    /// choice, and a constant axis does not count.
+    #[test]
+    fn farthest_points_do_not_depend_on_units_or_constant_axes() {
+        assert_eq!(sorted(farthest_point_selection(&line(0.001), 5)), sorted(farthest_point_selection(&line(1000.0), 5)));
+        assert_eq!(sorted(farthest_point_selection(&line(0.001), 5)), vec![0, 2, 4, 6, 8]);
+        let square: Vec<[f32; 3]> = (0..9).map(|i| [(i % 3) as f32, 10.0 * (i / 3) as f32, 0.0]).collect();
+        let first = farthest_point_selection(&square, 5);
+        assert_eq!(first[0], 4, "the centre");
+        let mut corners = first[1..].to_vec();
+        corners.sort();
+        assert_eq!(corners, vec![0, 2, 6, 8]);
+    }
 }

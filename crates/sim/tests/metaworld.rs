@@ -22,6 +22,8 @@ fn options(out: PathBuf) -> CollectOptions {
         camera: "corner2".into(),
         view_crop: 1.0,
         max_steps: 150,
+        demo_length: None,
+        demo_goals: vpdd_config::DemoGoals::Random,
         noise: 0.0,
         labels: ActionLabels::Executed,
         seed: 0,
@@ -66,7 +68,7 @@ fn collects_successful_demos_that_reopen_and_replay() {
     let ep = ds.episode(0).unwrap();
     let spec = EnvSpec { task: ep.record.task.clone(), camera: "corner2".into(), size: 32, crop: 1.0, max_steps: 150 };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
-    let again = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed).unwrap();
+    let again = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed, None).unwrap();
     assert_eq!(again.actions, ep.actions);
     assert_eq!(again.frames, ep.frames);
     // A second run refuses the complete dataset.
@@ -156,8 +158,8 @@ fn a_cropped_frame_is_the_centre_of_the_larger_render() {
 fn noisy_demos_can_record_the_experts_clean_actions() {
     let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 1.0, max_steps: 40 };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
-    let executed = expert_episode(&mut env, 11, 0.3, ActionLabels::Executed).unwrap();
-    let clean = expert_episode(&mut env, 11, 0.3, ActionLabels::Expert).unwrap();
+    let executed = expert_episode(&mut env, 11, 0.3, ActionLabels::Executed, None).unwrap();
+    let clean = expert_episode(&mut env, 11, 0.3, ActionLabels::Expert, None).unwrap();
     assert_eq!(executed.frames, clean.frames, "the same noisy rollout");
     assert_eq!(executed.actions.len(), clean.actions.len());
     let diff = executed.actions.iter().zip(&clean.actions).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
@@ -192,10 +194,65 @@ fn actionless_robot_video_keeps_frames_and_instructions_only() {
     // the same episode as the expert plays it from that seed, frame for frame
     let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 1.0, max_steps: 150 };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
-    let played = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed).unwrap();
+    let played = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed, None).unwrap();
     assert_eq!(played.frames, ep.frames);
     // a labelled demo from the config's own seed starts elsewhere
-    let demo = expert_episode(&mut env, vpdd_sim::collect::episode_seed(0, "reach-v3", 0, 0), 0.0, ActionLabels::Executed).unwrap();
+    let demo = expert_episode(&mut env, vpdd_sim::collect::episode_seed(0, "reach-v3", 0, 0), 0.0, ActionLabels::Executed, None).unwrap();
     assert_ne!(demo.frames, ep.frames, "the actionless episode replays the demo of the same slot");
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+/// With `demo_length` the expert plays on past its first success: the same
+/// steps as the demo that stops there, then more, to exactly that length.
+#[test]
+fn a_fixed_length_demo_goes_on_past_the_first_success() {
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 32, crop: 1.0, max_steps: 150 };
+    let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
+    let seed = vpdd_sim::collect::episode_seed(0, "reach-v3", 0, 0);
+    let short = expert_episode(&mut env, seed, 0.0, ActionLabels::Executed, None).unwrap();
+    let steps = short.actions.len() / 4;
+    assert!(short.success && steps < 100, "the expert reaches in {steps} steps");
+    let long = expert_episode(&mut env, seed, 0.0, ActionLabels::Executed, Some(120)).unwrap();
+    assert!(long.success);
+    assert_eq!(long.actions.len(), 120 * 4);
+    assert_eq!(long.proprio.len(), 121 * vpdd_sim::PROPRIO_DIMS, "one state per frame");
+    assert_eq!(long.frames.len(), 121 * 32 * 32 * 3);
+    assert_eq!(&long.actions[..steps * 4], &short.actions[..], "the same expert until the first success");
+    // Past it the expert holds the goal: its moves are small.
+    let after: f32 = long.actions[steps * 4..].chunks(4).map(|a| a[..3].iter().map(|x| x.abs()).sum::<f32>()).sum::<f32>();
+    assert!(after / ((120 - steps) as f32) < 0.5, "mean |xyz| move after success {}", after / (120 - steps) as f32);
+}
+
+/// With spread goals the demos are the farthest-point choice among the
+/// goals of 8× as many candidate seeds (reset here independently), and they
+/// lie farther apart than the random slots' goals.
+#[test]
+fn spread_demo_goals_are_the_farthest_point_choice_of_the_candidates() {
+    let out = tmp("spread");
+    let mut o = options(out.clone());
+    o.tasks = vec!["reach-v3".into()];
+    o.demos_per_task = 3;
+    o.demo_goals = vpdd_config::DemoGoals::Spread;
+    collect_demos(&o).unwrap();
+    let ds = EpisodeDataset::open(&out).unwrap();
+    assert_eq!(ds.meta.spec.settings["demo_goals"], "spread");
+    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size: 16, crop: 1.0, max_steps: 150 };
+    let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
+    let seeds: Vec<u64> = (0..24).map(|slot| vpdd_sim::collect::episode_seed(0, "reach-v3", slot, 0)).collect();
+    let goals: Vec<[f32; 3]> = seeds.iter().map(|&s| vpdd_sim::object_and_goal(&env.reset(s).unwrap().state).unwrap().1).collect();
+    let chosen = vpdd_sim::collect::farthest_point_selection(&goals, 3);
+    let mut kept: Vec<(u32, u64)> = ds.meta.episodes.iter().map(|e| (e.slot, e.seed)).collect();
+    kept.sort();
+    assert_eq!(kept, chosen.iter().enumerate().map(|(slot, &c)| (slot as u32, seeds[c])).collect::<Vec<_>>());
+    let closest = |idx: &[usize]| {
+        let mut m = f32::INFINITY;
+        for (i, &a) in idx.iter().enumerate() {
+            for &b in &idx[i + 1..] {
+                m = m.min(goals[a].iter().zip(&goals[b]).map(|(x, y)| (x - y).powi(2)).sum::<f32>().sqrt());
+            }
+        }
+        m
+    };
+    assert!(closest(&chosen) > closest(&[0, 1, 2]), "spread {} m apart at least, random slots {} m", closest(&chosen), closest(&[0, 1, 2]));
     std::fs::remove_dir_all(out).unwrap();
 }

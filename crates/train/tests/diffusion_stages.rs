@@ -65,10 +65,26 @@ fn overfit(vs: &nn::VarStore, steps: usize, mut loss: impl FnMut() -> Tensor) ->
     (first, last)
 }
 
+/// Both shapes of p_θ1: vpdd's (heads splitting the width, GELU MLPs, a
+/// read-out block) and the official code's (1 head narrower than the model, GEGLU, the
+/// read-out's attention alone).
 #[test]
 fn video_denoiser_overfits_one_batch() {
+    let mut official = small_diffusion_config();
+    official.video_model.heads = 1;
+    official.video_model.head_dim = Some(16);
+    official.video_model.feed_forward = vpdd_config::FeedForwardKind::Geglu;
+    official.video_model.read_out = vpdd_config::ReadOut::Attention;
+    // The official read-out has no feed-forward of its own, so on 16 latents
+    // it needs more steps to fit a batch.
+    for (c, steps) in [(small_diffusion_config(), 120), (official, 300)] {
+        video_denoiser_overfits(&c, steps);
+    }
+}
+
+fn video_denoiser_overfits(c: &Config, steps: usize) {
     tch::manual_seed(0);
-    let c = small_diffusion_config();
+    let c = c.clone();
     let l = c.tokens_per_clip() as i64;
     let vs = nn::VarStore::new(Device::Cpu);
     let model = VideoDenoiser::new(&vs.root(), &c, &codebook(&c), 8);
@@ -78,7 +94,7 @@ fn video_denoiser_overfits_one_batch() {
     let future = Tensor::randint(j, [4, l], (Kind::Int64, Device::Cpu));
     let lang = Tensor::randn([4, 8], (Kind::Float, Device::Cpu));
     let k = [2usize, 30, 70, 100];
-    let (first, last) = overfit(&vs, 120, || video_loss(&model, &d, &history, &future, &lang, &k).0);
+    let (first, last) = overfit(&vs, steps, || video_loss(&model, &d, &history, &future, &lang, &k).0);
     eprintln!("p_θ1 overfit: {first:.4} → {last:.4}");
     assert!(last < first / 10.0, "p_θ1 loss {first:.4} → {last:.4}: did not fall 10×");
 }
@@ -146,17 +162,24 @@ fn bf16_comparison_child() {
 
 #[test]
 fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
-    tch::manual_seed(1);
-    let c = small_diffusion_config();
+    for coordinates in [false, true] {
+        tch::manual_seed(1);
+        let mut c = small_diffusion_config();
+        c.action_model.token_coordinates = coordinates;
+        overfits_one_batch_and_never_changes_the_video_model(&c);
+    }
+}
+
+fn overfits_one_batch_and_never_changes_the_video_model(c: &Config) {
     let l = c.tokens_per_clip() as i64;
     let mut video_vs = nn::VarStore::new(Device::Cpu);
-    let video = VideoDenoiser::new(&video_vs.root(), &c, &codebook(&c), 8);
+    let video = VideoDenoiser::new(&video_vs.root(), c, &codebook(c), 8);
     video_vs.freeze();
     let before: Vec<(String, Tensor)> =
         vpdd_models::checkpoint::named_variables(&video_vs).into_iter().map(|(n, t)| (n, t.copy())).collect();
     let vs = nn::VarStore::new(Device::Cpu);
-    let action = ActionDenoiser::new(&vs.root(), &c, video.width(), 8, 0);
-    let d = diffusion_of(&c);
+    let action = ActionDenoiser::new(&vs.root(), c, video.width(), 8, 0);
+    let d = diffusion_of(c);
     let j = c.vqvae.codebook_size as i64;
     let a = (c.actions.horizon * c.actions.dims) as i64;
     let history = Tensor::randint(j, [4, l], (Kind::Int64, Device::Cpu));
