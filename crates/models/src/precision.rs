@@ -1,7 +1,8 @@
 //! Mixed precision: matrix products (linear layers, attention, convolutions)
 //! in bfloat16, everything else (weights, optimizer, norms, softmax inside
-//! attention's f32 accumulation, losses) in f32. On this project's CPUs the
-//! AMX units do bf16 products several times faster than f32 ones.
+//! attention's f32 accumulation, losses) in f32. On CPUs with AMX units bf16
+//! products run several times faster than f32 ones; on CPUs without bf16
+//! units they are emulated and far slower ([`cpu_has_bf16_units`] warns).
 //!
 //! tch's `autocast` only acts on CUDA, so the layers cast their operands
 //! themselves: the weights stay f32 (what the optimizer updates and the
@@ -31,7 +32,24 @@ impl Drop for PrecisionGuard {
 
 /// Runs this thread's matrix products in `precision` until the guard drops.
 pub fn products_in(precision: Precision) -> PrecisionGuard {
+    if precision == Precision::Bf16 && cpu_has_bf16_units(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default()) == Some(false) {
+        static WARNED: std::sync::Once = std::sync::Once::new();
+        WARNED.call_once(|| {
+            eprintln!(
+                "warning: precision = \"bf16\", but this CPU has neither AMX nor AVX512-BF16: its bf16 products are \
+                 emulated, 10-30x slower than f32 (BENCHMARKS.md); use precision = \"f32\" here"
+            )
+        });
+    }
     PrecisionGuard { before: PRODUCTS.with(|p| p.replace(precision)) }
+}
+
+/// Whether the CPU described by `cpuinfo` (Linux's /proc/cpuinfo) does bf16
+/// products in hardware (the `amx_bf16` or `avx512_bf16` flag); `None` when
+/// the text lists no flags (another OS, or no such file).
+pub fn cpu_has_bf16_units(cpuinfo: &str) -> Option<bool> {
+    let flags = cpuinfo.lines().find(|l| l.starts_with("flags"))?;
+    Some(flags.split_whitespace().any(|f| f == "amx_bf16" || f == "avx512_bf16"))
 }
 
 /// The precision this thread's matrix products run in.
@@ -67,6 +85,15 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
 mod tests {
     use super::*;
     use tch::Device;
+
+    #[test]
+    fn bf16_units_are_read_from_the_cpu_flags() {
+        assert_eq!(cpu_has_bf16_units("processor : 0\nflags\t\t: fpu sse avx2 amx_bf16 amx_tile\n"), Some(true));
+        assert_eq!(cpu_has_bf16_units("flags\t: fpu avx512f avx512_bf16\n"), Some(true));
+        // AMD EPYC of a session whose bf16 products measured 10x slower than f32
+        assert_eq!(cpu_has_bf16_units("model name : AMD EPYC\nflags : fpu sse avx2 fma\n"), Some(false));
+        assert_eq!(cpu_has_bf16_units(""), None);
+    }
 
     #[test]
     fn a_guard_sets_the_precision_for_its_lifetime_and_products_stay_close() {
