@@ -11,6 +11,12 @@
 //! future positions are z, what p_θ2 is fed. With `history_skip` (beyond the
 //! paper) each future position's input also holds the history code at the
 //! same place, so that "unchanged" is the easy answer.
+//!
+//! Its attention heads, feed-forwards and read-out take two shapes
+//! (`video_model.head_dim`, `feed_forward`, `read_out`): heads splitting the
+//! width, GELU MLPs and a read-out block with residual and MLP (`tiny`), or
+//! the official code's 1 head of 32, GEGLU and the read-out's attention alone
+//! (`paper`).
 
 use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
 use crate::layers::{linear, Activation, Block, CrossBlock, Heads, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
