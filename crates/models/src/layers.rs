@@ -358,14 +358,8 @@ mod tests {
         Vec::<f32>::try_from(t.get(i)).unwrap()
     }
 
-    fn weights(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
-        let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    }
-
     fn var(vs: &nn::VarStore, name: &str) -> Tensor {
-        weights(vs).into_iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no variable {name}")).1
+        vs.variables().remove(name).unwrap_or_else(|| panic!("no variable {name}"))
     }
 
     /// GEGLU against its formula: (x·A + a) split in halves h₁, h₂, then

@@ -32,13 +32,16 @@ impl Drop for PrecisionGuard {
 
 /// Runs this thread's matrix products in `precision` until the guard drops.
 pub fn products_in(precision: Precision) -> PrecisionGuard {
-    if precision == Precision::Bf16 && cpu_has_bf16_units(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default()) == Some(false) {
-        static WARNED: std::sync::Once = std::sync::Once::new();
-        WARNED.call_once(|| {
-            eprintln!(
-                "warning: precision = \"bf16\", but this CPU has neither AMX nor AVX512-BF16: its bf16 products are \
-                 emulated, 10-30x slower than f32 (BENCHMARKS.md); use precision = \"f32\" here"
-            )
+    if precision == Precision::Bf16 {
+        // Once per process: the policy takes a guard at every decision.
+        static CHECKED: std::sync::Once = std::sync::Once::new();
+        CHECKED.call_once(|| {
+            if cpu_has_bf16_units(&std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default()) == Some(false) {
+                eprintln!(
+                    "warning: precision = \"bf16\", but this CPU has neither AMX nor AVX512-BF16: its bf16 products are \
+                     emulated, 10-30x slower than f32 (BENCHMARKS.md); use precision = \"f32\" here"
+                )
+            }
         });
     }
     PrecisionGuard { before: PRODUCTS.with(|p| p.replace(precision)) }

@@ -252,18 +252,18 @@ pub fn farthest_point_selection(points: &[[f32; 3]], n: usize) -> Vec<usize> {
     }
     let dist = |a: &[f64; 3], b: &[f64; 3]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
     let argmax = |score: &[f64]| (0..m).fold(0, |best, i| if score[i] > score[best] { i } else { best });
-    let mut nearest: Vec<f64> = scaled.iter().map(|s| -dist(s, &[0.0; 3])).collect();
+    // First the point nearest the mean (the standardised origin); then each
+    // point's score is its distance to the nearest chosen one (−∞ once chosen).
+    let mut score: Vec<f64> = scaled.iter().map(|s| -dist(s, &[0.0; 3])).collect();
     let mut chosen = Vec::with_capacity(n);
     while chosen.len() < n {
-        let next = argmax(&nearest);
+        let next = argmax(&score);
+        for (sc, s) in score.iter_mut().zip(&scaled) {
+            let d = dist(s, &scaled[next]);
+            *sc = if chosen.is_empty() { d } else { sc.min(d) };
+        }
+        score[next] = f64::NEG_INFINITY;
         chosen.push(next);
-        for (i, s) in scaled.iter().enumerate() {
-            nearest[i] = if chosen.len() == 1 { dist(s, &scaled[next]) } else { nearest[i].min(dist(s, &scaled[next])) };
-        }
-        nearest[next] = f64::NEG_INFINITY;
-        for &c in &chosen {
-            nearest[c] = f64::NEG_INFINITY;
-        }
     }
     chosen
 }
