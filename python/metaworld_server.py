@@ -3,6 +3,7 @@
 Protocol (one request at a time):
   request : one JSON object on one line of stdin, e.g.
             {"cmd": "make", "task": "reach-v3", "camera": "corner2", "size": 64, "crop": 0.54, "max_steps": 200}
+            ("cameras": ["corner2", "corner"] instead of "camera": one view per camera)
             {"cmd": "reset", "seed": 3}
             {"cmd": "step", "action": [0.1, 0.0, -0.2, 1.0]}
             {"cmd": "step", "expert": true, "noise": 0.2}   (reply adds "expert_action", before the noise)
@@ -11,8 +12,10 @@ Protocol (one request at a time):
   reply   : one JSON object on one line of stdout, with "ok": true or
             "ok": false and "error"; when it has "frame_bytes": N, exactly N raw
             bytes follow the newline: an RGB frame, size × size × 3, u8,
-            row-major, top row first. With "crop" c < 1 the camera renders at
-            round(size / c) and the centre size × size is kept.
+            row-major, top row first; with several cameras their views stacked
+            top to bottom in the order named ((views · size) × size × 3). With
+            "crop" c < 1 each camera renders at round(size / c) and the centre
+            size × size is kept.
 Everything else the process prints goes to stderr, so stdout carries nothing
 but the protocol.
 """
@@ -91,11 +94,12 @@ class Server:
         # Rendering larger and keeping the centre is the official code's crop
         # (480 px, [110:370]) without its resize.
         self.render_size = max(self.size, int(round(self.size / crop)))
-        self.camera = req.get("camera", "corner2")
+        self.cameras = req.get("cameras") or [req.get("camera", "corner2")]
         model = self.env.model
-        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera) < 0:
-            names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
-            raise ValueError(f"unknown camera `{self.camera}`; valid cameras: {', '.join(names)}")
+        for camera in self.cameras:
+            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+                names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+                raise ValueError(f"unknown camera `{camera}`; valid cameras: {', '.join(names)}")
         # The settings measured in DESIGN.md: without shadows, reflections and
         # multisampling a 64×64 frame costs ~6 ms on the CPU instead of ~90 ms.
         model.vis.quality.offsamples = 0
@@ -105,23 +109,26 @@ class Server:
         self.renderer = mujoco.Renderer(model, self.render_size, self.render_size)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        self.rotate = self.camera.startswith("corner")
         self.rng = np.random.default_rng(int(req.get("seed", 0)))
         self.obs = None
-        return {"ok": True, "task": task, "camera": self.camera, "size": self.size, "max_steps": self.env.max_path_length}
+        return {"ok": True, "task": task, "cameras": self.cameras, "size": self.size, "max_steps": self.env.max_path_length}
 
-    def frame(self):
-        import numpy as np
-
-        self.renderer.update_scene(self.env.data, camera=self.camera)
+    def view(self, camera):
+        self.renderer.update_scene(self.env.data, camera=camera)
         img = self.renderer.render()
-        if self.rotate:
+        if camera.startswith("corner"):
             # the corner cameras come out upside down
             img = img[::-1, ::-1]
         if self.render_size != self.size:
             o = (self.render_size - self.size) // 2
             img = img[o : o + self.size, o : o + self.size]
-        return np.ascontiguousarray(img, dtype=np.uint8).tobytes()
+        return img
+
+    def frame(self):
+        import numpy as np
+
+        views = [self.view(camera) for camera in self.cameras]
+        return np.ascontiguousarray(np.concatenate(views, axis=0), dtype=np.uint8).tobytes()
 
     def reset(self, req):
         import numpy as np

@@ -34,7 +34,7 @@ def main():
         sys.exit(f"the served policy knows the tasks {sorted(h['tasks'])}, not {a.task}")
     _probe_gl()
     sim = Server(out=None)
-    sim.make({"task": a.task, "camera": h["camera"], "size": h["frame_size"], "crop": h["view_crop"], "max_steps": a.max_steps, "seed": a.seed})
+    sim.make({"task": a.task, "cameras": h.get("cameras") or [h["camera"]], "size": h["frame_size"], "crop": h["view_crop"], "max_steps": a.max_steps, "seed": a.seed})
     header, frame = sim.reset({"seed": a.seed})
     frames, obs, plan, steps, decisions, success = [frame], header["obs"], [], 0, 0, False
     while steps < a.max_steps and not success:

@@ -175,7 +175,7 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
     let mut figures =
         vec![fig("p_θ1 train step".into(), batch, p1, "ms", repeats), fig("p_θ2 train step".into(), batch, p2, "ms", repeats)];
     let mut policy = vpdd_policy::Policy::random(config, &["bench"])?;
-    let clip = (config.data.clip_frames * config.data.frame_size * config.data.frame_size * 3) as usize;
+    let clip = config.data.clip_frames as usize * config.data.frame_bytes();
     let history = vec![vec![128u8; clip]];
     let state = vec![vec![0.0f32; policy.proprio_dims()]];
     for &steps in latency_steps {

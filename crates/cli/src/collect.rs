@@ -61,7 +61,9 @@ impl CollectArgs {
         opts.tasks = self.tasks.unwrap_or(opts.tasks);
         opts.demos_per_task = self.demos.unwrap_or(opts.demos_per_task);
         opts.frame_size = self.size.unwrap_or(opts.frame_size);
-        opts.camera = self.camera.unwrap_or(opts.camera);
+        if let Some(camera) = self.camera {
+            opts.cameras = vec![camera];
+        }
         opts.noise = self.noise.unwrap_or(opts.noise);
         if let Some(l) = &self.labels {
             opts.labels = match l.as_str() {

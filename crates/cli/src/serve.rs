@@ -109,7 +109,7 @@ impl ServeBench {
         let server =
             vpdd_serve::spawn(move || Policy::random(&c, &server_texts), &self.batching.options(SocketAddr::from(([127, 0, 0, 1], 0))))?;
         let s = server.spec().clone();
-        let frame = vec![128u8; (s.frame_size * s.frame_size * 3) as usize];
+        let frame = vec![128u8; s.frame_bytes()];
         let request = ActRequest {
             instruction: texts[0].into(),
             frames: vec![frame_base64(&frame); s.clip_frames as usize],

@@ -61,11 +61,20 @@ pub struct DataConfig {
     /// Meta-World task names, or the suites `mt10` / `mt50`.
     pub tasks: Vec<String>,
     pub demos_per_task: u32,
-    /// Frames are square, `frame_size` × `frame_size` RGB.
+    /// Frames are square, `frame_size` × `frame_size` RGB (each view of a
+    /// multi-view frame).
     pub frame_size: u32,
     /// Frames per clip (the paper's I).
     pub clip_frames: u32,
     pub camera: String,
+    /// Several views per step (the paper's multi-view RLBench setting; beyond
+    /// it on Meta-World): the cameras in order, `camera` first. A step's frame
+    /// is then their views stacked top to bottom (`views · frame_size` rows),
+    /// each view tokenized by the VQ-VAE on its own and the views' token grids
+    /// stacked the same way (`[t, views · h, w]`), so p_θ1 reads and predicts
+    /// all of them. Empty: the one view `camera`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<String>,
     /// The centre fraction of the camera's view that a frame keeps (1 = all
     /// of it): the simulator renders at `frame_size / view_crop` and crops
     /// the centre, as the official code keeps [110:370] of a 480 render
@@ -133,6 +142,33 @@ pub enum DemoGoals {
 impl DemoGoals {
     fn is_random(&self) -> bool {
         *self == DemoGoals::Random
+    }
+}
+
+/// The cameras of a frame given its first `camera` and the multi-view list
+/// `cameras` (empty: that one view), as configs and datasets record them.
+pub fn cameras_of(camera: &str, cameras: &[String]) -> Vec<String> {
+    if cameras.is_empty() {
+        vec![camera.to_string()]
+    } else {
+        cameras.to_vec()
+    }
+}
+
+impl DataConfig {
+    /// The cameras a step records, in the order their views are stacked.
+    pub fn cameras(&self) -> Vec<String> {
+        cameras_of(&self.camera, &self.cameras)
+    }
+
+    /// Views per frame.
+    pub fn views(&self) -> u32 {
+        self.cameras().len() as u32
+    }
+
+    /// Bytes of one step's frame: its views, each `frame_size`² RGB.
+    pub fn frame_bytes(&self) -> usize {
+        self.views() as usize * (self.frame_size as usize).pow(2) * 3
     }
 }
 
@@ -503,10 +539,11 @@ impl Config {
         }
     }
 
-    /// (t, h, w) of the token grid of one clip.
+    /// (t, h, w) of the token grid of one clip; a multi-view clip's views
+    /// are stacked along h, as its frames stack them.
     pub fn token_grid(&self) -> [u32; 3] {
         let [dt, dh, dw] = self.vqvae.downsample;
-        [self.data.clip_frames / dt, self.data.frame_size / dh, self.data.frame_size / dw]
+        [self.data.clip_frames / dt, self.data.views() * (self.data.frame_size / dh), self.data.frame_size / dw]
     }
 
     pub fn tokens_per_clip(&self) -> u32 {

@@ -319,3 +319,25 @@ fn bad_sets_are_one_line_naming_the_key() {
         assert!(e.contains(bad) || e.contains("section.key"), "{bad}: {e}");
     }
 }
+
+/// `data.cameras`: the views stack along the token grid's h and the frame's
+/// bytes; the first view is `data.camera`, and no camera is named twice.
+#[test]
+fn cameras_stack_views_and_bad_lists_are_named() {
+    let mut c = Config::preset("tiny").unwrap();
+    let one = (c.token_grid(), c.data.frame_bytes());
+    assert_eq!((c.data.views(), c.data.cameras()), (1, vec!["corner2".to_string()]));
+    c.data.cameras = vec!["corner2".into(), "corner".into()];
+    Config::from_toml_str(&c.to_toml(), "test").unwrap();
+    assert_eq!(c.token_grid(), [one.0[0], 2 * one.0[1], one.0[2]]);
+    assert_eq!((c.data.views(), c.data.frame_bytes()), (2, 2 * one.1));
+    let back = Config::from_toml_str(&c.to_toml(), "x").unwrap();
+    assert_eq!(back.data.cameras(), c.data.cameras(), "round trip");
+    assert!(!Config::preset("tiny").unwrap().to_toml().contains("cameras"), "a one-view config does not name the list");
+    c.data.cameras = vec!["corner".into(), "corner2".into()];
+    let e = Config::from_toml_str(&c.to_toml(), "test").unwrap_err().to_string();
+    assert!(e.contains("data.cameras") && e.contains("data.camera"), "{e}");
+    c.data.cameras = vec!["corner2".into(), "corner".into(), "corner".into()];
+    let e = Config::from_toml_str(&c.to_toml(), "test").unwrap_err().to_string();
+    assert!(e.contains("data.cameras") && e.contains("twice"), "{e}");
+}

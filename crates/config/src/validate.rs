@@ -72,6 +72,17 @@ impl Config {
         if d.camera.trim().is_empty() {
             return fail("data.camera", "must not be empty");
         }
+        if !d.cameras.is_empty() {
+            if d.cameras[0] != d.camera {
+                return fail(
+                    "data.cameras",
+                    format!("starts with `{}`, but data.camera is `{}`: the first view is data.camera", d.cameras[0], d.camera),
+                );
+            }
+            if let Some(i) = (1..d.cameras.len()).find(|&i| d.cameras[..i].contains(&d.cameras[i]) || d.cameras[i].trim().is_empty()) {
+                return fail("data.cameras", format!("names `{}` twice or empty: each view is a different camera", d.cameras[i]));
+            }
+        }
         in_range("data.view_crop", d.view_crop, 0.05, 1.0, "in [0.05, 1]")?;
         in_range("data.action_noise", d.action_noise, 0.0, 10.0, "in [0, 10]")?;
         at_least("data.max_episode_steps", d.max_episode_steps.into(), 1)?;

@@ -51,14 +51,13 @@ pub fn split_clips(datasets: &[EpisodeDataset], frames: usize, stride: usize, he
     (train, test)
 }
 
-/// The frames of a clip, `frames × size × size × 3` u8.
+/// The frames of a clip, `frames × (views · size) × size × 3` u8.
 pub fn load_clip(datasets: &[EpisodeDataset], clip: ClipRef, frames: usize) -> Result<Vec<u8>, DatasetError> {
     let ds = &datasets[clip.dataset];
     if clip.padded == 0 {
         return ds.frames(clip.episode, clip.start, frames);
     }
-    let frame_bytes = (ds.meta.spec.frame_size as usize).pow(2) * 3;
-    let mut out = vec![0u8; clip.padded * frame_bytes];
+    let mut out = vec![0u8; clip.padded * ds.meta.spec.frame_bytes()];
     out.extend(ds.frames(clip.episode, 0, frames - clip.padded)?);
     Ok(out)
 }
@@ -107,6 +106,7 @@ mod tests {
             producer: "t".into(),
             frame_size: 2,
             camera: "c".into(),
+            cameras: vec![],
             tasks: vec!["a".into()],
             action_dims: 1,
             proprio_dims: 0,
@@ -154,6 +154,8 @@ mod tests {
 /// (x, y) is input pixel (x + dx, y + dy), the nearest edge pixel where that
 /// falls outside the frame (as random-shift augmentation pads by repeating
 /// the border and crops). All-zero frames (a clip's padding) stay zero.
+/// Multi-view frames are their views back to back, so each view is shifted
+/// on its own (by the same offset) and no view's border bleeds into the next.
 pub fn shift_frames(frames: &[u8], size: usize, dx: i32, dy: i32) -> Vec<u8> {
     let frame_bytes = size * size * 3;
     let mut out = vec![0u8; frames.len()];

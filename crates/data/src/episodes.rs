@@ -52,8 +52,15 @@ pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '
 pub struct DatasetSpec {
     /// What made it, e.g. `vpdd collect metaworld`.
     pub producer: String,
+    /// Each view is `frame_size`² RGB.
     pub frame_size: u32,
+    /// The (first) camera.
     pub camera: String,
+    /// Multi-view data: every camera, `camera` first; each frame is their
+    /// views stacked top to bottom. Empty: the one view `camera` (left out,
+    /// so that single-view datasets keep their spec).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<String>,
     pub tasks: Vec<String>,
     pub action_dims: u32,
     /// Proprioceptive values recorded at each frame (Meta-World: the
@@ -71,6 +78,21 @@ fn is_zero(x: &u32) -> bool {
 }
 
 impl DatasetSpec {
+    /// The cameras of each frame, in the order their views are stacked.
+    pub fn cameras(&self) -> Vec<String> {
+        vpdd_config::cameras_of(&self.camera, &self.cameras)
+    }
+
+    /// Views per frame.
+    pub fn views(&self) -> usize {
+        self.cameras.len().max(1)
+    }
+
+    /// Bytes of one frame (all its views).
+    pub fn frame_bytes(&self) -> usize {
+        self.views() * (self.frame_size as usize).pow(2) * 3
+    }
+
     /// The centre fraction of the camera's view its frames keep, for
     /// simulator datasets (1 for those collected before the setting
     /// existed); `None` for other producers (ingested videos).
@@ -88,6 +110,12 @@ impl EpisodeDataset {
         let s = &self.meta.spec;
         if s.frame_size != data.frame_size {
             return Err(invalid(&self.dir, format!("has {0}×{0} frames, config data.frame_size is {1}", s.frame_size, data.frame_size)));
+        }
+        if s.views() != data.views() as usize {
+            return Err(invalid(
+                &self.dir,
+                format!("has {} view(s) a frame ({}), config data.cameras gives {}", s.views(), s.cameras().join(", "), data.views()),
+            ));
         }
         match s.view_crop() {
             Some(crop) if (crop - data.view_crop).abs() > 1e-6 => Err(invalid(
@@ -223,20 +251,21 @@ impl EpisodeWriter {
     }
 
     pub fn push(&mut self, episode: Episode) -> Result<(), DatasetError> {
-        let size = self.meta.spec.frame_size as usize;
+        let (size, frame_bytes) = (self.meta.spec.frame_size as usize, self.meta.spec.frame_bytes());
         let dims = self.meta.spec.action_dims as usize;
         // Without actions the frames alone say how long the episode is.
-        let steps = if dims == 0 { (episode.frames.len() / (size * size * 3)).max(1) - 1 } else { episode.actions.len() / dims };
+        let steps = if dims == 0 { (episode.frames.len() / frame_bytes).max(1) - 1 } else { episode.actions.len() / dims };
         let proprio_dims = self.meta.spec.proprio_dims as usize;
+        let views = self.meta.spec.views();
         if episode.actions.len() != steps * dims
-            || episode.frames.len() != (steps + 1) * size * size * 3
+            || episode.frames.len() != (steps + 1) * frame_bytes
             || episode.proprio.len() != (steps + 1) * proprio_dims
         {
             return Err(invalid(
                 &self.dir,
                 format!(
                     "episode of {} actions, {} frame bytes and {} proprioceptive values does not fit {dims} action dims, \
-                     {size}×{size} frames and {proprio_dims} proprioceptive dims",
+                     {views} × {size}×{size} frames and {proprio_dims} proprioceptive dims",
                     episode.actions.len(),
                     episode.frames.len(),
                     episode.proprio.len()
@@ -258,7 +287,8 @@ impl EpisodeWriter {
         }
         let size = self.meta.spec.frame_size as usize;
         let dims = self.meta.spec.action_dims as usize;
-        let frame_bytes = size * size * 3;
+        let frame_bytes = self.meta.spec.frame_bytes();
+        let height = self.meta.spec.views() * size;
         let shard = self.meta.shards;
         let mut frames = Vec::new();
         let mut actions = Vec::new();
@@ -290,7 +320,7 @@ impl EpisodeWriter {
         let proprio_bytes: Vec<u8> = proprio.iter().flat_map(|a| a.to_le_bytes()).collect();
         let proprio_dims = self.meta.spec.proprio_dims as usize;
         let mut tensors = vec![
-            ("frames", TensorView::new(Dtype::U8, vec![frame_rows, size, size, 3], &frames).expect("frame shape")),
+            ("frames", TensorView::new(Dtype::U8, vec![frame_rows, height, size, 3], &frames).expect("frame shape")),
             ("actions", TensorView::new(Dtype::F32, vec![steps, dims], &action_bytes).expect("action shape")),
         ];
         if proprio_dims > 0 {
@@ -450,8 +480,7 @@ impl EpisodeDataset {
         let (path, map) = (shard_path(&self.dir, record.shard), self.shard(record.shard)?);
         let st = SafeTensors::deserialize(&map).map_err(|e| invalid(&path, format!("{e:?}")))?;
         let frames = st.tensor("frames").ok().filter(|f| f.dtype() == Dtype::U8).ok_or_else(|| invalid(&path, "lacks u8 `frames`"))?;
-        let size = self.meta.spec.frame_size as usize;
-        let frame_bytes = size * size * 3;
+        let frame_bytes = self.meta.spec.frame_bytes();
         let f0 = (self.first_rows[index] + start) * frame_bytes;
         let bytes = frames.data().get(f0..f0 + count * frame_bytes).ok_or_else(|| invalid(&path, "is shorter than meta.json says"))?;
         Ok(bytes.to_vec())
@@ -506,7 +535,7 @@ impl EpisodeDataset {
             m.shards,
             m.spec.frame_size,
             m.spec.frame_size,
-            m.spec.camera
+            m.spec.cameras().join(" + ")
         );
         s += "| task | episodes | success | steps | length min / mean / max |\n|---|---:|---:|---:|---|\n";
         for t in self.task_stats() {
@@ -540,7 +569,10 @@ impl EpisodeDataset {
         let ep = self.episode(index)?;
         let size = self.meta.spec.frame_size;
         let scale = (128 / size).max(1);
-        let images: Vec<_> = crate::visual::frames_to_images(&ep.frames, size).iter().map(|i| crate::visual::upscale(i, scale)).collect();
+        let images: Vec<_> = crate::visual::frames_to_images(&ep.frames, size, self.meta.spec.views() as u32)
+            .iter()
+            .map(|i| crate::visual::upscale(i, scale))
+            .collect();
         let every = images.len().div_ceil(24).max(1);
         let picked: Vec<_> = images.iter().step_by(every).cloned().collect();
         let png = prefix.with_extension("png");

@@ -6,10 +6,12 @@ use image::{Delay, Frame, ImageFormat, RgbImage, RgbaImage};
 use std::io::Cursor;
 use std::path::Path;
 
-/// Frames `n × size × size × 3` (u8, row-major) as images.
-pub fn frames_to_images(frames: &[u8], size: u32) -> Vec<RgbImage> {
-    let bytes = (size * size * 3) as usize;
-    frames.chunks_exact(bytes).map(|f| RgbImage::from_raw(size, size, f.to_vec()).expect("frame size")).collect()
+/// Frames `n × (views · size) × size × 3` (u8, row-major: each frame its
+/// views stacked top to bottom) as images `size` wide, `views · size` high.
+pub fn frames_to_images(frames: &[u8], size: u32, views: u32) -> Vec<RgbImage> {
+    let height = views * size;
+    let bytes = (height * size * 3) as usize;
+    frames.chunks_exact(bytes).map(|f| RgbImage::from_raw(size, height, f.to_vec()).expect("frame size")).collect()
 }
 
 /// A grid of images, `cols` wide, with a 2-pixel white gutter.
@@ -126,7 +128,7 @@ mod tests {
     #[test]
     fn png_and_gif_decode_back() {
         let frames: Vec<u8> = (0..3 * 8 * 8 * 3).map(|i| (i * 5) as u8).collect();
-        let imgs = frames_to_images(&frames, 8);
+        let imgs = frames_to_images(&frames, 8, 1);
         assert_eq!(imgs.len(), 3);
         let sheet = grid(&imgs, 2);
         assert_eq!(sheet.dimensions(), (2 * 10 + 2, 2 * 10 + 2));

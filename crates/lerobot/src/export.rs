@@ -12,6 +12,13 @@ pub fn export(dataset: &EpisodeDataset, out: &Path, opts: &ExportOptions) -> Res
     ensure!(!out.join("meta/info.json").exists(), "{}: already holds a LeRobot dataset; give another --out", out.display());
     ensure!(!dataset.is_empty(), "{}: no episodes to export", dataset.dir.display());
     let spec = &dataset.meta.spec;
+    ensure!(
+        spec.views() == 1,
+        "{}: frames of {} views ({}); the LeRobot export writes one camera's video, so export a single-view dataset",
+        dataset.dir.display(),
+        spec.views(),
+        spec.cameras().join(", ")
+    );
     let (s, dims, p) = (spec.frame_size, spec.action_dims as usize, spec.proprio_dims as usize);
     let key = camera_key(&spec.camera);
     let Rows { tasks, actions, states, frames, ep_index, frame_index, task_index, episodes } = rows_of(dataset)?;

@@ -247,6 +247,7 @@ fn import_spec(dir: &Path, source: &Source, opts: &ImportOptions) -> DatasetSpec
         producer: "vpdd dataset import lerobot".into(),
         frame_size: opts.frame_size,
         camera: source.camera.clone(),
+        cameras: vec![],
         tasks: names,
         action_dims: source.dims as u32,
         proprio_dims: source.state_dims as u32,

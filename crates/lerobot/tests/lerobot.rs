@@ -75,6 +75,7 @@ fn vpdd_dataset(dir: &Path, episodes: Vec<Episode>) -> EpisodeDataset {
         producer: "test".into(),
         frame_size: SIZE,
         camera: "corner2".into(),
+        cameras: vec![],
         tasks: vec!["reach-v3".into(), "button-press-v3".into()],
         action_dims: 4,
         proprio_dims: 4,

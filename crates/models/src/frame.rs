@@ -40,7 +40,9 @@ impl FrameEncoder {
         }
     }
 
-    /// Frames `[B, 3, S, S]` with values in [0, 1] → `[B, W]`.
+    /// Frames `[B, 3, H, W]` with values in [0, 1] → `[B, W]` (a
+    /// multi-view frame is its views stacked, `H` = views · S, and each
+    /// keypoint's softmax spans all of them).
     pub fn forward(&self, frames: &Tensor) -> Tensor {
         let mut h = frames * 2.0 - 1.0;
         for (conv, norm) in &self.convs {
@@ -62,12 +64,14 @@ pub fn expected_coordinates(maps: &Tensor) -> Tensor {
     Tensor::stack(&[x, y], -1)
 }
 
-/// `N` frames of `S × S × 3` u8 (row-major, RGB) → `[N, 3, S, S]` in [0, 1].
-pub fn frames_to_tensor(frames: &[u8], size: usize, device: Device) -> Tensor {
-    let n = frames.len() / (size * size * 3);
-    assert_eq!(frames.len(), n * size * size * 3, "whole {size}×{size} RGB frames");
-    Tensor::from_slice(frames).view([n as i64, size as i64, size as i64, 3]).permute([0, 3, 1, 2]).to_kind(Kind::Float).to_device(device)
-        / 255.0
+/// `N` frames of `(views · S) × S × 3` u8 (row-major, RGB, views stacked
+/// top to bottom) → `[N, 3, views · S, S]` in [0, 1].
+pub fn frames_to_tensor(frames: &[u8], size: usize, views: usize, device: Device) -> Tensor {
+    let height = views * size;
+    let n = frames.len() / (height * size * 3);
+    assert_eq!(frames.len(), n * height * size * 3, "whole {views} × {size}×{size} RGB frames");
+    let x = Tensor::from_slice(frames).view([n as i64, height as i64, size as i64, 3]).permute([0, 3, 1, 2]);
+    x.to_kind(Kind::Float).to_device(device) / 255.0
 }
 
 #[cfg(test)]
@@ -97,7 +101,7 @@ mod tests {
         let mut frame = vec![0u8; 4 * 4 * 3];
         frame[(1 * 4 + 2) * 3] = 255; // red at row 1, column 2
         frame[(3 * 4) * 3 + 2] = 51; // blue at row 3, column 0
-        let t = frames_to_tensor(&frame, 4, Device::Cpu);
+        let t = frames_to_tensor(&frame, 4, 1, Device::Cpu);
         assert_eq!(t.size(), [1, 3, 4, 4]);
         assert_eq!(t.double_value(&[0, 0, 1, 2]), 1.0);
         assert!((t.double_value(&[0, 2, 3, 0]) - 0.2).abs() < 1e-6);

@@ -132,7 +132,8 @@ pub struct VqVaeModelConfig {
     pub vqvae: VqVaeConfig,
     pub clip_frames: i64,
     pub frame_size: i64,
-    /// (t, h, w) of one clip's codes.
+    /// (t, h, w) of the codes of one view of a clip (the VQ-VAE sees each
+    /// view of a multi-view clip on its own).
     pub grid: [i64; 3],
 }
 
@@ -142,7 +143,10 @@ impl From<&Config> for VqVaeModelConfig {
             vqvae: c.vqvae.clone(),
             clip_frames: c.data.clip_frames as i64,
             frame_size: c.data.frame_size as i64,
-            grid: c.token_grid().map(|x| x as i64),
+            grid: {
+                let [t, h, w] = c.token_grid().map(|x| x as i64);
+                [t, h / c.data.views() as i64, w]
+            },
         }
     }
 }
@@ -377,46 +381,59 @@ pub fn read_meta(dir: &Path) -> Option<VqVaeCheckpoint> {
     serde_json::from_str(&std::fs::read_to_string(meta_path(dir)).ok()?).ok()
 }
 
-/// Clips `frames × size × size × 3` u8, several back to back, as the
-/// VQ-VAE's input `[B, 3, T, H, W]` in [-0.5, 0.5].
-pub fn clips_to_tensor(bytes: &[u8], batch: i64, frames: i64, size: i64) -> tch::Tensor {
-    tch::Tensor::from_slice(bytes).view([batch, frames, size, size, 3]).permute([0, 4, 1, 2, 3]).to_kind(tch::Kind::Float) / 255.0 - 0.5
+/// Clips `frames × (views · size) × size × 3` u8 (each frame its views
+/// stacked top to bottom), several back to back, as the VQ-VAE's input
+/// `[B · views, 3, T, S, S]` in [-0.5, 0.5]: every view a clip of its own,
+/// the views of one clip consecutive.
+pub fn clips_to_tensor(bytes: &[u8], batch: i64, frames: i64, size: i64, views: i64) -> tch::Tensor {
+    let x = tch::Tensor::from_slice(bytes).view([batch, frames, views, size, size, 3]).permute([0, 2, 5, 1, 3, 4]);
+    x.reshape([batch * views, 3, frames, size, size]).to_kind(tch::Kind::Float) / 255.0 - 0.5
 }
 
-/// The inverse of [`clips_to_tensor`]: `[B, 3, T, H, W]` in [-0.5, 0.5] to
-/// `B × T × H × W × 3` u8 (clamped, rounded).
-pub fn tensor_to_clips(x: &tch::Tensor) -> Vec<u8> {
-    let u8s = ((x + 0.5) * 255.0).round().clamp(0.0, 255.0).to_kind(tch::Kind::Uint8).permute([0, 2, 3, 4, 1]).contiguous();
+/// The inverse of [`clips_to_tensor`]: `[B · views, 3, T, S, S]` in
+/// [-0.5, 0.5] to `B × T × (views · S) × S × 3` u8 (clamped, rounded).
+pub fn tensor_to_clips(x: &tch::Tensor, views: i64) -> Vec<u8> {
+    let (bv, c, t, h, w) = x.size5().expect("clips [B·V, 3, T, S, S]");
+    let u8s = ((x + 0.5) * 255.0).round().clamp(0.0, 255.0).to_kind(tch::Kind::Uint8);
+    let u8s = u8s.view([bv / views, views, c, t, h, w]).permute([0, 3, 1, 4, 5, 2]).contiguous();
     Vec::<u8>::try_from(u8s.to_device(tch::Device::Cpu).flatten(0, -1)).expect("u8 tensor")
 }
 
-/// Frames `n × T × S × S × 3` (u8) of the clips whose codes are `codes` (`n × t·h·w`).
+/// Frames `n × T × (views · S) × S × 3` (u8) of the clips whose codes are
+/// `codes` (`n × t · (views · h) · w`: each view's grid, stacked along h).
 pub fn decode_codes(vqvae: &TrainedVqVae, codes: &[u16]) -> Result<Vec<u8>> {
     let [t, h, w] = vqvae.model.grid();
-    let l = (t * h * w) as usize;
+    let views = vqvae.config.data.views() as i64;
+    let l = (t * views * h * w) as usize;
     if codes.is_empty() || codes.len() % l != 0 {
-        bail!("{} codes are not whole clips of {t}×{h}×{w}", codes.len());
+        bail!("{} codes are not whole clips of {t}×{}×{w}", codes.len(), views * h);
     }
     let _guard = tch::no_grad_guard();
     // Always f32: the codes of a clip must not depend on the precision of the stage that asks.
     let _f32 = crate::precision::products_in(vpdd_config::Precision::F32);
     let ids: Vec<i64> = codes.iter().map(|&c| c as i64).collect();
-    let codes = Tensor::from_slice(&ids).view([-1, t, h, w]).to_device(vqvae.vs.device());
+    let codes = Tensor::from_slice(&ids).view([-1, t, views, h, w]).to_device(vqvae.vs.device());
     let mut frames = Vec::with_capacity(codes.size()[0] as usize * l);
     for chunk in codes.split(32, 0) {
-        frames.extend(tensor_to_clips(&vqvae.model.decode(&chunk)?));
+        let per_view = chunk.permute([0, 2, 1, 3, 4]).reshape([-1, t, h, w]);
+        frames.extend(tensor_to_clips(&vqvae.model.decode(&per_view)?, views));
     }
     Ok(frames)
 }
 
-/// Codes (`n × t·h·w`) of clips given as frames `n × T × S × S × 3` (u8).
+/// Codes (`n × t · (views · h) · w`) of clips given as frames
+/// `n × T × (views · S) × S × 3` (u8): each view encoded on its own, the
+/// views' grids stacked along h as the frames stack the views.
 pub fn encode_clips(vqvae: &TrainedVqVae, clips: &[u8]) -> Result<Vec<u16>> {
     let d = &vqvae.config.data;
     let (f, s) = (d.clip_frames as i64, d.frame_size as i64);
-    let n = clips.len() as i64 / (f * s * s * 3);
+    let views = d.views() as i64;
+    let n = clips.len() as i64 / (f * d.frame_bytes() as i64);
     let _guard = tch::no_grad_guard();
     let _f32 = crate::precision::products_in(vpdd_config::Precision::F32);
-    let x = clips_to_tensor(clips, n, f, s).to_device(vqvae.vs.device());
-    let z = vqvae.model.encode(&x)?.flatten(0, -1).to_device(tch::Device::Cpu);
+    let x = clips_to_tensor(clips, n, f, s, views).to_device(vqvae.vs.device());
+    let [t, h, w] = vqvae.model.grid();
+    let codes = vqvae.model.encode(&x)?.view([n, views, t, h, w]).permute([0, 2, 1, 3, 4]);
+    let z = codes.contiguous().flatten(0, -1).to_device(tch::Device::Cpu);
     Ok(Vec::<i64>::try_from(&z)?.into_iter().map(|v| v as u16).collect())
 }

@@ -203,9 +203,9 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     Ok(report)
 }
 
-/// The simulator of `task` as `c` renders it (camera, frame size, crop).
+/// The simulator of `task` as `c` renders it (cameras, frame size, crop).
 pub fn env_spec(c: &vpdd_config::Config, task: &str, max_steps: u32) -> EnvSpec {
-    EnvSpec { task: task.into(), camera: c.data.camera.clone(), size: c.data.frame_size, crop: c.data.view_crop, max_steps }
+    EnvSpec { task: task.into(), cameras: c.data.cameras(), size: c.data.frame_size, crop: c.data.view_crop, max_steps }
 }
 
 /// Episodes reset on their simulators (`(env, seed, recorded)` each), all at once.
@@ -285,7 +285,7 @@ fn next_actions(
     timing: &mut DecisionTiming,
 ) -> Result<Vec<(usize, Option<Vec<f32>>)>> {
     let c = &policy.config;
-    let frame_bytes = (c.data.frame_size * c.data.frame_size * 3) as usize;
+    let frame_bytes = c.data.frame_bytes();
     let f = c.data.clip_frames as usize;
     let deciding: Vec<usize> = active.iter().copied().filter(|&i| running[i].queued.is_empty()).collect();
     if !deciding.is_empty() {
@@ -380,13 +380,13 @@ fn step_all(running: &mut [Running], chosen: &[(usize, Option<Vec<f32>>)]) -> Re
 /// saw beside the last frame of the future clip the policy imagined there.
 fn rollout_images(policy: &Policy, frames: &[u8], imagined: &[Vec<u16>]) -> Result<Vec<image::RgbImage>> {
     let c = &policy.config;
-    let size = c.data.frame_size;
-    let clip_bytes = (size * size * 3) as usize * c.data.clip_frames as usize;
-    let real = frames_to_images(frames, size);
+    let (size, views) = (c.data.frame_size, c.data.views());
+    let clip_bytes = c.data.frame_bytes() * c.data.clip_frames as usize;
+    let real = frames_to_images(frames, size, views);
     let mut dreams = Vec::new();
     for chunk in imagined.chunks(32) {
         let decoded = vpdd_models::vqvae::decode_codes(&policy.vqvae, &chunk.concat())?;
-        dreams.extend(decoded.chunks(clip_bytes).map(|clip| frames_to_images(clip, size).pop().expect("a frame")));
+        dreams.extend(decoded.chunks(clip_bytes).map(|clip| frames_to_images(clip, size, views).pop().expect("a frame")));
     }
     Ok(real.iter().zip(&dreams).map(|(r, d)| upscale(&grid(&[r.clone(), d.clone()], 2), 3)).collect())
 }

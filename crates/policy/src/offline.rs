@@ -78,8 +78,8 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
     let c = &policy.config;
     ds.require_frames(&c.data)?;
     std::fs::create_dir_all(out)?;
-    let size = c.data.frame_size;
-    let (fb, f) = ((size * size * 3) as usize, c.data.clip_frames as usize);
+    let (size, views) = (c.data.frame_size, c.data.views());
+    let (fb, f) = (c.data.frame_bytes(), c.data.clip_frames as usize);
     let gap = c.data.future_gap as usize;
     let dims = c.action_dims() as usize;
     let p_dims = policy.proprio_dims();
@@ -120,7 +120,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
                 let last = h[(f - 1) * fb..].repeat(f);
                 acc.add(&d.action, &experts[i], [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real)]);
                 if strip_rows.len() < 4 * 4 {
-                    let frame = |x: &[u8]| frames_to_images(&x[(f - 1) * fb..], size).remove(0);
+                    let frame = |x: &[u8]| frames_to_images(&x[(f - 1) * fb..], size, views).remove(0);
                     strip_rows.extend([frame(h), frame(real), frame(pred), frame(rec)]);
                 }
             }

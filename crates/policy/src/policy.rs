@@ -136,9 +136,9 @@ impl Policy {
         };
         // The current frame is each history clip's last.
         let frame = self.action.takes_frames().then(|| {
-            let size = self.config.data.frame_size as usize;
-            let last: Vec<u8> = histories.iter().flat_map(|h| h[h.len().saturating_sub(size * size * 3)..].iter().copied()).collect();
-            vpdd_models::frame::frames_to_tensor(&last, size, dev)
+            let (size, bytes) = (self.config.data.frame_size as usize, self.config.data.frame_bytes());
+            let last: Vec<u8> = histories.iter().flat_map(|h| h[h.len().saturating_sub(bytes)..].iter().copied()).collect();
+            vpdd_models::frame::frames_to_tensor(&last, size, self.config.data.views() as usize, dev)
         });
         let layout = self.layout();
         let (l, a) = (layout.video as i64, layout.action as i64);
@@ -277,7 +277,7 @@ mod tests {
     }
 
     fn executed_bins(p: &Policy) -> Vec<u16> {
-        let clip = (p.config.data.clip_frames * p.config.data.frame_size.pow(2) * 3) as usize;
+        let clip = p.config.data.clip_frames as usize * p.config.data.frame_bytes();
         let histories: Vec<Vec<u8>> = (0..6).map(|i| vec![(i * 40) as u8; clip]).collect();
         let decisions = p.act(&histories, &[], &["reach the goal"; 6]).unwrap();
         decisions.iter().flat_map(|d| d.plan.iter().flat_map(|a| p.tokenizer.encode(a).unwrap())).collect()

@@ -14,8 +14,7 @@ use vpdd_models::vqvae::{decode_codes, encode_clips};
 /// episode's end).
 pub fn predict_at_step(policy: &Policy, frames: &[u8], step: usize, instruction: &str) -> Result<(Vec<u8>, Vec<u8>, Vec<u8>)> {
     let c = &policy.config;
-    let size = c.data.frame_size;
-    let (fb, f) = ((size * size * 3) as usize, c.data.clip_frames as usize);
+    let (fb, f) = (c.data.frame_bytes(), c.data.clip_frames as usize);
     let n = frames.len() / fb;
     ensure!(step < n, "step {step} is past the episode's {n} frames");
     let history = clip_ending_at(frames, fb, step, f);
@@ -33,8 +32,9 @@ pub fn predict_at_step(policy: &Policy, frames: &[u8], step: usize, instruction:
 /// the predicted | real future frames side by side, 3× upscaled.
 pub fn save_prediction_gif(policy: &Policy, frames: &[u8], step: usize, instruction: &str, path: &Path) -> Result<()> {
     let (history, predicted, real) = predict_at_step(policy, frames, step, instruction)?;
-    let size = policy.config.data.frame_size;
-    let (h, p, r) = (frames_to_images(&history, size), frames_to_images(&predicted, size), frames_to_images(&real, size));
+    let (size, views) = (policy.config.data.frame_size, policy.config.data.views());
+    let images_of = |frames: &[u8]| frames_to_images(frames, size, views);
+    let (h, p, r) = (images_of(&history), images_of(&predicted), images_of(&real));
     let mut images: Vec<_> = h.iter().map(|x| upscale(&grid(&[x.clone(), x.clone()], 2), 3)).collect();
     images.extend(p.iter().zip(&r).map(|(p, r)| upscale(&grid(&[p.clone(), r.clone()], 2), 3)));
     save_gif(&images, 4, path)?;
@@ -50,8 +50,7 @@ mod tests {
         let mut c = vpdd_models::testing::small_diffusion_config();
         c.eval.sample_steps = 2;
         let policy = Policy::random(&c, &["reach the goal"]).unwrap();
-        let size = c.data.frame_size as usize;
-        let (fb, f, gap) = (size * size * 3, c.data.clip_frames as usize, c.data.future_gap as usize);
+        let (fb, f, gap) = (c.data.frame_bytes(), c.data.clip_frames as usize, c.data.future_gap as usize);
         // Frame t is filled with the value t, so a clip says which frames it holds.
         let n = gap + 6;
         let frames: Vec<u8> = (0..n).flat_map(|t| std::iter::repeat_n(t as u8, fb)).collect();

@@ -82,6 +82,32 @@ fn an_evaluation_runs_in_the_simulator_and_writes_its_report() {
     std::fs::remove_dir_all(out).unwrap();
 }
 
+/// With two cameras (`data.cameras`) the simulator's frames are both views
+/// stacked, the policy imagines both (twice the tokens of one), p_θ2's
+/// frame keypoints read the stacked frame, and the rollout GIF shows both
+/// views of the real and the imagined frames.
+#[test]
+fn a_two_view_policy_runs_in_the_simulator() {
+    tch::manual_seed(0);
+    let mut c: Config = vpdd_models::testing::small_diffusion_config();
+    c.actions.dims = 4;
+    c.eval.sample_steps = 2;
+    c.action_model.proprio = true;
+    c.action_model.frame_keypoints = 4;
+    c.data.cameras = vec![c.data.camera.clone(), "corner".into()];
+    c.finetune.warmup_steps = 0; // tiny's warm-up is longer than these few steps
+    Config::from_toml_str(&c.to_toml(), "test").unwrap();
+    let policy = Policy::random(&c, &[vpdd_sim::tasks::instruction(TASK).unwrap()]).unwrap();
+    assert_eq!(c.tokens_per_clip(), 2 * 2 * 8 * 8);
+    let out = std::env::temp_dir().join(format!("vpdd-eval-views-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let report = evaluate(&Actor::Policy(&policy), &eval_options(&out, 1, 3)).unwrap();
+    assert_eq!(report.episodes.len(), 1);
+    let gif = image::open(out.join(&report.gifs[0])).unwrap();
+    assert_eq!((gif.width(), gif.height()), (3 * (2 * 16 + 6), 3 * (2 * 16 + 4)), "real | imagined, each two views high");
+    std::fs::remove_dir_all(out).unwrap();
+}
+
 /// With `eval.execute = 2` an episode decides at every other step: 5 steps
 /// take 3 decisions (steps 0, 2, 4), and each executed action is one of the
 /// plan's (inside the tokenizer's bounds).

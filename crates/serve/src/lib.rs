@@ -103,6 +103,9 @@ pub struct PolicySpec {
     pub tasks: std::collections::BTreeMap<String, String>,
     /// How frames must be rendered: the camera and the centre fraction kept.
     pub camera: String,
+    /// Every camera of a frame, `camera` first; a frame is their views
+    /// stacked top to bottom, `(views · frame_size) × frame_size × 3` bytes.
+    pub cameras: Vec<String>,
     pub view_crop: f64,
 }
 
@@ -125,12 +128,14 @@ impl PolicySpec {
                 .filter(|(_, i)| p.instructions.table.contains_key(i))
                 .collect(),
             camera: d.camera.clone(),
+            cameras: d.cameras(),
             view_crop: d.view_crop,
         }
     }
 
-    fn frame_bytes(&self) -> usize {
-        (self.frame_size * self.frame_size * 3) as usize
+    /// Bytes of one frame (all its views).
+    pub fn frame_bytes(&self) -> usize {
+        self.cameras.len().max(1) * (self.frame_size * self.frame_size * 3) as usize
     }
 
     /// The history clip (zero-filled in front) and proprioception of a
@@ -148,8 +153,8 @@ impl PolicySpec {
         for (i, b64) in r.frames.iter().enumerate() {
             let raw = base64::engine::general_purpose::STANDARD.decode(b64).map_err(|e| format!("frames[{i}]: not base64 ({e})"))?;
             if raw.len() != n {
-                let s = self.frame_size;
-                return Err(format!("frames[{i}]: {} bytes, a frame is {s}×{s}×3 = {n} raw RGB bytes", raw.len()));
+                let (s, v) = (self.frame_size, self.cameras.len().max(1));
+                return Err(format!("frames[{i}]: {} bytes, a frame is {v} view(s) of {s}×{s}×3 = {n} raw RGB bytes", raw.len()));
             }
             clip.extend(raw);
         }
@@ -407,6 +412,7 @@ mod tests {
             instructions: vec!["reach the goal".into()],
             tasks: Default::default(),
             camera: "corner2".into(),
+            cameras: vec!["corner2".into()],
             view_crop: 1.0,
         }
     }

@@ -45,7 +45,7 @@ fn bin_7_action() -> Vec<f32> {
 
 fn request(server: &RunningServer, frames: usize) -> ActRequest {
     let s = server.spec();
-    let frame = vec![90u8; (s.frame_size * s.frame_size * 3) as usize];
+    let frame = vec![90u8; s.frame_bytes()];
     ActRequest { instruction: INSTRUCTIONS[1].into(), frames: vec![frame_base64(&frame); frames], proprio: Some(vec![0.0, 0.6, 0.2, 1.0]) }
 }
 

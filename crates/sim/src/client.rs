@@ -139,8 +139,9 @@ impl Drop for SimProcess {
 #[derive(Debug, Clone, PartialEq)]
 pub struct EnvSpec {
     pub task: String,
-    pub camera: String,
-    /// Frames are `size` × `size` RGB.
+    /// The views of a frame, stacked top to bottom in this order.
+    pub cameras: Vec<String>,
+    /// Each view is `size` × `size` RGB.
     pub size: u32,
     /// The centre fraction of the camera's view kept (1 = the whole view):
     /// rendered at `size / crop`, cropped to `size`.
@@ -151,7 +152,8 @@ pub struct EnvSpec {
 /// One observation: after a reset (no action) or after a step.
 #[derive(Debug, Clone)]
 pub struct Step {
-    /// `size × size × 3` u8, row-major, top row first.
+    /// `(views · size) × size × 3` u8, row-major, top row first: the
+    /// cameras' views stacked top to bottom.
     pub frame: Vec<u8>,
     /// Meta-World's 39-dim state vector.
     pub state: Vec<f64>,
@@ -200,7 +202,7 @@ impl MetaWorld {
     fn make(p: &mut SimProcess, spec: &EnvSpec) -> Result<(), SimError> {
         let timeout = std::mem::replace(&mut p.timeout, STARTUP_TIMEOUT);
         let made = p.request(&json!({
-            "cmd": "make", "task": spec.task, "camera": spec.camera,
+            "cmd": "make", "task": spec.task, "cameras": spec.cameras,
             "size": spec.size, "crop": spec.crop, "max_steps": spec.max_steps,
         }));
         p.timeout = timeout;
@@ -236,9 +238,10 @@ impl MetaWorld {
         let garbage = |reason: String| SimError::Protocol { reason, stderr: String::new() };
         let h = &reply.header;
         let frame = reply.frame.ok_or_else(|| garbage("reply without a frame".into()))?;
-        let want = (self.spec.size * self.spec.size * 3) as usize;
+        let (views, size) = (self.spec.cameras.len(), self.spec.size as usize);
+        let want = views * size * size * 3;
         if frame.len() != want {
-            return Err(garbage(format!("frame of {} bytes, expected {want} ({}×{}×3)", frame.len(), self.spec.size, self.spec.size)));
+            return Err(garbage(format!("frame of {} bytes, expected {want} ({views} × {size}×{size}×3)", frame.len())));
         }
         let floats =
             |key: &str| -> Vec<f64> { h[key].as_array().map(|a| a.iter().filter_map(Value::as_f64).collect()).unwrap_or_default() };

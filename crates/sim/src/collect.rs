@@ -23,7 +23,8 @@ pub struct CollectOptions {
     pub tasks: Vec<String>,
     pub demos_per_task: u32,
     pub frame_size: u32,
-    pub camera: String,
+    /// The views of each frame, stacked top to bottom (config `data.cameras()`).
+    pub cameras: Vec<String>,
     /// The centre fraction of the view kept (config `data.view_crop`).
     pub view_crop: f64,
     pub max_steps: u32,
@@ -62,7 +63,7 @@ impl CollectOptions {
             tasks: d.tasks.clone(),
             demos_per_task: d.demos_per_task,
             frame_size: d.frame_size,
-            camera: d.camera.clone(),
+            cameras: d.cameras(),
             view_crop: d.view_crop,
             max_steps: d.max_episode_steps,
             demo_length: d.demo_length,
@@ -106,7 +107,8 @@ impl CollectOptions {
         Ok(DatasetSpec {
             producer: "vpdd collect metaworld".into(),
             frame_size: self.frame_size,
-            camera: self.camera.clone(),
+            camera: self.cameras[0].clone(),
+            cameras: if self.cameras.len() > 1 { self.cameras.clone() } else { vec![] },
             tasks: tasks::expand(&self.tasks).map_err(anyhow::Error::msg)?,
             action_dims: if self.actionless { 0 } else { 4 },
             proprio_dims: if self.actionless { 0 } else { crate::PROPRIO_DIMS as u32 },
@@ -214,7 +216,7 @@ fn demo_seed_slots(opts: &CollectOptions, tasks: &[String]) -> anyhow::Result<Ha
     let mut out = HashMap::new();
     let mut env: Option<MetaWorld> = None;
     for task in tasks {
-        let spec = EnvSpec { task: task.clone(), camera: opts.camera.clone(), size: 16, crop: 1.0, max_steps: opts.max_steps };
+        let spec = EnvSpec { task: task.clone(), cameras: opts.cameras[..1].to_vec(), size: 16, crop: 1.0, max_steps: opts.max_steps };
         match env.as_mut() {
             Some(e) => e.set_spec(spec)?,
             None => env = Some(MetaWorld::with_env(spec, &opts.python, opts.timeout, opts.sim_env.clone())?),
@@ -278,7 +280,7 @@ fn collect_worker(opts: &CollectOptions, queue: &Mutex<VecDeque<Job>>, stop: &At
         let Some(Job { task, slot, seed_slot }) = queue.lock().unwrap().pop_front() else { break };
         let spec = EnvSpec {
             task: task.clone(),
-            camera: opts.camera.clone(),
+            cameras: opts.cameras.clone(),
             size: opts.frame_size,
             crop: opts.view_crop,
             max_steps: opts.max_steps,
@@ -457,7 +459,7 @@ pub fn bench_collect(
     steps: u32,
     max_processes: usize,
 ) -> anyhow::Result<Vec<CollectBench>> {
-    let spec = EnvSpec { task: "reach-v3".into(), camera: "corner2".into(), size, crop, max_steps: steps };
+    let spec = EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size, crop, max_steps: steps };
     let mut envs: Vec<MetaWorld> =
         (0..max_processes).map(|_| MetaWorld::new(spec.clone(), python, Duration::from_secs(120))).collect::<Result<_, _>>()?;
     let mut out = Vec::new();

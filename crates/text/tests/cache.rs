@@ -20,6 +20,7 @@ fn embeddings_are_cached_per_encoder_and_recomputed_for_another() {
         producer: "t".into(),
         frame_size: 2,
         camera: "c".into(),
+        cameras: vec![],
         tasks: vec!["a".into()],
         action_dims: 0,
         proprio_dims: 0,

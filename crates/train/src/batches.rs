@@ -37,15 +37,17 @@ pub struct Batch {
 /// as its clips were.
 pub struct DemoFrames {
     size: usize,
+    views: usize,
     /// Per token dataset, per source episode: its frames.
     episodes: Vec<Vec<Vec<u8>>>,
 }
 
 impl DemoFrames {
     pub fn load(datasets: &[TokenDataset]) -> Result<Self> {
-        let mut episodes = Vec::new();
+        let (mut episodes, mut views) = (Vec::new(), 1);
         for ds in datasets {
             let demos = crate::encode::source_of(ds).context("p_θ2 with action_model.frame_keypoints reads the demos' frames")?;
+            views = demos.meta.spec.views();
             if demos.meta.spec.frame_size != ds.meta.frame_size {
                 bail!(
                     "{} holds {}-px frames, token dataset {} {}-px",
@@ -58,13 +60,13 @@ impl DemoFrames {
             episodes.push((0..demos.len()).map(|i| Ok(demos.episode(i)?.frames)).collect::<Result<Vec<_>>>()?);
         }
         let size = datasets.first().map_or(0, |d| d.meta.frame_size as usize);
-        Ok(Self { size, episodes })
+        Ok(Self { size, views, episodes })
     }
 
     /// Frame `step` (what the robot saw before action `step`) of the episode
     /// of dataset `dataset` that `record` describes.
     pub fn frame(&self, dataset: usize, record: &TokenEpisode, step: usize) -> Result<Vec<u8>> {
-        let bytes = self.size * self.size * 3;
+        let bytes = self.views * self.size * self.size * 3;
         let frames = self.episodes[dataset].get(record.source_episode as usize).context("a token episode without its source episode")?;
         let frame = frames.get(step * bytes..(step + 1) * bytes).context("a step past its source episode's frames")?;
         Ok(crate::encode::frames_as_encoded(frame, record.shift, self.size).into_owned())
@@ -191,7 +193,7 @@ pub fn make_batch(
         language: instructions.batch(&texts, device)?,
         actions: (horizon > 0).then(|| Tensor::from_slice(&actions).view([b, -1]).to_device(device)),
         proprio: with_proprio.then(|| Tensor::from_slice(&proprio).view([b, proprio_dims as i64]).to_device(device)),
-        frame: frames.map(|f| vpdd_models::frame::frames_to_tensor(&frame, f.size, device)),
+        frame: frames.map(|f| vpdd_models::frame::frames_to_tensor(&frame, f.size, f.views, device)),
     })
 }
 

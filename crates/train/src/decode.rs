@@ -43,7 +43,7 @@ pub fn codes_of_token_episode(vqvae: &TrainedVqVae, dir: &Path, episode: usize) 
 /// Every clip of episode `episode` of the episode dataset `dir`, encoded.
 pub fn codes_of_episode(vqvae: &TrainedVqVae, dir: &Path, episode: usize) -> Result<EpisodeCodes> {
     let d = &vqvae.config.data;
-    let (frame_bytes, f) = ((d.frame_size * d.frame_size * 3) as usize, d.clip_frames as usize);
+    let (frame_bytes, f) = (d.frame_bytes(), d.clip_frames as usize);
     let ds = EpisodeDataset::open(dir)?;
     let ep = ds.episode(episode)?;
     let ends: Vec<usize> = (0..ep.frames.len() / frame_bytes).collect();
@@ -67,13 +67,14 @@ pub struct Reconstruction {
 /// last frame of each clip: the episode as the tokens see it), upscaled `scale`×.
 pub fn save_reconstruction(vqvae: &TrainedVqVae, e: &EpisodeCodes, shown: usize, scale: u32, out: &Path) -> Result<Reconstruction> {
     let d = &vqvae.config.data;
-    let (size, f) = (d.frame_size, d.clip_frames as usize);
-    let frame_bytes = (size * size * 3) as usize;
+    let (size, views, f) = (d.frame_size, d.views(), d.clip_frames as usize);
+    let frame_bytes = d.frame_bytes();
     let decoded = decode_codes(vqvae, &e.codes)?;
     let clip_bytes = f * frame_bytes;
     let n = decoded.len() / clip_bytes;
-    let clip_images = |c: usize| frames_to_images(&decoded[c * clip_bytes..(c + 1) * clip_bytes], size);
-    let original_clip = |c: usize| e.original.as_ref().map(|o| frames_to_images(&clip_ending_at(o, frame_bytes, e.ends[c], f), size));
+    let clip_images = |c: usize| frames_to_images(&decoded[c * clip_bytes..(c + 1) * clip_bytes], size, views);
+    let original_clip =
+        |c: usize| e.original.as_ref().map(|o| frames_to_images(&clip_ending_at(o, frame_bytes, e.ends[c], f), size, views));
     let k = shown.clamp(1, n);
     let rows: Vec<usize> = (0..k).map(|i| if k == 1 { 0 } else { i * (n - 1) / (k - 1) }).collect();
     let mut cells = Vec::new();

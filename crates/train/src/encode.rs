@@ -104,7 +104,7 @@ fn fit_actions(opts: &EncodeOptions, ds: &EpisodeDataset) -> Result<Option<Actio
 /// Codes `[clips, t·h·w]` of every clip of one episode.
 fn encode_episode(vqvae: &TrainedVqVae, frames: &[u8], layout: ClipLayout, batch: usize, bar: &ProgressBar) -> Result<Vec<u16>> {
     let c = &vqvae.config.data;
-    let frame_bytes = (c.frame_size as usize).pow(2) * 3;
+    let frame_bytes = c.frame_bytes();
     let ends: Vec<usize> = layout.clip_ends(frames.len() / frame_bytes).collect();
     let mut codes = Vec::new();
     for chunk in ends.chunks(batch.max(1)) {
@@ -162,7 +162,7 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
     // Proprioception goes with the actions: the state at each step's frame.
     let proprio_dims = if tokenizer.is_some() { ds.meta.spec.proprio_dims } else { 0 };
     let meta = token_meta(opts, vqvae, &ds, layout, tokenizer.as_ref(), proprio_dims)?;
-    let frame_bytes = (data.frame_size as usize).pow(2) * 3;
+    let frame_bytes = data.frame_bytes();
     let total: u64 =
         (0..ds.len()).map(|i| layout.clip_ends(ds.meta.episodes[i].length as usize + 1).count() as u64).sum::<u64>() * (1 + copies);
     let bar = if opts.progress { ProgressBar::new(total) } else { ProgressBar::hidden() };

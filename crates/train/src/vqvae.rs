@@ -61,12 +61,14 @@ pub fn same_architecture(a: &VqVaeConfig, b: &VqVaeConfig) -> bool {
         == (b.codebook_size, b.code_dim, b.hidden, b.res_blocks, b.downsample)
 }
 
-fn batch(datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, size: i64) -> Result<Tensor> {
+/// The clips' frames as the VQ-VAE's input, every view a clip of its own;
+/// `shape` is (view size, views).
+fn batch(datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, shape: (i64, i64)) -> Result<Tensor> {
     let mut bytes = Vec::new();
     for &c in clips {
         bytes.extend(load_clip(datasets, c, frames)?);
     }
-    Ok(vpdd_models::vqvae::clips_to_tensor(&bytes, clips.len() as i64, frames as i64, size))
+    Ok(vpdd_models::vqvae::clips_to_tensor(&bytes, clips.len() as i64, frames as i64, shape.0, shape.1))
 }
 
 /// Mean MSE and the fraction of codes used over (up to 64 of) the held-out clips.
@@ -75,7 +77,7 @@ fn evaluate(
     datasets: &[EpisodeDataset],
     clips: &[ClipRef],
     frames: usize,
-    size: i64,
+    shape: (i64, i64),
     dev: tch::Device,
 ) -> Result<(f64, f64)> {
     let _guard = tch::no_grad_guard();
@@ -86,7 +88,7 @@ fn evaluate(
     let mut sum = 0.0;
     let mut used = vec![false; model.codebook.size() as usize];
     for chunk in picked.chunks(16) {
-        let out = model.forward(&batch(datasets, chunk, frames, size)?.to_device(dev), false)?;
+        let out = model.forward(&batch(datasets, chunk, frames, shape)?.to_device(dev), false)?;
         sum += out.mse.double_value(&[]) * chunk.len() as f64;
         for c in Vec::<i64>::try_from(out.codes.flatten(0, -1))? {
             used[c as usize] = true;
@@ -110,6 +112,7 @@ fn resume_point(opts: &VqVaeTrain, inputs: &serde_json::Value) -> Result<Option<
         if !same_architecture(&meta.vqvae, &c.vqvae)
             || meta.data.frame_size != c.data.frame_size
             || meta.data.clip_frames != c.data.clip_frames
+            || meta.data.views() != c.data.views()
         {
             bail!(
                 "the checkpoint in {} was made with another [vqvae] / frame size config; it cannot be resumed with this one",
@@ -171,7 +174,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
         ds.require_frames(&c.data)?;
     }
     let frames = c.data.clip_frames as usize;
-    let size = c.data.frame_size as i64;
+    let shape = (c.data.frame_size as i64, c.data.views() as i64);
     let (train, held) = split_clips(&datasets, frames, 1, opts.held_out);
     if train.is_empty() {
         bail!("the datasets hold no clip of {frames} frames to train on");
@@ -193,7 +196,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
         t.seed_step(c.seed);
         let idx = Vec::<i64>::try_from(Tensor::randint(train.len() as i64, [b], (Kind::Int64, tch::Device::Cpu)))?;
         let picked: Vec<ClipRef> = idx.iter().map(|&i| train[i as usize]).collect();
-        let x = batch(&datasets, &picked, frames, size)?.to_device(dev);
+        let x = batch(&datasets, &picked, frames, shape)?.to_device(dev);
         let out = model.forward(&x, true)?;
         let applied = t.apply(&out.loss)?;
         let step = t.step;
@@ -209,7 +212,7 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
             held_out_codes_used: None,
         };
         if !held.is_empty() && (step % opts.eval_every == 0 || step == total) {
-            let (mse, used) = evaluate(&mut model, &datasets, &held, frames, size, dev)?;
+            let (mse, used) = evaluate(&mut model, &datasets, &held, frames, shape, dev)?;
             m.held_out_psnr = Some(psnr_of_mse(mse, 1.0));
             m.held_out_codes_used = Some(used);
         }

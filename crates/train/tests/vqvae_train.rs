@@ -29,6 +29,7 @@ fn square_episodes(dir: &Path, episodes: u32, action_dims: u32) {
         producer: "test".into(),
         frame_size: 16,
         camera: "none".into(),
+        cameras: vec![],
         tasks: vec!["square".into()],
         action_dims,
         proprio_dims: 0,
@@ -173,8 +174,8 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
         }
         let decoded = decode_codes(&vq, &ep.video[..l]).unwrap();
         assert_eq!(decoded.len(), 4 * frame_bytes);
-        let x = vpdd_models::vqvae::clips_to_tensor(&decoded, 1, 4, 16);
-        assert_eq!(vpdd_models::vqvae::tensor_to_clips(&x), decoded, "u8 → tensor → u8 is exact");
+        let x = vpdd_models::vqvae::clips_to_tensor(&decoded, 1, 4, 16, 1);
+        assert_eq!(vpdd_models::vqvae::tensor_to_clips(&x, 1), decoded, "u8 → tensor → u8 is exact");
     }
     assert!(tokens.join("actions.json").is_file());
 
@@ -352,4 +353,175 @@ fn every_damaged_vqvae_file_is_a_one_line_error_naming_it() {
     load().unwrap();
     eprintln!("{tried} damaged VQ-VAE files, each a one-line error naming the file");
     std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// Two views a frame (a multi-view dataset as `data.cameras` collects it):
+/// view 0 is the square of [`square_episodes`], view 1 another square moving
+/// the other way, stacked below it; 7-dim RLBench actions (position, Euler
+/// angles in degrees, gripper) within `RLBENCH_BOUNDS`.
+fn two_view_dataset(dir: &Path, episodes: u32) {
+    let spec = DatasetSpec {
+        producer: "test".into(),
+        frame_size: 16,
+        camera: "front".into(),
+        cameras: vec!["front".into(), "side".into()],
+        tasks: vec!["square".into()],
+        action_dims: 7,
+        proprio_dims: 0,
+        settings: serde_json::json!({}),
+    };
+    let mut w = EpisodeWriter::create_or_resume(dir, spec).unwrap();
+    let view_bytes = 16 * 16 * 3;
+    for e in 0..episodes as usize {
+        let steps = 12;
+        let mut frames = vec![30u8; (steps + 1) * 2 * view_bytes];
+        for t in 0..=steps {
+            for (view, (x0, y0), colour) in
+                [(0, ((t + e) % 11, (2 * e + t / 2) % 11), [220, 40, 90]), (1, ((11 - (t + e) % 11), (e + t) % 11), [40, 90, 230])]
+            {
+                for y in y0..y0 + 5 {
+                    for x in x0..x0 + 5 {
+                        let p = (t * 2 + view) * view_bytes + (y * 16 + x) * 3;
+                        frames[p..p + 3].copy_from_slice(&colour);
+                    }
+                }
+            }
+        }
+        let actions: Vec<f32> = (0..steps)
+            .flat_map(|s| {
+                let u = (s + e) as f32 / 20.0;
+                [-0.3 + u, -0.5 + u, 0.6 + u, -170.0 + 30.0 * u, 90.0 * u, 170.0 - 40.0 * u, (s % 2) as f32]
+            })
+            .collect();
+        w.push(Episode {
+            task: "square".into(),
+            instruction: "push the square".into(),
+            slot: e as u32,
+            seed: e as u64,
+            success: true,
+            frames,
+            actions,
+            ..Default::default()
+        })
+        .unwrap();
+    }
+    w.finish().unwrap();
+}
+
+const RLBENCH_BOUNDS: [[f32; 2]; 3] = [[-0.3, 0.7], [-0.5, 0.5], [0.6, 1.6]];
+
+/// Multi-view clips: the VQ-VAE trains on each view as a clip of its own;
+/// a two-view clip's codes are each view's own codes (the same weights read
+/// as a one-view VQ-VAE), their grids stacked along h, and decoding them
+/// gives each view's own decoding stacked as the frames stack the views.
+/// The tokens of such a dataset, with the RLBench action layout, pre-train
+/// p_θ1 and fine-tune p_θ2.
+#[test]
+fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_rlbench_actions() {
+    use vpdd_data::tokens::{clip_ending_at, TokenDataset};
+    use vpdd_models::vqvae::{decode_codes, encode_clips, load_vqvae};
+    use vpdd_train::encode::{encode_dataset, EncodeOptions};
+    tch::manual_seed(3);
+    let data = tmp("mv-data");
+    two_view_dataset(&data, 3);
+    let mut c = vpdd_models::testing::small_diffusion_config();
+    c.data.camera = "front".into();
+    c.data.cameras = vec!["front".into(), "side".into()];
+    c.vqvae.batch_size = 4;
+    c.vqvae.steps = 12;
+    c.actions.layout = vpdd_config::ActionLayout::Rlbench;
+    c.finetune.warmup_steps = 0; // tiny's warm-up is longer than these few steps
+    vpdd_config::Config::from_toml_str(&c.to_toml(), "test").unwrap();
+    assert_eq!(c.token_grid(), [2, 16, 8], "two 8×8 view grids stacked along h");
+    let ckpt = tmp("mv-ckpt");
+    let train = VqVaeTrain {
+        datasets: vec![data.clone()],
+        out: ckpt.clone(),
+        config: c.clone(),
+        resume: false,
+        held_out: 0.0,
+        eval_every: 6,
+        checkpoint_every: 6,
+        progress: false,
+    };
+    train_vqvae(&train).unwrap();
+    let two = load_vqvae(&ckpt, tch::Device::Cpu).unwrap();
+    let mut one = load_vqvae(&ckpt, tch::Device::Cpu).unwrap();
+    one.config.data.cameras.clear();
+
+    let frames = vpdd_data::EpisodeDataset::open(&data).unwrap().episode(1).unwrap().frames;
+    let (view_bytes, frame_bytes) = (16 * 16 * 3, 2 * 16 * 16 * 3);
+    let clip = clip_ending_at(&frames, frame_bytes, 7, 4);
+    let view = |v: usize| -> Vec<u8> { clip.chunks(frame_bytes).flat_map(|f| f[v * view_bytes..(v + 1) * view_bytes].to_vec()).collect() };
+    let (codes0, codes1) = (encode_clips(&one, &view(0)).unwrap(), encode_clips(&one, &view(1)).unwrap());
+    assert_ne!(codes0, codes1, "the views differ");
+    let stacked: Vec<u16> = (0..2).flat_map(|t| [&codes0[t * 64..(t + 1) * 64], &codes1[t * 64..(t + 1) * 64]].concat()).collect();
+    let codes = encode_clips(&two, &clip).unwrap();
+    assert_eq!(codes, stacked, "per time step: view 0's 8×8 codes, then view 1's");
+    let (decoded0, decoded1) = (decode_codes(&one, &codes0).unwrap(), decode_codes(&one, &codes1).unwrap());
+    let restacked: Vec<u8> = (0..4)
+        .flat_map(|f| [&decoded0[f * view_bytes..(f + 1) * view_bytes], &decoded1[f * view_bytes..(f + 1) * view_bytes]].concat())
+        .collect();
+    assert_eq!(decode_codes(&two, &codes).unwrap(), restacked, "each frame: view 0's decoding above view 1's");
+    // RLBench's layout from a saved tokenizer, the tokens on the stacked grid.
+    let tokenizer = tmp("mv-tokenizer");
+    std::fs::create_dir_all(&tokenizer).unwrap();
+    let rlbench = vpdd_data::ActionTokenizer::rlbench(RLBENCH_BOUNDS);
+    rlbench.save(&tokenizer.join("actions.json")).unwrap();
+    let tokens = tmp("mv-tokens");
+    let opts = EncodeOptions {
+        source: data.clone(),
+        out: tokens.clone(),
+        stride: 1,
+        pad_start: true,
+        batch: 8,
+        actions: c.actions.clone(),
+        action_tokenizer: Some(tokenizer.join("actions.json")),
+        shift_augment: None,
+        progress: false,
+    };
+    let e = encode_dataset(&EncodeOptions { out: tmp("mv-refused"), ..opts.clone() }, &one).unwrap_err();
+    assert!(format!("{e:#}").contains("2 view(s)"), "a one-view VQ-VAE refuses two-view frames: {e:#}");
+    encode_dataset(&opts, &two).unwrap();
+    let ds = TokenDataset::open(&tokens).unwrap();
+    assert_eq!((ds.meta.grid, ds.meta.tokens_per_clip(), ds.meta.action_dims, ds.meta.action_bins), ([2, 16, 8], 256, 7, 360));
+    let ep = ds.episode(1).unwrap();
+    assert_eq!(ep.video[7 * 256..8 * 256], codes[..], "the stored clip is the two-view clip's codes");
+    let actions = vpdd_data::EpisodeDataset::open(&data).unwrap().actions(1).unwrap();
+    assert_eq!(ep.actions[..7], rlbench.encode(&actions[..7]).unwrap()[..], "RLBench bins of the first action");
+
+    let dim = 8;
+    let table = [("push the square".to_string(), (0..dim).map(|j| (j as f32).sin()).collect())].into_iter().collect();
+    let instructions = vpdd_text::Instructions { encoder: "test-encoder".into(), dim, table };
+    let pre = tmp("mv-pre");
+    c.pretrain.steps = 3;
+    let popts = vpdd_train::pretrain::PretrainOptions {
+        tokens: vec![tokens.clone()],
+        out: pre.clone(),
+        config: c.clone(),
+        instructions: instructions.clone(),
+        resume: false,
+        progress: false,
+    };
+    vpdd_train::pretrain::pretrain(&popts, &two).unwrap();
+    let fine = tmp("mv-fine");
+    c.finetune.steps = 3;
+    let fopts = vpdd_train::finetune::FinetuneOptions {
+        tokens: vec![tokens.clone()],
+        video_model: pre.clone(),
+        out: fine.clone(),
+        config: c.clone(),
+        instructions,
+        resume: false,
+        progress: false,
+    };
+    vpdd_train::finetune::finetune(&fopts).unwrap();
+    let losses: Vec<f64> = read_metrics(&fine).iter().map(|m| m["loss"].as_f64().unwrap()).collect();
+    assert!(losses.len() == 3 && losses.iter().all(|l| l.is_finite()), "{losses:?}");
+    let (_vs, _model, saved, _) =
+        vpdd_models::gpt2::load_action_model(&fine, &c, c.video_model.width as i64, tch::Device::Cpu, true).unwrap();
+    assert_eq!(saved.dims.len(), 7, "p_θ2 keeps the RLBench tokenizer");
+    for d in [data, ckpt, tokenizer, tokens, pre, fine] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
 }

@@ -5,6 +5,7 @@ fn spec() -> DatasetSpec {
         producer: "test".into(),
         frame_size: 4,
         camera: "corner2".into(),
+        cameras: vec![],
         tasks: vec!["a".into(), "b".into()],
         action_dims: 2,
         proprio_dims: 3,

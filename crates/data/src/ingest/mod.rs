@@ -171,6 +171,7 @@ fn dataset_spec(opts: &IngestOptions, root: &Path, videos: &[PathBuf], captions_
         producer: PRODUCER.into(),
         frame_size: opts.frame_size,
         camera: "video".into(),
+        cameras: vec![],
         tasks: vec![TASK.into()],
         action_dims: 0,
         proprio_dims: 0,
