@@ -138,6 +138,13 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     assert!(table.contains("| task | coordinate |") || table.contains("no split to show"), "{table}");
     let (code, _, why) = vpdd(&["eval", "placements", &format!("{o}/report.md")]);
     assert!(code != 0 && why.contains("not an evaluation report") && !why.contains("panicked"), "{why}");
+    // A config of two views does not run a policy whose VQ-VAE saw one.
+    let (code, _, why) = vpdd(&[
+        "eval", "metaworld", "--config", "micro", "--set", r#"data.cameras=["corner2", "corner"]"#,
+        "--vqvae", &format!("{o}/vqvae"), "--pretrained", &format!("{o}/pretrain"), "--finetuned", &format!("{o}/finetune"),
+        "--out", &format!("{o}/eval-views"),
+    ]);
+    assert!(code != 0 && why.contains("data.cameras") && why.contains("corner2 + corner") && !why.contains("panicked"), "{why}");
     // Opened in headless Chromium: every picture and video loads, nothing runs off the window.
     assert!(err.contains("report opened in Chromium at 1200 px") && err.contains("2 videos, no errors"), "{err}");
 

@@ -45,6 +45,15 @@ impl Policy {
     /// (fine-tuning folder), EMA weights, checked to belong together.
     pub fn load(config: &Config, vqvae: TrainedVqVae, pretrain: &Path, finetune: &Path, instructions: Instructions) -> Result<Self> {
         let dev = vqvae.vs.device();
+        ensure!(
+            vqvae.config.data.views() == config.data.views() && vqvae.config.data.frame_size == config.data.frame_size,
+            "the VQ-VAE in {} was trained on {}-px frames of {}, this config's are {}-px of {} (data.frame_size, data.cameras)",
+            vqvae.weights.display(),
+            vqvae.config.data.frame_size,
+            vqvae.config.data.cameras().join(" + "),
+            config.data.frame_size,
+            config.data.cameras().join(" + ")
+        );
         let (video_vs, video, video_inputs) = vpdd_models::perceiver::load_video_model(pretrain, config, dev, true)?;
         ensure!(
             video_inputs["vqvae"] == serde_json::json!(vqvae.hash),
