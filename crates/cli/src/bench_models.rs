@@ -146,7 +146,7 @@ fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64,
         proprio: (proprio_dims > 0).then(|| Tensor::randn([batch, proprio_dims], (Kind::Float, dev))),
         frame: action.takes_frames().then(|| {
             let s = config.data.frame_size as i64;
-            Tensor::rand([batch, 3, s, s], (Kind::Float, dev))
+            Tensor::rand([batch, 3, config.data.views() as i64 * s, s], (Kind::Float, dev))
         }),
     };
     let k: Vec<usize> = (0..batch as usize).map(|i| 1 + (i * 37) % d.timesteps()).collect();

@@ -62,6 +62,11 @@ impl CollectArgs {
         opts.demos_per_task = self.demos.unwrap_or(opts.demos_per_task);
         opts.frame_size = self.size.unwrap_or(opts.frame_size);
         if let Some(camera) = self.camera {
+            anyhow::ensure!(
+                opts.cameras.len() == 1,
+                "--camera replaces the config's one camera, and this config has {} (data.cameras); edit data.cameras instead",
+                opts.cameras.len()
+            );
             opts.cameras = vec![camera];
         }
         opts.noise = self.noise.unwrap_or(opts.noise);

@@ -57,10 +57,11 @@ impl ServeArgs {
         let server = vpdd_serve::spawn(move || policy.load(&texts), &self.batching.options(self.listen))?;
         let s = server.spec();
         eprintln!(
-            "vpdd serve: listening on http://{} (GET /health, POST /act): {}×{} frames, {} per clip, {} reverse steps, tasks {}",
+            "vpdd serve: listening on http://{} (GET /health, POST /act): {}×{} frames of {}, {} per clip, {} reverse steps, tasks {}",
             server.addr(),
             s.frame_size,
             s.frame_size,
+            s.cameras.join(" + "),
             s.clip_frames,
             s.steps,
             s.tasks.keys().cloned().collect::<Vec<_>>().join(", ")

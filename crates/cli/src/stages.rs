@@ -314,6 +314,7 @@ impl PredictArgs {
         let ep = ds.episode(self.episode)?;
         let instruction = self.instruction.clone().unwrap_or_else(|| ep.record.instruction.clone());
         let policy = self.policy.load(&[&instruction])?;
+        ds.require_frames(&policy.config.data)?;
         let path = self.out.with_extension("gif");
         vpdd_policy::predict::save_prediction_gif(&policy, &ep.frames, self.step, &instruction, &path)?;
         let c = &policy.config;

@@ -140,9 +140,20 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     assert!(code != 0 && why.contains("not an evaluation report") && !why.contains("panicked"), "{why}");
     // A config of two views does not run a policy whose VQ-VAE saw one.
     let (code, _, why) = vpdd(&[
-        "eval", "metaworld", "--config", "micro", "--set", r#"data.cameras=["corner2", "corner"]"#,
-        "--vqvae", &format!("{o}/vqvae"), "--pretrained", &format!("{o}/pretrain"), "--finetuned", &format!("{o}/finetune"),
-        "--out", &format!("{o}/eval-views"),
+        "eval",
+        "metaworld",
+        "--config",
+        "micro",
+        "--set",
+        r#"data.cameras=["corner2", "corner"]"#,
+        "--vqvae",
+        &format!("{o}/vqvae"),
+        "--pretrained",
+        &format!("{o}/pretrain"),
+        "--finetuned",
+        &format!("{o}/finetune"),
+        "--out",
+        &format!("{o}/eval-views"),
     ]);
     assert!(code != 0 && why.contains("data.cameras") && why.contains("corner2 + corner") && !why.contains("panicked"), "{why}");
     // Opened in headless Chromium: every picture and video loads, nothing runs off the window.

@@ -5,7 +5,8 @@
 //!   dims and bounds, one record per episode (task, instruction, seed,
 //!   success, length, shard, offset), and `complete`;
 //! - `shard-NNNNN.safetensors`: whole episodes back to back, `frames` u8
-//!   `[steps + episodes, size, size, 3]`, `actions` f32 `[steps, dims]` and,
+//!   `[steps + episodes, views · size, size, 3]` (a multi-view frame is
+//!   its views stacked top to bottom), `actions` f32 `[steps, dims]` and,
 //!   for datasets with proprioception, `proprio` f32 `[steps + episodes, P]`
 //!   (the robot's own state at each frame).
 //!
@@ -111,10 +112,20 @@ impl EpisodeDataset {
         if s.frame_size != data.frame_size {
             return Err(invalid(&self.dir, format!("has {0}×{0} frames, config data.frame_size is {1}", s.frame_size, data.frame_size)));
         }
-        if s.views() != data.views() as usize {
+        // Simulator data names the cameras it rendered; other producers (videos,
+        // LeRobot) name their own, so only their count can be checked.
+        let same_views =
+            if s.producer.starts_with("vpdd collect") { s.cameras() == data.cameras() } else { s.views() == data.views() as usize };
+        if !same_views {
             return Err(invalid(
                 &self.dir,
-                format!("has {} view(s) a frame ({}), config data.cameras gives {}", s.views(), s.cameras().join(", "), data.views()),
+                format!(
+                    "has {} view(s) a frame ({}), the config's data.cameras gives {} ({})",
+                    s.views(),
+                    s.cameras().join(" + "),
+                    data.views(),
+                    data.cameras().join(" + ")
+                ),
             ));
         }
         match s.view_crop() {
@@ -165,7 +176,7 @@ pub struct Episode {
     pub slot: u32,
     pub seed: u64,
     pub success: bool,
-    /// `(length + 1) × size × size × 3`.
+    /// `(length + 1) × (views · size) × size × 3`.
     pub frames: Vec<u8>,
     /// `length × dims`.
     pub actions: Vec<f32>,
@@ -383,7 +394,7 @@ pub struct EpisodeDataset {
 /// One episode, borrowed from its mapped shard.
 pub struct EpisodeView<'a> {
     pub record: &'a EpisodeRecord,
-    /// `(length + 1) × size × size × 3`.
+    /// `(length + 1) × (views · size) × size × 3`.
     pub frames: Vec<u8>,
     /// `length × dims`.
     pub actions: Vec<f32>,
@@ -470,7 +481,7 @@ impl EpisodeDataset {
         self.meta.episodes.get(index).ok_or_else(|| invalid(&self.dir, format!("no episode {index} (it has {})", self.len())))
     }
 
-    /// Frames `start..start + count` of episode `index`, `count × size × size × 3`
+    /// Frames `start..start + count` of episode `index`, `count × (views · size) × size × 3`
     /// u8, copied from the mapped shard without reading the rest of the episode.
     pub fn frames(&self, index: usize, start: usize, count: usize) -> Result<Vec<u8>, DatasetError> {
         let record = self.record(index)?;

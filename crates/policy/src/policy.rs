@@ -46,7 +46,7 @@ impl Policy {
     pub fn load(config: &Config, vqvae: TrainedVqVae, pretrain: &Path, finetune: &Path, instructions: Instructions) -> Result<Self> {
         let dev = vqvae.vs.device();
         ensure!(
-            vqvae.config.data.views() == config.data.views() && vqvae.config.data.frame_size == config.data.frame_size,
+            vqvae.config.data.cameras() == config.data.cameras() && vqvae.config.data.frame_size == config.data.frame_size,
             "the VQ-VAE in {} was trained on {}-px frames of {}, this config's are {}-px of {} (data.frame_size, data.cameras)",
             vqvae.weights.display(),
             vqvae.config.data.frame_size,
@@ -123,7 +123,7 @@ impl Policy {
         self.action.proprio_dims() as usize
     }
 
-    /// One decision per history clip (`F × S × S × 3` u8 each), in one
+    /// One decision per history clip (`F × (views · S) × S × 3` u8 each), in one
     /// batched reverse process. `proprio` holds the robot's state at each
     /// history's last frame (ignored, and may be empty, for a policy that
     /// takes none).

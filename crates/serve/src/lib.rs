@@ -7,8 +7,9 @@
 //!   "instructions": […], "requests", "errors", "batches", "largest_batch"}`.
 //! - `POST /act` with `{"instruction": "…", "frames": ["<base64>", …],
 //!   "proprio": [x, y, z, gripper]}`: up to `clip_frames` frames, oldest
-//!   first, each `frame_size² × 3` raw RGB bytes (row-major, top row first),
-//!   base64; fewer frames are zero-filled in front as at an episode's start.
+//!   first, each `frame_size² × 3` raw RGB bytes (row-major, top row first;
+//!   with several `cameras`, their views stacked top to bottom, so
+//!   `views · frame_size² × 3`), base64; fewer frames are zero-filled in front as at an episode's start.
 //!   `proprio` only for a policy that takes it. Answer: `{"action": […],
 //!   "plan": [[…], …], "batch": n, "latency_ms": {"queue", "policy", "total"}}`:
 //!   the action to execute now, the H planned ones (a client executes

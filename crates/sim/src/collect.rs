@@ -107,7 +107,7 @@ impl CollectOptions {
         Ok(DatasetSpec {
             producer: "vpdd collect metaworld".into(),
             frame_size: self.frame_size,
-            camera: self.cameras[0].clone(),
+            camera: self.cameras.first().ok_or_else(|| anyhow::anyhow!("no camera to collect from"))?.clone(),
             cameras: if self.cameras.len() > 1 { self.cameras.clone() } else { vec![] },
             tasks: tasks::expand(&self.tasks).map_err(anyhow::Error::msg)?,
             action_dims: if self.actionless { 0 } else { 4 },

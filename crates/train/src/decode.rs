@@ -2,7 +2,7 @@
 //! shown beside the original frames where they are known (a reconstruction
 //! check), as a PNG strip and a GIF.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 use vpdd_data::tokens::{clip_ending_at, TokenDataset};
 use vpdd_data::visual::{frames_to_images, grid, save_gif, save_png, upscale};
@@ -45,6 +45,7 @@ pub fn codes_of_episode(vqvae: &TrainedVqVae, dir: &Path, episode: usize) -> Res
     let d = &vqvae.config.data;
     let (frame_bytes, f) = (d.frame_bytes(), d.clip_frames as usize);
     let ds = EpisodeDataset::open(dir)?;
+    ds.require_frames(d).with_context(|| format!("the VQ-VAE in {} was trained on other frames", vqvae.weights.display()))?;
     let ep = ds.episode(episode)?;
     let ends: Vec<usize> = (0..ep.frames.len() / frame_bytes).collect();
     let clips: Vec<u8> = ends.iter().flat_map(|&e| clip_ending_at(&ep.frames, frame_bytes, e, f)).collect();

@@ -34,10 +34,15 @@ pub fn vqvae_inputs(config: &Config, datasets: &[PathBuf], held_out: f64) -> Res
     let hashes = datasets.iter().map(|d| crate::encode::source_hash(d)).collect::<Result<Vec<_>>>()?;
     let mut vqvae = serde_json::to_value(&config.vqvae)?;
     vqvae.as_object_mut().map(|o| o.remove("steps"));
-    Ok(serde_json::json!({
+    let mut inputs = serde_json::json!({
         "datasets": hashes, "vqvae": vqvae, "frame_size": config.data.frame_size, "clip_frames": config.data.clip_frames,
         "held_out": held_out, "seed": config.seed, "precision": config.precision,
-    }))
+    });
+    // Named only for several views, so that one-view checkpoints keep their inputs.
+    if config.data.views() > 1 {
+        inputs["cameras"] = serde_json::json!(config.data.cameras());
+    }
+    Ok(inputs)
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -115,7 +120,7 @@ fn resume_point(opts: &VqVaeTrain, inputs: &serde_json::Value) -> Result<Option<
             || meta.data.views() != c.data.views()
         {
             bail!(
-                "the checkpoint in {} was made with another [vqvae] / frame size config; it cannot be resumed with this one",
+                "the checkpoint in {} was made with another [vqvae] / frame size / clip length / data.cameras config; it cannot be resumed with this one",
                 opts.out.display()
             );
         }

@@ -463,6 +463,10 @@ fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_r
         .flat_map(|f| [&decoded0[f * view_bytes..(f + 1) * view_bytes], &decoded1[f * view_bytes..(f + 1) * view_bytes]].concat())
         .collect();
     assert_eq!(decode_codes(&two, &codes).unwrap(), restacked, "each frame: view 0's decoding above view 1's");
+    let other = encode_clips(&two, &clip_ending_at(&frames, frame_bytes, 3, 4)).unwrap();
+    let both = [codes.clone(), other.clone()].concat();
+    let one_by_one = [decode_codes(&two, &codes).unwrap(), decode_codes(&two, &other).unwrap()].concat();
+    assert_eq!(decode_codes(&two, &both).unwrap(), one_by_one, "clips decoded together keep their order and views");
     // RLBench's layout from a saved tokenizer, the tokens on the stacked grid.
     let tokenizer = tmp("mv-tokenizer");
     std::fs::create_dir_all(&tokenizer).unwrap();
@@ -489,6 +493,9 @@ fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_r
     assert_eq!(ep.video[7 * 256..8 * 256], codes[..], "the stored clip is the two-view clip's codes");
     let actions = vpdd_data::EpisodeDataset::open(&data).unwrap().actions(1).unwrap();
     assert_eq!(ep.actions[..7], rlbench.encode(&actions[..7]).unwrap()[..], "RLBench bins of the first action");
+    // p_θ2's current frame (frame keypoints) is the whole stacked frame.
+    let demo_frames = vpdd_train::batches::DemoFrames::load(std::slice::from_ref(&ds)).unwrap();
+    assert_eq!(demo_frames.frame(0, &ds.meta.episodes[1], 5).unwrap(), frames[5 * frame_bytes..6 * frame_bytes]);
 
     let dim = 8;
     let table = [("push the square".to_string(), (0..dim).map(|j| (j as f32).sin()).collect())].into_iter().collect();

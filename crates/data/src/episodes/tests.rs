@@ -236,3 +236,34 @@ fn every_damaged_dataset_file_is_a_one_line_error_naming_it() {
     eprintln!("{tried} damaged dataset files, each a one-line error naming the file");
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// A two-view dataset stores frames of both views stacked (twice the bytes
+/// a step), reads them back whole, and is refused by a config of another
+/// camera list: by name for simulator data, by count for other producers.
+#[test]
+fn two_view_frames_round_trip_and_other_cameras_are_refused() {
+    let dir = tmp("views");
+    let two = DatasetSpec { producer: "vpdd collect metaworld".into(), cameras: vec!["corner2".into(), "corner".into()], ..spec() };
+    let mut w = EpisodeWriter::create_or_resume(&dir, two).unwrap();
+    let mut e = episode("a", 0, 3);
+    let one_view = e.frames.clone();
+    assert!(w.push(e.clone()).is_err(), "one view's bytes are not a two-view episode");
+    e.frames = one_view.chunks(4 * 4 * 3).flat_map(|f| [f, f].concat()).collect();
+    w.push(e.clone()).unwrap();
+    w.finish().unwrap();
+    let ds = EpisodeDataset::open(&dir).unwrap();
+    assert_eq!((ds.meta.spec.views(), ds.meta.spec.frame_bytes()), (2, 2 * 4 * 4 * 3));
+    assert_eq!(ds.episode(0).unwrap().frames, e.frames);
+    assert_eq!(ds.frames(0, 2, 1).unwrap(), e.frames[2 * 96..3 * 96]);
+    let mut data = vpdd_config::Config::preset("tiny").unwrap().data;
+    data.frame_size = 4;
+    data.view_crop = 1.0;
+    data.cameras = vec!["corner2".into(), "corner".into()];
+    ds.require_frames(&data).unwrap();
+    data.cameras = vec!["corner2".into(), "topview".into()];
+    let e = ds.require_frames(&data).unwrap_err().to_string();
+    assert!(e.contains("corner2 + corner") && e.contains("corner2 + topview"), "{e}");
+    data.cameras.clear();
+    assert!(ds.require_frames(&data).unwrap_err().to_string().contains("1 (corner2)"));
+    std::fs::remove_dir_all(dir).unwrap();
+}
