@@ -3,7 +3,10 @@
 Protocol (one request at a time):
   request : one JSON object on one line of stdin, e.g.
             {"cmd": "make", "task": "reach-v3", "camera": "corner2", "size": 64, "crop": 0.54, "max_steps": 200}
-            ("cameras": ["corner2", "corner"] instead of "camera": one view per camera)
+            ("cameras": ["corner2", "corner"] instead of "camera": one view per camera;
+             "shift": {"camera_degrees": 15} orbits every camera about the table's
+             vertical axis, "shift": {"texture": true} gives the table the
+             scene's metal wall texture: the paper's visual shifts)
             {"cmd": "reset", "seed": 3}
             {"cmd": "step", "action": [0.1, 0.0, -0.2, 1.0]}
             {"cmd": "step", "expert": true, "noise": 0.2}   (reply adds "expert_action", before the noise)
@@ -106,12 +109,48 @@ class Server:
         model.vis.quality.shadowsize = 0
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.render_size)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.render_size)
+        self.apply_shift(model, req.get("shift") or {})
         self.renderer = mujoco.Renderer(model, self.render_size, self.render_size)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.rng = np.random.default_rng(int(req.get("seed", 0)))
         self.obs = None
         return {"ok": True, "task": task, "cameras": self.cameras, "size": self.size, "max_steps": self.env.max_path_length}
+
+    # The table's centre in Meta-World's scenes: cameras orbit the vertical axis through it.
+    PIVOT = (0.0, 0.6, 0.0)
+
+    def apply_shift(self, model, shift):
+        """Evaluation under a visual shift (the paper's shifted camera and
+        table texture): edits the model before the renderer is made, so that
+        every frame, the first included, shows it. The task's physics is
+        untouched."""
+        import mujoco
+        import numpy as np
+
+        unknown = set(shift) - {"camera_degrees", "texture"}
+        if unknown:
+            raise ValueError(f"unknown shift {sorted(unknown)}; a shift has camera_degrees and/or texture")
+        degrees = float(shift.get("camera_degrees", 0.0))
+        if not -90.0 <= degrees <= 90.0:
+            raise ValueError(f"camera_degrees must be in [-90, 90], got {degrees}")
+        if degrees:
+            a = np.radians(degrees)
+            rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+            yaw = np.array([np.cos(a / 2), 0.0, 0.0, np.sin(a / 2)])
+            pivot = np.array(self.PIVOT)
+            for camera in self.cameras:
+                c = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+                model.cam_pos[c] = rot @ (model.cam_pos[c] - pivot) + pivot
+                q = np.zeros(4)
+                mujoco.mju_mulQuat(q, yaw, model.cam_quat[c].copy())
+                model.cam_quat[c] = q
+        if shift.get("texture"):
+            table = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "table_wood")
+            metal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "T_wallmetal")
+            if table < 0 or metal < 0:
+                raise ValueError("this scene has no table_wood material or T_wallmetal texture to swap")
+            model.mat_texid[table] = np.where(model.mat_texid[table] >= 0, metal, -1)
 
     def view(self, camera):
         self.renderer.update_scene(self.env.data, camera=camera)

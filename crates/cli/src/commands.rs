@@ -123,6 +123,11 @@ pub enum Command {
         #[command(subcommand)]
         what: EvalCommand,
     },
+    /// The paper's baselines on the same tokens, demos and evaluation loop (Video-MTDT).
+    Baseline {
+        #[command(subcommand)]
+        what: crate::baseline::BaselineCommand,
+    },
     /// Predict the future clip from a history clip and an instruction, as a GIF beside the real one.
     Predict(crate::stages::PredictArgs),
     /// Serve a trained policy over HTTP + JSON (GET /health, POST /act), batching concurrent requests.
@@ -267,6 +272,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval { what: EvalCommand::Offline(args) } => args.run(),
         Command::Eval { what: EvalCommand::Placements(args) } => args.run(),
         Command::Predict(args) => args.run(),
+        Command::Baseline { what } => what.run(),
         Command::Embed(args) => args.run(),
         Command::Serve(args) => args.run(),
     }

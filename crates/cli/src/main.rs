@@ -1,5 +1,6 @@
 //! `vpdd`: the command line. It parses, then calls the pipeline's crates.
 
+mod baseline;
 mod bench;
 mod bench_models;
 mod bench_text;

@@ -42,9 +42,9 @@ impl TrainingArgs {
 #[derive(Args, Debug)]
 pub struct StageArgs {
     #[command(flatten)]
-    training: TrainingArgs,
+    pub(crate) training: TrainingArgs,
     #[command(flatten)]
-    encoder: EncoderArgs,
+    pub(crate) encoder: EncoderArgs,
     /// Labelled demos per task to train on: the first N of each task's (default: the stage's
     /// `demos_per_task` in the config, else all). Actionless clips are all used.
     #[arg(long)]
@@ -53,7 +53,7 @@ pub struct StageArgs {
 
 impl StageArgs {
     /// The config with --steps and --demos-per-task applied to the stage `pick` selects.
-    fn config(&self, pick: fn(&mut Config) -> &mut vpdd_config::TrainConfig) -> Result<Config> {
+    pub(crate) fn config(&self, pick: fn(&mut Config) -> &mut vpdd_config::TrainConfig) -> Result<Config> {
         let mut config = self.training.config(|c| &mut pick(c).steps)?;
         if let Some(n) = self.demos_per_task {
             anyhow::ensure!(n >= 1, "--demos-per-task must be at least 1");
@@ -120,10 +120,19 @@ impl FinetuneArgs {
 }
 
 /// Runs a training stage and says how long it took and where its weights are.
-fn timed(network: &str, steps: u64, out: &Path, train: impl FnOnce() -> Result<()>) -> Result<()> {
+pub(crate) fn timed(network: &str, steps: u64, out: &Path, train: impl FnOnce() -> Result<()>) -> Result<()> {
     let start = std::time::Instant::now();
     train()?;
     println!("{network} trained to step {steps} in {:.0} s → {}", start.elapsed().as_secs_f64(), out.display());
+    Ok(())
+}
+
+/// `--execute`: planned actions executed per decision, at most the horizon.
+pub(crate) fn set_execute(config: &mut Config, execute: Option<u32>) -> Result<()> {
+    if let Some(n) = execute {
+        anyhow::ensure!((1..=config.actions.horizon).contains(&n), "--execute must be in 1..={} (actions.horizon)", config.actions.horizon);
+        config.eval.execute = n;
+    }
     Ok(())
 }
 
@@ -169,14 +178,7 @@ impl PolicyArgs {
                 other => anyhow::bail!("--decoding is `sample` or `argmax`, not `{other}`"),
             };
         }
-        if let Some(n) = self.execute {
-            anyhow::ensure!(
-                (1..=config.actions.horizon).contains(&n),
-                "--execute must be in 1..={} (actions.horizon)",
-                config.actions.horizon
-            );
-            config.eval.execute = n;
-        }
+        set_execute(&mut config, self.execute)?;
         let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
         let instructions = instructions_of(&self.encoder.load()?, &[], instructions)?;
         let mut p = Policy::load(&config, vqvae, &self.pretrained, &self.finetuned, instructions)?;
@@ -230,6 +232,14 @@ pub struct EpisodeArgs {
     out: PathBuf,
     #[arg(long, default_value_t = 120)]
     timeout: u64,
+    /// Render every episode under a visual shift (the paper's generalization tests): `camera`
+    /// orbits the cameras by --shift-degrees about the table's vertical axis, `texture` swaps the
+    /// table's wood for the scene's metal.
+    #[arg(long, default_value = "none")]
+    shift: String,
+    /// The camera shift's orbit in degrees.
+    #[arg(long, default_value_t = 15.0, allow_hyphen_values = true)]
+    shift_degrees: f64,
     /// The base seed of the episodes' goals (default: the config's seed + 1 000 003, disjoint from
     /// the demos'). The config's seed itself replays the demos' goals: success there and not on new
     /// goals is a policy that fits its demos and does not generalise.
@@ -239,7 +249,7 @@ pub struct EpisodeArgs {
 
 impl EpisodeArgs {
     /// The tasks to run and their instructions.
-    fn tasks(&self, config: &Config) -> Result<(Vec<String>, Vec<&'static str>)> {
+    pub(crate) fn tasks(&self, config: &Config) -> Result<(Vec<String>, Vec<&'static str>)> {
         let tasks = match &self.tasks {
             Some(t) => vpdd_sim::tasks::expand(&t.split(',').map(str::to_string).collect::<Vec<_>>()).map_err(anyhow::Error::msg)?,
             None => vpdd_sim::tasks::expand(&config.data.tasks).map_err(anyhow::Error::msg)?,
@@ -251,7 +261,7 @@ impl EpisodeArgs {
         Ok((tasks, texts))
     }
 
-    fn run(self, config: &Config, tasks: Vec<String>, actor: &Actor) -> Result<()> {
+    pub(crate) fn run(self, config: &Config, tasks: Vec<String>, actor: &Actor) -> Result<()> {
         let opts = EvalOptions {
             tasks,
             episodes: self.episodes.unwrap_or(config.eval.episodes_per_task),
@@ -263,6 +273,7 @@ impl EpisodeArgs {
             python: vpdd_sim::find_python(),
             timeout: Duration::from_secs(self.timeout),
             progress: true,
+            shift: vpdd_sim::VisualShift::named(&self.shift, self.shift_degrees).map_err(anyhow::Error::msg)?,
         };
         let report = evaluate(actor, &opts)?;
         print!("{}", vpdd_policy::eval::markdown(&report));
@@ -316,13 +327,17 @@ impl PredictArgs {
         let policy = self.policy.load(&[&instruction])?;
         ds.require_frames(&policy.config.data)?;
         let path = self.out.with_extension("gif");
-        vpdd_policy::predict::save_prediction_gif(&policy, &ep.frames, self.step, &instruction, &path)?;
+        let scores = vpdd_policy::predict::save_prediction_gif(&policy, &ep.frames, self.step, &instruction, &path)?;
         let c = &policy.config;
         println!(
             "\"{instruction}\": history ending at step {}, future {} steps later; wrote {} (predicted | real)",
             self.step,
             c.data.future_gap,
             path.display()
+        );
+        println!(
+            "against the real future: predicted {:.2} dB PSNR, SSIM {:.3}; copying the history clip {:.2} dB, SSIM {:.3} (FVD needs many clips: eval offline with eval.i3d)",
+            scores.psnr_predicted, scores.ssim_predicted, scores.psnr_copy_history, scores.ssim_copy_history
         );
         Ok(())
     }
@@ -396,7 +411,7 @@ pub struct FewDemosArgs {
     /// Demos per task, comma-separated (default: the file's).
     #[arg(long, value_delimiter = ',')]
     demos: Option<Vec<u32>>,
-    /// Variants, comma-separated, of none, demos, actionless (default: the file's).
+    /// Variants, comma-separated, of none, demos, actionless, without-human (default: the file's).
     #[arg(long, value_delimiter = ',')]
     variants: Option<Vec<String>>,
     /// Evaluation episodes per task of every cell (default: the file's).
@@ -416,7 +431,7 @@ impl FewDemosArgs {
                 v.iter()
                     .map(|name| {
                         serde_json::from_value::<Variant>(serde_json::json!(name))
-                            .map_err(|_| anyhow::anyhow!("--variants: `{name}` is not one of none, demos, actionless"))
+                            .map_err(|_| anyhow::anyhow!("--variants: `{name}` is not one of none, demos, actionless, without-human"))
                     })
                     .collect::<Result<_>>()?,
             ),

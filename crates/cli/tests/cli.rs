@@ -159,6 +159,26 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     // Opened in headless Chromium: every picture and video loads, nothing runs off the window.
     assert!(err.contains("report opened in Chromium at 1200 px") && err.contains("2 videos, no errors"), "{err}");
 
+    // The Video-MTDT baseline on the run's tokens and VQ-VAE, through the same evaluation loop,
+    // under a visual shift; a VPDD folder is not taken for its weights.
+    let (vq, mtdt) = (format!("{o}/vqvae"), format!("{o}/mtdt"));
+    let train = ["--threads", "1", "baseline", "mtdt", "train", "--config", "micro", "--tokens", &format!("{o}/tokens"), "--vqvae", &vq];
+    let (code, said, why) = vpdd(&[&train[..], &["--out", &mtdt, "--steps", "4"]].concat());
+    assert!(code == 0 && said.contains("Video-MTDT trained to step 4"), "{why}");
+    let eval = ["--threads", "1", "baseline", "mtdt", "eval", "--config", "micro", "--vqvae", &vq, "--episodes", "1", "--max-steps", "4"];
+    let (code, table, why) =
+        vpdd(&[&eval[..], &["--model", &mtdt, "--out", &format!("{o}/mtdt-eval"), "--shift", "camera", "--shift-degrees", "-20"]].concat());
+    assert_eq!(code, 0, "{why}");
+    assert!(table.contains("Video-MTDT (greedy decoding)") && table.contains("orbited -20°"), "{table}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(format!("{o}/mtdt-eval/eval.json")).unwrap()).unwrap();
+    assert_eq!((report["actor"].as_str(), report["mean"]["episodes"].as_u64()), (Some("video-mtdt"), Some(2)), "{report}");
+    assert_eq!(report["shift"]["camera_degrees"], -20.0, "{report}");
+    assert!(std::path::Path::new(&format!("{o}/mtdt-eval/rollout-reach-v3-0.gif")).is_file());
+    let (code, _, why) = vpdd(&[&eval[..], &["--model", &format!("{o}/finetune"), "--out", &format!("{o}/mtdt-bad")]].concat());
+    assert!(code != 0 && why.contains("not Video-MTDT's") && !why.contains("panicked"), "{why}");
+    let (code, _, why) = vpdd(&[&eval[..], &["--model", &mtdt, "--out", &format!("{o}/mtdt-bad"), "--shift", "fog"]].concat());
+    assert!(code != 0 && why.contains("unknown shift `fog`"), "{why}");
+
     // The trained policy served over HTTP: its health names the run's tasks,
     // an answer holds H actions, and a second server on the same address is refused.
     let policy_args = ["--vqvae", &format!("{o}/vqvae"), "--pretrained", &format!("{o}/pretrain"), "--finetuned", &format!("{o}/finetune")]
@@ -427,11 +447,20 @@ fn few_demos_experiment_runs_every_cell_and_skips_them_the_second_time() {
     assert_eq!(code, 0, "{err}");
     assert!(stage_lines(&err, "ok:").is_empty(), "a stage ran again: {err}");
 
+    // The paper's "w/o human", cut to one cell: the robot video without the human clips.
+    let (code, _, err) = vpdd(&[&args[..], &["--variants", "without-human", "--demos", "1"]].concat());
+    assert_eq!(code, 0, "{err}");
+    let ran = stage_lines(&err, "ok:");
+    assert!(!ran.iter().any(|s| s.starts_with("collect") || s == "vqvae"), "the shared data is reused: {err}");
+    let tokens = inputs("without-human-n1", "pretrain")["tokens"].clone();
+    assert_eq!(tokens.as_array().unwrap().len(), 3, "demos + same-task + other-task robot video: {tokens}");
+    assert!(!tokens.to_string().contains("human"), "{tokens}");
+
     // Bad grids are one line naming what is wrong, before anything runs.
     let (code, _, err) = vpdd(&[&args[..], &["--demos", "0"]].concat());
     assert!(code != 0 && err.contains("at least 1"), "{err}");
     let (code, _, err) = vpdd(&[&args[..], &["--variants", "demos,oracle"]].concat());
-    assert!(code != 0 && err.contains("`oracle` is not one of none, demos, actionless"), "{err}");
+    assert!(code != 0 && err.contains("`oracle` is not one of none, demos, actionless, without-human"), "{err}");
     std::fs::write(&spec, "config = \"micro\"\ndemos = [1]\n").unwrap();
     let (code, _, err) = vpdd(&args);
     assert!(code != 0 && err.contains("spec.toml") && err.contains("missing field"), "{err}");

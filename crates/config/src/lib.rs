@@ -407,6 +407,10 @@ pub struct EvalConfig {
     /// paper's receding horizon; up to `actions.horizon`: action chunking).
     #[serde(default = "one_action")]
     pub execute: u32,
+    /// I3D weights (safetensors, from `python/convert_i3d.py`): when given,
+    /// the offline diagnostic also reports FVD of the imagined future clips.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub i3d: Option<std::path::PathBuf>,
 }
 
 fn one_action() -> u32 {

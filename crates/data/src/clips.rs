@@ -79,6 +79,53 @@ pub fn psnr_of_mse(mse: f64, peak: f64) -> f64 {
     }
 }
 
+/// The Gaussian window of SSIM (Wang et al. 2004): 11 taps, σ = 1.5, summing to 1.
+fn ssim_window(taps: usize) -> Vec<f64> {
+    let c = (taps as f64 - 1.0) / 2.0;
+    let w: Vec<f64> = (0..taps).map(|i| (-((i as f64 - c).powi(2)) / (2.0 * 1.5 * 1.5)).exp()).collect();
+    let sum: f64 = w.iter().sum();
+    w.into_iter().map(|v| v / sum).collect()
+}
+
+/// `x` (`h × w`, row-major) filtered by the separable window `k` over the
+/// valid positions only: `(h − t + 1) × (w − t + 1)`.
+fn filter_valid(x: &[f64], h: usize, w: usize, k: &[f64]) -> Vec<f64> {
+    let t = k.len();
+    let (oh, ow) = (h + 1 - t, w + 1 - t);
+    let rows: Vec<f64> =
+        (0..h).flat_map(|r| (0..ow).map(move |c| (r, c))).map(|(r, c)| (0..t).map(|i| k[i] * x[r * w + c + i]).sum()).collect();
+    (0..oh).flat_map(|r| (0..ow).map(move |c| (r, c))).map(|(r, c)| (0..t).map(|i| k[i] * rows[(r + i) * ow + c]).sum()).collect()
+}
+
+/// Mean SSIM (Wang et al. 2004: 11-tap Gaussian window of σ 1.5, K₁ 0.01,
+/// K₂ 0.03, 255 peak, valid positions, each RGB channel) of two u8 clips of
+/// equal length whose images are `size × size × 3` back to back (a
+/// multi-view frame is its views' images in turn, so no window straddles
+/// two views). 1 when equal.
+pub fn ssim(a: &[u8], b: &[u8], size: usize) -> f64 {
+    assert_eq!(a.len(), b.len(), "clips of equal size");
+    let image = size * size * 3;
+    assert!(size >= 1 && a.len() % image == 0, "whole {size}×{size}×3 images");
+    let k = ssim_window(size.min(11));
+    let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
+    let (mut total, mut n) = (0.0, 0usize);
+    for (ia, ib) in a.chunks_exact(image).zip(b.chunks_exact(image)) {
+        for ch in 0..3 {
+            let x: Vec<f64> = ia.iter().skip(ch).step_by(3).map(|&v| v as f64).collect();
+            let y: Vec<f64> = ib.iter().skip(ch).step_by(3).map(|&v| v as f64).collect();
+            let prod = |p: &[f64], q: &[f64]| p.iter().zip(q).map(|(u, v)| u * v).collect::<Vec<f64>>();
+            let f = |z: &[f64]| filter_valid(z, size, size, &k);
+            let (mx, my, xx, yy, xy) = (f(&x), f(&y), f(&prod(&x, &x)), f(&prod(&y, &y)), f(&prod(&x, &y)));
+            for i in 0..mx.len() {
+                let (vx, vy, cxy) = (xx[i] - mx[i] * mx[i], yy[i] - my[i] * my[i], xy[i] - mx[i] * my[i]);
+                total += (2.0 * mx[i] * my[i] + c1) * (2.0 * cxy + c2) / ((mx[i] * mx[i] + my[i] * my[i] + c1) * (vx + vy + c2));
+                n += 1;
+            }
+        }
+    }
+    total / n.max(1) as f64
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -93,6 +140,71 @@ mod tests {
         // On a unit range (the VQ-VAE's clips in [-0.5, 0.5]): 10·log10(1/mse).
         assert!((psnr_of_mse(0.01, 1.0) - 20.0).abs() < 1e-9);
         assert_eq!(psnr_of_mse(0.0, 1.0), 99.0);
+    }
+
+    /// SSIM of one channel straight from its definition: every 11×11 window,
+    /// its weighted means, variances and covariance summed term by term.
+    fn ssim_direct(x: &[f64], y: &[f64], size: usize) -> f64 {
+        let t = size.min(11);
+        let k = ssim_window(t);
+        let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
+        let mut total = 0.0;
+        for r in 0..=size - t {
+            for c in 0..=size - t {
+                let (mut mx, mut my, mut xx, mut yy, mut xy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+                for i in 0..t {
+                    for j in 0..t {
+                        let (w, u, v) = (k[i] * k[j], x[(r + i) * size + c + j], y[(r + i) * size + c + j]);
+                        mx += w * u;
+                        my += w * v;
+                        xx += w * u * u;
+                        yy += w * v * v;
+                        xy += w * u * v;
+                    }
+                }
+                let (vx, vy, cxy) = (xx - mx * mx, yy - my * my, xy - mx * my);
+                total += (2.0 * mx * my + c1) * (2.0 * cxy + c2) / ((mx * mx + my * my + c1) * (vx + vy + c2));
+            }
+        }
+        total / ((size - t + 1) * (size - t + 1)) as f64
+    }
+
+    #[test]
+    fn ssim_matches_its_definition_and_its_closed_form_on_flat_images() {
+        let size = 16;
+        let mut seed = 7u64;
+        let mut noise = |n: usize| -> Vec<u8> {
+            (0..n)
+                .map(|_| {
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    (seed >> 56) as u8
+                })
+                .collect()
+        };
+        // two images (e.g. two views or two frames) of random pixels against a blend of them
+        let a = noise(2 * size * size * 3);
+        let b: Vec<u8> = a.iter().zip(noise(a.len())).map(|(&p, q)| ((p as u16 * 3 + q as u16) / 4) as u8).collect();
+        let channel = |img: &[u8], i: usize, ch: usize| -> Vec<f64> {
+            img[i * size * size * 3..(i + 1) * size * size * 3].iter().skip(ch).step_by(3).map(|&v| v as f64).collect()
+        };
+        let direct: f64 = (0..2)
+            .flat_map(|i| (0..3).map(move |ch| (i, ch)))
+            .map(|(i, ch)| ssim_direct(&channel(&a, i, ch), &channel(&b, i, ch), size))
+            .sum::<f64>()
+            / 6.0;
+        let got = ssim(&a, &b, size);
+        assert!((got - direct).abs() < 1e-12, "{got} vs {direct}");
+        assert!(got > 0.3 && got < 0.99, "a blend is similar, not equal: {got}");
+        assert!((ssim(&a, &a, size) - 1.0).abs() < 1e-12);
+        // flat images p and q: no variance, so SSIM is the luminance term alone
+        let (p, q) = (60.0, 200.0);
+        let flat = |v: f64| vec![v as u8; size * size * 3];
+        let c1 = (0.01f64 * 255.0).powi(2);
+        let expected = (2.0 * p * q + c1) / (p * p + q * q + c1);
+        assert!((ssim(&flat(p), &flat(q), size) - expected).abs() < 1e-9);
+        // more noise, less similarity
+        let worse: Vec<u8> = a.iter().zip(noise(a.len())).map(|(&p, q)| ((p as u16 + q as u16) / 2) as u8).collect();
+        assert!(ssim(&a, &worse, size) < got);
     }
 
     use super::*;

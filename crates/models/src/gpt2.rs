@@ -68,7 +68,7 @@ pub struct ProprioEmbedding {
 }
 
 impl ProprioEmbedding {
-    fn new(vs: nn::Path, dims: i64, width: i64) -> Self {
+    pub(crate) fn new(vs: nn::Path, dims: i64, width: i64) -> Self {
         Self {
             mean: vs.zeros_no_train("mean", &[dims]),
             std: vs.ones_no_train("std", &[dims]),
@@ -76,8 +76,21 @@ impl ProprioEmbedding {
         }
     }
 
-    fn forward(&self, proprio: &Tensor) -> Tensor {
+    pub(crate) fn forward(&self, proprio: &Tensor) -> Tensor {
         self.mlp.forward(&((proprio - &self.mean) / &self.std))
+    }
+
+    pub(crate) fn dims(&self) -> i64 {
+        self.mean.size()[0]
+    }
+
+    /// Sets the standardisation (`[P]` mean and std, std floored so that a
+    /// constant value does not divide by zero).
+    pub(crate) fn set_stats(&self, mean: &Tensor, std: &Tensor) {
+        tch::no_grad(|| {
+            self.mean.shallow_clone().copy_(mean);
+            self.std.shallow_clone().copy_(&std.clamp_min(1e-3));
+        });
     }
 }
 
@@ -144,7 +157,7 @@ impl ActionDenoiser {
 
     /// Proprioceptive values it takes (0: none).
     pub fn proprio_dims(&self) -> i64 {
-        self.proprio.as_ref().map_or(0, |p| p.mean.size()[0])
+        self.proprio.as_ref().map_or(0, ProprioEmbedding::dims)
     }
 
     /// Whether it takes the decision's current frame.
@@ -155,11 +168,7 @@ impl ActionDenoiser {
     /// Sets the standardisation of the proprioception (`[P]` mean and std,
     /// std floored so that a constant value does not divide by zero).
     pub fn set_proprio_stats(&self, mean: &Tensor, std: &Tensor) {
-        let p = self.proprio.as_ref().expect("p_θ2 without proprioception");
-        tch::no_grad(|| {
-            p.mean.shallow_clone().copy_(mean);
-            p.std.shallow_clone().copy_(&std.clamp_min(1e-3));
-        });
+        self.proprio.as_ref().expect("p_θ2 without proprioception").set_stats(mean, std);
     }
 
     /// x̃0's logits `[B, H·D, J*]` for the noisy actions `x_k` `[B, H·D]`

@@ -5,6 +5,8 @@
 //! - [`perceiver`]: p_θ1, the Perceiver video denoiser;
 //! - [`gpt2`]: p_θ2, the GPT2 action denoiser fed p_θ1's hidden states;
 //! - [`frame`]: the current frame as keypoints, an input of p_θ2 beyond the paper;
+//! - [`i3d`]: the I3D video network and the Fréchet distance of its features (FVD);
+//! - [`mtdt`]: Video-MTDT, the paper's Decision Transformer baseline;
 //! - [`checkpoint`]: weights on disk and the files of a trained stage, read
 //!   by every user of a trained model (training writes them);
 //! - [`layers`]: pieces several models share (attention, blocks, embeddings);
@@ -13,7 +15,9 @@
 pub mod checkpoint;
 pub mod frame;
 pub mod gpt2;
+pub mod i3d;
 pub mod layers;
+pub mod mtdt;
 pub mod perceiver;
 pub mod precision;
 pub mod vqvae;
@@ -41,6 +45,48 @@ pub mod testing {
         c.vqvae.codebook_size = 32;
         c.vqvae.code_dim = 16;
         c
+    }
+
+    /// A VQ-VAE of random weights at `config`'s sizes, named by `hash` (the
+    /// VQ-VAE that token datasets made "by" `hash` belong to).
+    pub fn random_vqvae(config: &Config, hash: &str) -> crate::vqvae::TrainedVqVae {
+        let vs = tch::nn::VarStore::new(crate::vqvae::device(config));
+        let model = crate::VqVae::new(&vs.root(), config);
+        crate::vqvae::TrainedVqVae {
+            model,
+            vs,
+            meta: crate::vqvae::VqVaeCheckpoint {
+                step: 0,
+                data: config.data.clone(),
+                vqvae: config.vqvae.clone(),
+                inputs: serde_json::Value::Null,
+            },
+            config: config.clone(),
+            hash: hash.into(),
+            weights: "(random)".into(),
+        }
+    }
+
+    /// I3D with random weights that keep its activations in a sane range
+    /// (He-scaled convolutions, batch-norm statistics near 1), saved at `path`
+    /// as `python/convert_i3d.py` saves the released ones.
+    pub fn save_random_i3d(path: &std::path::Path, seed: i64) {
+        tch::manual_seed(seed);
+        let net = crate::i3d::I3d::new(Default::default(), tch::Device::Cpu);
+        tch::no_grad(|| {
+            for (name, mut t) in net.vs.variables() {
+                let v = if name.ends_with("conv3d.weight") {
+                    let fan_in = t.size()[1..].iter().product::<i64>() as f64;
+                    t.randn_like() * (2.0 / fan_in).sqrt()
+                } else if name.ends_with("running_var") || name.ends_with("bn.weight") {
+                    t.rand_like() * 0.4 + 0.8
+                } else {
+                    t.randn_like() * 0.1
+                };
+                t.copy_(&v);
+            }
+        });
+        crate::checkpoint::save(&net.vs, path).expect("random I3D weights written");
     }
 
     /// [`small_vqvae_config`] with small denoisers: a 2×8×8 grid of 32 codes,

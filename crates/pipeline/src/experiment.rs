@@ -7,7 +7,9 @@
 //! - `demos`: p_θ1 pre-trained on the n demos' videos only;
 //! - `actionless`: p_θ1 pre-trained on the n demos' videos and actionless
 //!   video: robot episodes of the same tasks and of other tasks on goals of
-//!   their own (frames and instructions only), and human clips.
+//!   their own (frames and instructions only), and human clips;
+//! - `without-human`: the paper's "VPDD w/o human", the same without the
+//!   human clips (robot video only).
 //!
 //! Everything the cells share is made once in the experiment's folder (demos,
 //! actionless video, one VQ-VAE over all of it, the tokens); each cell has a
@@ -39,6 +41,8 @@ pub enum Variant {
     None,
     Demos,
     Actionless,
+    #[serde(rename = "without-human")]
+    WithoutHuman,
 }
 
 impl Variant {
@@ -47,6 +51,7 @@ impl Variant {
             Variant::None => "no pre-training (random p_θ1, frozen)",
             Variant::Demos => "pre-trained on the n demos' videos",
             Variant::Actionless => "pre-trained on the demos' and actionless videos",
+            Variant::WithoutHuman => "pre-trained on the demos' and actionless robot videos, no human clips (VPDD w/o human)",
         }
     }
 
@@ -55,7 +60,13 @@ impl Variant {
             Variant::None => "none",
             Variant::Demos => "demos",
             Variant::Actionless => "actionless",
+            Variant::WithoutHuman => "without-human",
         }
+    }
+
+    /// Whether this p_θ1 pre-trains on actionless video.
+    fn uses_actionless(self) -> bool {
+        matches!(self, Variant::Actionless | Variant::WithoutHuman)
     }
 }
 
@@ -133,6 +144,9 @@ impl FewDemosSpec {
         if self.variants.contains(&Variant::Actionless) && a.per_task == 0 && a.other_per_task == 0 && !a.human {
             bail!("the actionless variant needs actionless video: actionless.per_task, other_per_task or human");
         }
+        if self.variants.contains(&Variant::WithoutHuman) && a.per_task == 0 && a.other_per_task == 0 {
+            bail!("the without-human variant needs actionless robot video: actionless.per_task or other_per_task");
+        }
         if a.other_per_task > 0 && a.other_tasks.is_empty() {
             bail!("actionless.other_per_task is {} but actionless.other_tasks names no task", a.other_per_task);
         }
@@ -181,6 +195,15 @@ pub struct CellResult {
     pub action_error: Option<f64>,
     pub psnr_predicted: Option<f64>,
     pub psnr_copy_history: Option<f64>,
+    /// Its SSIM, and FVD where the config names I3D weights (`eval.i3d`).
+    #[serde(default)]
+    pub ssim_predicted: Option<f64>,
+    #[serde(default)]
+    pub ssim_copy_history: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fvd_predicted: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fvd_copy_history: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -299,6 +322,10 @@ fn run_cell(
         action_error: mean("action_error"),
         psnr_predicted: mean("psnr_predicted"),
         psnr_copy_history: mean("psnr_copy_clip"),
+        ssim_predicted: mean("ssim_predicted"),
+        ssim_copy_history: mean("ssim_copy_clip"),
+        fvd_predicted: mean("fvd_predicted"),
+        fvd_copy_history: mean("fvd_copy_clip"),
     })
 }
 
@@ -332,8 +359,17 @@ fn human_videos(given: &Option<PathBuf>) -> Result<PathBuf> {
     }
 }
 
+/// One set of actionless video: its episode dataset, its token folder, which
+/// clips to encode, and whether it is human video.
+struct ActionlessSet {
+    source: PathBuf,
+    tokens: PathBuf,
+    clips: Clips,
+    human: bool,
+}
+
 /// The actionless video the `actionless` variant pre-trains on, collected or
-/// ingested: (episode dataset, its token folder, which clips to encode) each.
+/// ingested, robot video first.
 fn collect_actionless(
     st: &mut Stages,
     file: &FewDemosSpec,
@@ -342,25 +378,30 @@ fn collect_actionless(
     own_tasks: &[String],
     at: &Shared,
     opts: &ExperimentOptions,
-) -> Result<Vec<(PathBuf, PathBuf, Clips)>> {
+) -> Result<Vec<ActionlessSet>> {
     let mut sets = Vec::new();
     let a = &file.actionless;
+    let set =
+        |source: &PathBuf, tokens: &PathBuf, clips, human| ActionlessSet { source: source.clone(), tokens: tokens.clone(), clips, human };
     if a.per_task > 0 {
         stages::collect(st, "collect actionless", &actionless_collect(base, own_tasks.to_vec(), a.per_task, &at.own), false)?;
-        sets.push((at.own.clone(), at.own_tokens.clone(), Clips::EveryStep));
+        sets.push(set(&at.own, &at.own_tokens, Clips::EveryStep, false));
     }
     let others: Vec<String> =
         vpdd_sim::tasks::expand(&a.other_tasks).map_err(anyhow::Error::msg)?.into_iter().filter(|t| !own_tasks.contains(t)).collect();
     if a.other_per_task > 0 && !others.is_empty() {
         stages::collect(st, "collect actionless other", &actionless_collect(base, others, a.other_per_task, &at.other), false)?;
-        sets.push((at.other.clone(), at.other_tokens.clone(), Clips::EveryStep));
+        sets.push(set(&at.other, &at.other_tokens, Clips::EveryStep, false));
     }
     if a.human {
         stages::ingest(st, base, &human_videos(&opts.videos)?, &at.human, opts.progress)?;
-        sets.push((at.human.clone(), at.human_tokens.clone(), Clips::Every8));
+        sets.push(set(&at.human, &at.human_tokens, Clips::Every8, true));
     }
     if sets.is_empty() && grid.variants.contains(&Variant::Actionless) {
         bail!("the actionless variant has no actionless video: actionless.other_tasks are all the config's own tasks, and per_task is 0 and human off");
+    }
+    if grid.variants.contains(&Variant::WithoutHuman) && sets.iter().all(|s| s.human) {
+        bail!("the without-human variant has no actionless robot video: give actionless.per_task or other_tasks with other_per_task");
     }
     Ok(sets)
 }
@@ -384,22 +425,24 @@ pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, op
 
     stages::collect(&mut st, "collect", &vpdd_sim::CollectOptions::from_config(&base, at.demos.clone()), true)?;
     stages::collect(&mut st, "collect held-out", &heldout_collect(&base, at.heldout.clone()), false)?;
-    let actionless_sets = if file.variants.iter().chain(&grid.variants).any(|v| *v == Variant::Actionless) {
+    let actionless_sets = if file.variants.iter().chain(&grid.variants).any(|v| v.uses_actionless()) {
         collect_actionless(&mut st, file, grid, &base, &own_tasks, &at, opts)?
     } else {
         Vec::new()
     };
     let mut clip_sets = vec![at.demos.clone()];
-    clip_sets.extend(actionless_sets.iter().map(|s| s.0.clone()));
+    clip_sets.extend(actionless_sets.iter().map(|s| s.source.clone()));
     // One VQ-VAE for every cell, over all the video of the experiment.
     let vqvae = stages::vqvae(&mut st, &base, &clip_sets, &at.vqvae, opts.progress)?;
     stages::encode(&mut st, &base, &vqvae, &at.demos, &at.tokens, Clips::EveryStep, opts.progress)?;
-    for (source, tokens, clips) in &actionless_sets {
-        stages::encode(&mut st, &base, &vqvae, source, tokens, *clips, opts.progress)?;
+    for s in &actionless_sets {
+        stages::encode(&mut st, &base, &vqvae, &s.source, &s.tokens, s.clips, opts.progress)?;
     }
     let encoder = TextEncoder::from_config_or_default(&opts.encoder)?;
     let mut all_tokens = vec![at.tokens.clone()];
-    all_tokens.extend(actionless_sets.iter().map(|s| s.1.clone()));
+    all_tokens.extend(actionless_sets.iter().map(|s| s.tokens.clone()));
+    // the demos' tokens, then the actionless robot video's (human video comes last)
+    let robot_tokens = 1 + actionless_sets.iter().filter(|s| !s.human).count();
     let instructions = instructions_of(&encoder, &all_tokens, &[])?;
     if spec.variants.contains(&Variant::None) {
         // The random p_θ1 does not depend on n: one for every column.
@@ -428,6 +471,7 @@ pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, op
                 Variant::None => CellPretrain::Shared(&at.random_p1),
                 Variant::Demos => CellPretrain::On(&all_tokens[..1]),
                 Variant::Actionless => CellPretrain::On(&all_tokens[..]),
+                Variant::WithoutHuman => CellPretrain::On(&all_tokens[..robot_tokens]),
             };
             let mut cell = run_cell(&c, &dir, pretrain, &all_tokens[..1], &shared, parallel, opts.progress)?;
             cell.variant = variant.name().into();

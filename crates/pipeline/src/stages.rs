@@ -378,6 +378,7 @@ pub(crate) fn eval(
             python: vpdd_sim::find_python(),
             timeout: std::time::Duration::from_secs(120),
             progress,
+            shift: Default::default(),
         };
         let r = vpdd_policy::evaluate(&vpdd_policy::Actor::Policy(&policy), &eo)?;
         vpdd_data::atomic::write(&inputs_path, serde_json::to_string_pretty(&inputs)?.as_bytes())?;

@@ -3,7 +3,8 @@
 //! step is one batched reverse process for all of them; success is Meta-World's
 //! `info.success` at any step.
 
-use crate::policy::Policy;
+use crate::mtdt::MtdtPolicy;
+use crate::policy::{Decision, Policy};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -11,12 +12,15 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use vpdd_data::tokens::clip_ending_at;
 use vpdd_data::visual::{frames_to_images, grid, save_gif, save_mp4, upscale};
-use vpdd_sim::{EnvSpec, MetaWorld};
+use vpdd_models::vqvae::TrainedVqVae;
+use vpdd_sim::{EnvSpec, MetaWorld, VisualShift};
 
-/// Who chooses the actions: the trained policy, or Meta-World's scripted
-/// expert on the same goals (the upper reference of every table).
+/// Who chooses the actions: the trained policy, a baseline (Video-MTDT),
+/// or Meta-World's scripted expert on the same goals (the upper reference of
+/// every table). All run through the same loop.
 pub enum Actor<'a> {
     Policy(&'a Policy),
+    Mtdt(&'a MtdtPolicy),
     Expert(&'a vpdd_config::Config),
 }
 
@@ -24,10 +28,23 @@ impl Actor<'_> {
     fn config(&self) -> &vpdd_config::Config {
         match self {
             Actor::Policy(p) => &p.config,
+            Actor::Mtdt(p) => &p.config,
             Actor::Expert(c) => c,
         }
     }
+
+    /// The name reports give it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Actor::Policy(_) => "vpdd",
+            Actor::Mtdt(_) => "video-mtdt",
+            Actor::Expert(_) => "expert",
+        }
+    }
 }
+
+/// One batched decision: histories, robot states, instructions → decisions.
+type Decide<'a> = dyn Fn(&[Vec<u8>], &[Vec<f32>], &[&str]) -> Result<Vec<Decision>> + 'a;
 
 pub struct EvalOptions {
     pub tasks: Vec<String>,
@@ -43,6 +60,8 @@ pub struct EvalOptions {
     pub python: PathBuf,
     pub timeout: Duration,
     pub progress: bool,
+    /// The visual shift every episode is rendered under (none by default).
+    pub shift: VisualShift,
 }
 
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
@@ -73,6 +92,9 @@ pub struct TaskResult {
 
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct EvalReport {
+    /// Who acted: `vpdd`, `video-mtdt` or `expert` (reports older than the field: empty).
+    #[serde(default)]
+    pub actor: String,
     pub tasks: Vec<TaskResult>,
     pub mean: TaskResult,
     /// Reverse steps per decision; none for the scripted expert.
@@ -92,6 +114,9 @@ pub struct EvalReport {
     /// The same rollouts as MP4 (H.264), where ffmpeg could write them.
     #[serde(default)]
     pub videos: Vec<String>,
+    /// The visual shift the episodes were rendered under; absent: none.
+    #[serde(default, skip_serializing_if = "VisualShift::is_none")]
+    pub shift: VisualShift,
 }
 
 /// The Wilson score interval of `k` successes in `n` trials at 95 %.
@@ -152,7 +177,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     let mut timing = DecisionTiming::default();
     for task in &opts.tasks {
         let instruction = vpdd_sim::tasks::instruction(task).with_context(|| format!("no instruction for task {task}"))?;
-        let spec = env_spec(c, task, opts.max_steps);
+        let spec = EnvSpec { shift: opts.shift, ..env_spec(c, task, opts.max_steps) };
         let mut slot = 0u32;
         while slot < opts.episodes {
             let n = (opts.episodes - slot).min(opts.parallel as u32) as usize;
@@ -164,8 +189,10 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
             let mut running =
                 start_episodes(envs.drain(..n).zip(seeds).enumerate().map(|(i, (env, seed))| (env, seed, recorded(i))), &spec)?;
             run_to_end(actor, &mut running, task, instruction, opts.max_steps, &mut timing, &bar)?;
-            if let Actor::Policy(policy) = actor {
-                save_rollouts(policy, &running, task, slot as usize, &opts.out, &mut gifs, &mut videos)?;
+            match actor {
+                Actor::Policy(p) => save_rollouts(c, Some(&p.vqvae), &running, task, slot as usize, &opts.out, &mut gifs, &mut videos)?,
+                Actor::Mtdt(_) => save_rollouts(c, None, &running, task, slot as usize, &opts.out, &mut gifs, &mut videos)?,
+                Actor::Expert(_) => {}
             }
             let successes = running.iter().filter(|r| r.done.as_ref().is_some_and(|d| d.success)).count();
             bar.set_message(format!("{task}: {successes}/{n} in this batch"));
@@ -181,14 +208,15 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
     let report = EvalReport {
         mean: summarise("mean", &results.iter().collect::<Vec<_>>()),
         tasks: per_task,
+        actor: actor.name().into(),
         sample_steps: match actor {
             Actor::Policy(p) => Some(p.steps),
-            Actor::Expert(_) => None,
+            Actor::Mtdt(_) | Actor::Expert(_) => None,
         },
         ms_per_decision: timing.ms / timing.decisions.max(1) as f64,
         ms_per_action: timing.ms / timing.actions.max(1) as f64,
         execute: match actor {
-            Actor::Policy(p) => p.config.eval.execute as usize,
+            Actor::Policy(_) | Actor::Mtdt(_) => c.eval.execute as usize,
             Actor::Expert(_) => 1,
         },
         decisions: timing.decisions,
@@ -197,6 +225,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         episodes: results,
         gifs,
         videos,
+        shift: opts.shift,
     };
     vpdd_data::atomic::write(&opts.out.join("eval.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     vpdd_data::atomic::write(&opts.out.join("eval.md"), markdown(&report).as_bytes())?;
@@ -205,7 +234,14 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
 
 /// The simulator of `task` as `c` renders it (cameras, frame size, crop).
 pub fn env_spec(c: &vpdd_config::Config, task: &str, max_steps: u32) -> EnvSpec {
-    EnvSpec { task: task.into(), cameras: c.data.cameras(), size: c.data.frame_size, crop: c.data.view_crop, max_steps }
+    EnvSpec {
+        task: task.into(),
+        cameras: c.data.cameras(),
+        size: c.data.frame_size,
+        crop: c.data.view_crop,
+        max_steps,
+        shift: Default::default(),
+    }
 }
 
 /// Episodes reset on their simulators (`(env, seed, recorded)` each), all at once.
@@ -251,7 +287,12 @@ fn run_to_end(
             break;
         }
         let chosen: Vec<(usize, Option<Vec<f32>>)> = match actor {
-            Actor::Policy(policy) => next_actions(policy, running, &active, instruction, timing)?,
+            Actor::Policy(p) => {
+                next_actions(&p.config, &|h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i), running, &active, instruction, timing)?
+            }
+            Actor::Mtdt(p) => {
+                next_actions(&p.config, &|h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i), running, &active, instruction, timing)?
+            }
             Actor::Expert(_) => active.iter().map(|&i| (i, None)).collect(),
         };
         for (i, success) in step_all(running, &chosen)? {
@@ -278,13 +319,13 @@ struct DecisionTiming {
 /// whose queue of planned actions ran out decide again, in one batch, and
 /// queue the first `eval.execute` actions of their plan.
 fn next_actions(
-    policy: &Policy,
+    c: &vpdd_config::Config,
+    decide: &Decide<'_>,
     running: &mut [Running],
     active: &[usize],
     instruction: &str,
     timing: &mut DecisionTiming,
 ) -> Result<Vec<(usize, Option<Vec<f32>>)>> {
-    let c = &policy.config;
     let frame_bytes = c.data.frame_bytes();
     let f = c.data.clip_frames as usize;
     let deciding: Vec<usize> = active.iter().copied().filter(|&i| running[i].queued.is_empty()).collect();
@@ -295,7 +336,7 @@ fn next_actions(
             .collect();
         let proprio: Vec<Vec<f32>> = deciding.iter().map(|&i| running[i].proprio.clone()).collect();
         let start = Instant::now();
-        let plan = policy.act(&histories, &proprio, &vec![instruction; deciding.len()])?;
+        let plan = decide(&histories, &proprio, &vec![instruction; deciding.len()])?;
         timing.ms += start.elapsed().as_secs_f64() * 1e3;
         timing.decisions += 1;
         let execute = (c.eval.execute as usize).max(1);
@@ -320,9 +361,12 @@ fn next_actions(
 }
 
 /// The GIF and MP4 of each recorded episode of a batch that started at
-/// episode `slot` of `task`; their file names are added to `gifs` and `videos`.
+/// episode `slot` of `task`, beside the futures imagined where a `vqvae`
+/// decodes them; their file names are added to `gifs` and `videos`.
+#[allow(clippy::too_many_arguments)]
 fn save_rollouts(
-    policy: &Policy,
+    c: &vpdd_config::Config,
+    vqvae: Option<&TrainedVqVae>,
     running: &[Running],
     task: &str,
     slot: usize,
@@ -332,7 +376,7 @@ fn save_rollouts(
 ) -> Result<()> {
     for (i, r) in running.iter().enumerate().filter(|(_, r)| r.record) {
         let path = out.join(format!("rollout-{task}-{}.gif", slot + i));
-        let images = rollout_images(policy, &r.frames, &r.imagined)?;
+        let images = rollout_images(c, vqvae, &r.frames, &r.imagined)?;
         save_gif(&images, 10, &path)?;
         gifs.push(path.file_name().unwrap().to_string_lossy().into_owned());
         let mp4 = path.with_extension("mp4");
@@ -377,15 +421,23 @@ fn step_all(running: &mut [Running], chosen: &[(usize, Option<Vec<f32>>)]) -> Re
 }
 
 /// The frames of a rollout's GIF and MP4: at each step the frame the robot
-/// saw beside the last frame of the future clip the policy imagined there.
-fn rollout_images(policy: &Policy, frames: &[u8], imagined: &[Vec<u16>]) -> Result<Vec<image::RgbImage>> {
-    let c = &policy.config;
+/// saw beside the last frame of the future clip the policy imagined there
+/// (the frames alone for a policy that imagines none, `vqvae` none).
+fn rollout_images(
+    c: &vpdd_config::Config,
+    vqvae: Option<&TrainedVqVae>,
+    frames: &[u8],
+    imagined: &[Vec<u16>],
+) -> Result<Vec<image::RgbImage>> {
     let (size, views) = (c.data.frame_size, c.data.views());
     let clip_bytes = c.data.frame_bytes() * c.data.clip_frames as usize;
     let real = frames_to_images(frames, size, views);
+    let Some(vqvae) = vqvae else {
+        return Ok(real.iter().map(|r| upscale(r, 3)).collect());
+    };
     let mut dreams = Vec::new();
     for chunk in imagined.chunks(32) {
-        let decoded = vpdd_models::vqvae::decode_codes(&policy.vqvae, &chunk.concat())?;
+        let decoded = vpdd_models::vqvae::decode_codes(vqvae, &chunk.concat())?;
         dreams.extend(decoded.chunks(clip_bytes).map(|clip| frames_to_images(clip, size, views).pop().expect("a frame")));
     }
     Ok(real.iter().zip(&dreams).map(|(r, d)| upscale(&grid(&[r.clone(), d.clone()], 2), 3)).collect())
@@ -410,6 +462,11 @@ pub fn markdown(r: &EvalReport) -> String {
     }
     s += &row(&r.mean);
     s += &match r.sample_steps {
+        None if r.actor == "video-mtdt" => format!(
+            "\nVideo-MTDT (greedy decoding), {} planned action(s) executed per decision; {:.0} ms per batched decision, \
+             {:.0} ms of decision per action; {:.1} episodes per minute\n",
+            r.execute, r.ms_per_decision, r.ms_per_action, r.episodes_per_minute
+        ),
         None => "\nMeta-World's scripted expert (no sampling)\n".to_string(),
         Some(k) => format!(
             "\n{k} reverse steps per decision, {} planned action(s) executed per decision; {:.0} ms per batched decision, \
@@ -417,5 +474,11 @@ pub fn markdown(r: &EvalReport) -> String {
             r.execute, r.ms_per_decision, r.ms_per_action, r.episodes_per_minute
         ),
     };
+    if r.shift.camera_degrees != 0.0 {
+        s += &format!("Under a visual shift: every camera orbited {}° about the table's vertical axis.\n", r.shift.camera_degrees);
+    }
+    if r.shift.texture {
+        s += "Under a visual shift: the table's wood texture swapped for the scene's metal.\n";
+    }
     s + &crate::placement::placement_table(&r.episodes)
 }

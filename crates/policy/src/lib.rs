@@ -1,9 +1,10 @@
 //! The policy side of the pipeline: the closed-loop VPDD policy
-//! ([`policy`]), its evaluation in Meta-World ([`eval`]) and on held-out demos
+//! ([`policy`]), the Video-MTDT baseline ([`mtdt`]), their evaluation in Meta-World ([`eval`]) and on held-out demos
 //! ([`offline`]), where in the scene it fails ([`placement`]), and video
 //! prediction ([`predict`]).
 
 pub mod eval;
+pub mod mtdt;
 pub mod offline;
 pub mod placement;
 pub mod policy;

@@ -5,9 +5,11 @@
 //!   process from all-[MASK] against the expert's action at that step, in
 //!   action units (mean absolute error per dimension);
 //! - the imagined future: the decoded future clip against the real one
-//!   (PSNR), next to the trivial predictors that copy the history clip or
-//!   its last frame, and to the VQ-VAE's own reconstruction of the real
-//!   future (the ceiling of any prediction through its codes).
+//!   (PSNR and SSIM), next to the trivial predictors that copy the history
+//!   clip or its last frame, and to the VQ-VAE's own reconstruction of the
+//!   real future (the ceiling of any prediction through its codes); with
+//!   I3D weights (`eval.i3d`), also the Fréchet Video Distance of the
+//!   predicted clips, and of the copied history clips, to the real ones.
 //!
 //! Token accuracy at a random diffusion step cannot show failure (most
 //! tokens are unmasked at small k); these can.
@@ -16,10 +18,12 @@ use crate::policy::Policy;
 use anyhow::{ensure, Result};
 use serde::Serialize;
 use std::path::Path;
-use vpdd_data::clips::psnr;
+use tch::Tensor;
+use vpdd_data::clips::{psnr, ssim};
 use vpdd_data::tokens::clip_ending_at;
 use vpdd_data::visual::{frames_to_images, grid, save_png, upscale};
 use vpdd_data::EpisodeDataset;
+use vpdd_models::i3d::{frechet_distance_of_features, I3d};
 
 /// One held-out step: an episode of the dataset and the step its history clip ends at.
 #[derive(Debug, Clone, Copy)]
@@ -44,6 +48,16 @@ pub struct OfflineTask {
     pub psnr_copy_last: f64,
     /// PSNR of the VQ-VAE's reconstruction of the real future.
     pub psnr_reconstruction: f64,
+    /// Mean SSIM of the predicted future clip against the real one.
+    pub ssim_predicted: f64,
+    /// Mean SSIM of the history clip taken as the prediction.
+    pub ssim_copy_clip: f64,
+    /// FVD of the predicted future clips to the real ones (with I3D weights).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fvd_predicted: Option<f64>,
+    /// FVD of the history clips taken as the prediction.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fvd_copy_clip: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -69,6 +83,36 @@ fn probes(ds: &EpisodeDataset, episodes: &[usize], n: usize) -> Vec<Probe> {
         .collect()
 }
 
+/// I3D features of the real, predicted and copied future clips of one task.
+struct TaskFeatures {
+    real: Tensor,
+    predicted: Tensor,
+    copied: Tensor,
+}
+
+/// Clips of `frames` multi-view frames (each its `views` images of `image`
+/// bytes in turn) as single-view clips, each view's frames together.
+fn views_as_clips(clips: &[u8], frames: usize, views: usize, image: usize) -> Vec<u8> {
+    if views == 1 {
+        return clips.to_vec();
+    }
+    let mut out = Vec::with_capacity(clips.len());
+    for clip in clips.chunks_exact(frames * views * image) {
+        for v in 0..views {
+            for t in 0..frames {
+                let at = (t * views + v) * image;
+                out.extend_from_slice(&clip[at..at + image]);
+            }
+        }
+    }
+    out
+}
+
+/// FVD of the predicted and the copied clips to the real ones.
+fn fvd_of(f: &TaskFeatures) -> Result<(f64, f64)> {
+    Ok((frechet_distance_of_features(&f.real, &f.predicted)?, frechet_distance_of_features(&f.real, &f.copied)?))
+}
+
 /// Evaluates `policy` on `samples` held-out steps per task of `ds` (demos
 /// the policy was not trained on), in batches of `batch`; writes a strip per
 /// task to `out` (4 rows: history's last frame | real future | predicted |
@@ -77,6 +121,13 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
     ensure!(samples >= 1 && batch >= 1, "samples and batch must be at least 1");
     let c = &policy.config;
     ds.require_frames(&c.data)?;
+    let i3d = match &c.eval.i3d {
+        Some(path) => {
+            ensure!(samples >= 2, "FVD (eval.i3d) needs at least 2 samples per task");
+            Some(I3d::load(path, policy.vqvae.vs.device())?)
+        }
+        None => None,
+    };
     std::fs::create_dir_all(out)?;
     let (size, views) = (c.data.frame_size, c.data.views());
     let (fb, f) = (c.data.frame_bytes(), c.data.clip_frames as usize);
@@ -85,12 +136,15 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
     let p_dims = policy.proprio_dims();
     let mut tasks = Vec::new();
     let mut strips = Vec::new();
+    let mut features: Vec<TaskFeatures> = Vec::new();
     for task in ds.task_stats().iter().map(|s| &s.task) {
         let episodes: Vec<usize> = (0..ds.len()).filter(|&i| &ds.meta.episodes[i].task == task).collect();
         let instruction = ds.meta.episodes[episodes[0]].instruction.clone();
         let probes = probes(ds, &episodes, samples);
         let mut acc = Sums::new(dims);
         let mut strip_rows = Vec::new();
+        // every clip of the task, for FVD: real, predicted, copied history
+        let mut clips: [Vec<u8>; 3] = Default::default();
         for chunk in probes.chunks(batch) {
             let (mut histories, mut futures, mut experts, mut proprio) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             for p in chunk {
@@ -118,7 +172,14 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
                 let (h, real) = (&histories[i], &futures[i]);
                 let (pred, rec) = (&predicted[i * clip..(i + 1) * clip], &reconstructed[i * clip..(i + 1) * clip]);
                 let last = h[(f - 1) * fb..].repeat(f);
-                acc.add(&d.action, &experts[i], [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real)]);
+                let s = size as usize;
+                let scores = [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real), ssim(pred, real, s), ssim(h, real, s)];
+                acc.add(&d.action, &experts[i], scores);
+                if i3d.is_some() {
+                    for (all, clip) in clips.iter_mut().zip([real, pred, h]) {
+                        all.extend_from_slice(clip);
+                    }
+                }
                 if strip_rows.len() < 4 * 4 {
                     let frame = |x: &[u8]| frames_to_images(&x[(f - 1) * fb..], size, views).remove(0);
                     strip_rows.extend([frame(h), frame(real), frame(pred), frame(rec)]);
@@ -128,36 +189,59 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
         let name = format!("offline-{task}.png");
         save_png(&upscale(&grid(&strip_rows, 4), 2), &out.join(&name))?;
         strips.push(name);
-        tasks.push(acc.result(task));
+        let mut result = acc.result(task);
+        if let Some(net) = &i3d {
+            // each view of a multi-view frame is a video of its own
+            let image = fb / views as usize;
+            let [real, predicted, copied] =
+                clips.map(|x| net.clip_features(&views_as_clips(&x, f, views as usize, image), f, size as usize, 8));
+            let f = TaskFeatures { real: real?, predicted: predicted?, copied: copied? };
+            let (p, h) = fvd_of(&f)?;
+            (result.fvd_predicted, result.fvd_copy_clip) = (Some(p), Some(h));
+            features.push(f);
+        }
+        tasks.push(result);
     }
     let mut total = Sums::new(dims);
     for t in &tasks {
         total.merge(t);
     }
-    let report = OfflineReport { mean: total.result("mean"), tasks, sample_steps: policy.steps, strips };
+    let mut mean = total.result("mean");
+    if !features.is_empty() {
+        // over every task's clips together, not the mean of the tasks' FVDs
+        let cat = |pick: fn(&TaskFeatures) -> &Tensor| Tensor::cat(&features.iter().map(pick).collect::<Vec<_>>(), 0);
+        let all = TaskFeatures { real: cat(|f| &f.real), predicted: cat(|f| &f.predicted), copied: cat(|f| &f.copied) };
+        let (p, h) = fvd_of(&all)?;
+        (mean.fvd_predicted, mean.fvd_copy_clip) = (Some(p), Some(h));
+    }
+    let report = OfflineReport { mean, tasks, sample_steps: policy.steps, strips };
     vpdd_data::atomic::write(&out.join("offline.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     vpdd_data::atomic::write(&out.join("offline.md"), markdown(&report).as_bytes())?;
     Ok(report)
 }
 
+/// The per-sample scores, in the order of [`Sums::scores`]: PSNR predicted,
+/// copied clip, copied last frame, reconstruction; SSIM predicted, copied clip.
+const SCORES: usize = 6;
+
 /// Running sums of one task's figures.
 struct Sums {
     n: usize,
     abs: Vec<f64>,
-    psnr: [f64; 4],
+    scores: [f64; SCORES],
 }
 
 impl Sums {
     fn new(dims: usize) -> Self {
-        Self { n: 0, abs: vec![0.0; dims], psnr: [0.0; 4] }
+        Self { n: 0, abs: vec![0.0; dims], scores: [0.0; SCORES] }
     }
 
-    fn add(&mut self, action: &[f32], expert: &[f32], psnr: [f64; 4]) {
+    fn add(&mut self, action: &[f32], expert: &[f32], scores: [f64; SCORES]) {
         self.n += 1;
         for (s, (&a, &e)) in self.abs.iter_mut().zip(action.iter().zip(expert)) {
             *s += (a as f64 - e as f64).abs();
         }
-        for (s, p) in self.psnr.iter_mut().zip(psnr) {
+        for (s, p) in self.scores.iter_mut().zip(scores) {
             *s += p;
         }
     }
@@ -169,8 +253,8 @@ impl Sums {
         for (s, m) in self.abs.iter_mut().zip(&t.action_mae) {
             *s += m * n;
         }
-        let p = [t.psnr_predicted, t.psnr_copy_clip, t.psnr_copy_last, t.psnr_reconstruction];
-        for (s, m) in self.psnr.iter_mut().zip(p) {
+        let p = [t.psnr_predicted, t.psnr_copy_clip, t.psnr_copy_last, t.psnr_reconstruction, t.ssim_predicted, t.ssim_copy_clip];
+        for (s, m) in self.scores.iter_mut().zip(p) {
             *s += m * n;
         }
     }
@@ -183,23 +267,30 @@ impl Sums {
             samples: self.n,
             action_error: action_mae.iter().sum::<f64>() / action_mae.len().max(1) as f64,
             action_mae,
-            psnr_predicted: self.psnr[0] / n,
-            psnr_copy_clip: self.psnr[1] / n,
-            psnr_copy_last: self.psnr[2] / n,
-            psnr_reconstruction: self.psnr[3] / n,
+            psnr_predicted: self.scores[0] / n,
+            psnr_copy_clip: self.scores[1] / n,
+            psnr_copy_last: self.scores[2] / n,
+            psnr_reconstruction: self.scores[3] / n,
+            ssim_predicted: self.scores[4] / n,
+            ssim_copy_clip: self.scores[5] / n,
+            fvd_predicted: None,
+            fvd_copy_clip: None,
         }
     }
 }
 
 pub fn markdown(r: &OfflineReport) -> String {
+    let fvd = r.mean.fvd_predicted.is_some();
     let mut s = String::from(
-        "| task | samples | action error (mean abs, x y z grip) | predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling |\n\
-         |---|---:|---|---:|---:|---:|---:|\n",
+        "| task | samples | action error (mean abs, x y z grip) | predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling | predicted SSIM | copy history SSIM |",
     );
+    s += if fvd { " predicted FVD | copy history FVD |\n" } else { "\n" };
+    s += "|---|---:|---|---:|---:|---:|---:|---:|---:|";
+    s += if fvd { "---:|---:|\n" } else { "\n" };
     for t in r.tasks.iter().chain([&r.mean]) {
         let dims: Vec<String> = t.action_mae.iter().map(|v| format!("{v:.3}")).collect();
         s += &format!(
-            "| {} | {} | {:.3} ({}) | {:.2} dB | {:.2} dB | {:.2} dB | {:.2} dB |\n",
+            "| {} | {} | {:.3} ({}) | {:.2} dB | {:.2} dB | {:.2} dB | {:.2} dB | {:.3} | {:.3} |",
             t.task,
             t.samples,
             t.action_error,
@@ -207,12 +298,36 @@ pub fn markdown(r: &OfflineReport) -> String {
             t.psnr_predicted,
             t.psnr_copy_clip,
             t.psnr_copy_last,
-            t.psnr_reconstruction
+            t.psnr_reconstruction,
+            t.ssim_predicted,
+            t.ssim_copy_clip
         );
+        if let (Some(p), Some(h)) = (t.fvd_predicted, t.fvd_copy_clip) {
+            s += &format!(" {p:.1} | {h:.1} |");
+        }
+        s += "\n";
     }
     s += &format!(
         "\nFull reverse sampling from all-[MASK], {} steps. Strips (last frame of each clip): history | real future | predicted | VQ-VAE reconstruction.\n",
         r.sample_steps
     );
+    if fvd {
+        s += "FVD: Fréchet distance of I3D logits (eval.i3d), each task over its samples, the mean row over all of them.\n";
+    }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_view_of_multi_view_clips_becomes_a_clip_of_its_own() {
+        // 2 clips × 3 frames × 2 views, an image of 2 bytes tagged (clip, frame, view)
+        let tag = |c: u8, t: u8, v: u8| [100 * c + 10 * t + v; 2];
+        let clips: Vec<u8> = (0..2).flat_map(|c| (0..3).flat_map(move |t| (0..2).flat_map(move |v| tag(c, t, v)))).collect();
+        let want: Vec<u8> = (0..2).flat_map(|c| (0..2).flat_map(move |v| (0..3).flat_map(move |t| tag(c, t, v)))).collect();
+        assert_eq!(views_as_clips(&clips, 3, 2, 2), want);
+        assert_eq!(views_as_clips(&clips, 6, 1, 2), clips, "one view: unchanged");
+    }
 }

@@ -45,15 +45,7 @@ impl Policy {
     /// (fine-tuning folder), EMA weights, checked to belong together.
     pub fn load(config: &Config, vqvae: TrainedVqVae, pretrain: &Path, finetune: &Path, instructions: Instructions) -> Result<Self> {
         let dev = vqvae.vs.device();
-        ensure!(
-            vqvae.config.data.cameras() == config.data.cameras() && vqvae.config.data.frame_size == config.data.frame_size,
-            "the VQ-VAE in {} was trained on {}-px frames of {}, this config's are {}-px of {} (data.frame_size, data.cameras)",
-            vqvae.weights.display(),
-            vqvae.config.data.frame_size,
-            vqvae.config.data.cameras().join(" + "),
-            config.data.frame_size,
-            config.data.cameras().join(" + ")
-        );
+        require_frames_of(&vqvae, config)?;
         let (video_vs, video, video_inputs) = vpdd_models::perceiver::load_video_model(pretrain, config, dev, true)?;
         ensure!(
             video_inputs["vqvae"] == serde_json::json!(vqvae.hash),
@@ -132,17 +124,7 @@ impl Policy {
         let _guard = tch::no_grad_guard();
         let dev = self.device();
         let b = histories.len();
-        let p = self.proprio_dims();
-        let proprio = if p > 0 {
-            ensure!(
-                proprio.len() == b && proprio.iter().all(|row| row.len() == p),
-                "this policy takes {p} proprioceptive values per decision; got {} rows for {b} histories",
-                proprio.len()
-            );
-            Some(Tensor::from_slice(&proprio.concat()).view([b as i64, p as i64]).to_device(dev))
-        } else {
-            None
-        };
+        let proprio = proprio_tensor(proprio, b, self.proprio_dims(), dev)?;
         // The current frame is each history clip's last.
         let frame = self.action.takes_frames().then(|| {
             let (size, bytes) = (self.config.data.frame_size as usize, self.config.data.frame_bytes());
@@ -151,9 +133,8 @@ impl Policy {
         });
         let layout = self.layout();
         let (l, a) = (layout.video as i64, layout.action as i64);
-        let codes = encode_clips(&self.vqvae, &histories.concat())?;
+        let history = history_codes(&self.vqvae, histories)?;
         let _precision = vpdd_models::precision::products_in(self.config.precision);
-        let history = Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).view([b as i64, l]).to_device(dev);
         let language = self.instructions.batch(instructions, dev)?;
         let d = &self.diffusion;
         let j = self.config.vocab().video as i64;
@@ -172,7 +153,6 @@ impl Policy {
             _ => x,
         };
         let x = Vec::<i64>::try_from(x.to_device(Device::Cpu).to_kind(Kind::Int64).flatten(0, -1))?;
-        let dims = self.tokenizer.dims.len();
         x.chunks(layout.len())
             .map(|row| {
                 let (video, actions) = row.split_at(layout.video);
@@ -180,11 +160,51 @@ impl Policy {
                     .iter()
                     .map(|&id| u16::try_from(id - j).context("a sampled action id outside the action bins"))
                     .collect::<Result<_>>()?;
-                let plan = bins.chunks(dims).map(|step| self.tokenizer.decode(step)).collect::<Result<Vec<_>, _>>()?;
+                let plan = decode_plan(&self.tokenizer, &bins)?;
                 Ok(Decision { action: plan[0].clone(), plan, imagined: video.iter().map(|&c| c as u16).collect() })
             })
             .collect()
     }
+}
+
+/// Refuses a VQ-VAE trained on other frames (size, cameras) than `config`'s.
+pub(crate) fn require_frames_of(vqvae: &TrainedVqVae, config: &Config) -> Result<()> {
+    ensure!(
+        vqvae.config.data.cameras() == config.data.cameras() && vqvae.config.data.frame_size == config.data.frame_size,
+        "the VQ-VAE in {} was trained on {}-px frames of {}, this config's are {}-px of {} (data.frame_size, data.cameras)",
+        vqvae.weights.display(),
+        vqvae.config.data.frame_size,
+        vqvae.config.data.cameras().join(" + "),
+        config.data.frame_size,
+        config.data.cameras().join(" + ")
+    );
+    Ok(())
+}
+
+/// The robot's state at each of `b` decisions as `[b, p]` (none when the
+/// policy takes none, `p` = 0), refused when the rows do not fit.
+pub(crate) fn proprio_tensor(proprio: &[Vec<f32>], b: usize, p: usize, dev: Device) -> Result<Option<Tensor>> {
+    if p == 0 {
+        return Ok(None);
+    }
+    ensure!(
+        proprio.len() == b && proprio.iter().all(|row| row.len() == p),
+        "this policy takes {p} proprioceptive values per decision; got {} rows for {b} histories",
+        proprio.len()
+    );
+    Ok(Some(Tensor::from_slice(&proprio.concat()).view([b as i64, p as i64]).to_device(dev)))
+}
+
+/// The H planned actions of a plan's H·D bins.
+pub(crate) fn decode_plan(tokenizer: &ActionTokenizer, bins: &[u16]) -> Result<Vec<Vec<f32>>> {
+    Ok(bins.chunks(tokenizer.dims.len()).map(|step| tokenizer.decode(step)).collect::<Result<Vec<_>, _>>()?)
+}
+
+/// The history clips' codes `[B, L]` on the VQ-VAE's device.
+pub(crate) fn history_codes(vqvae: &TrainedVqVae, histories: &[Vec<u8>]) -> Result<Tensor> {
+    let codes = encode_clips(vqvae, &histories.concat())?;
+    let codes = Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>());
+    Ok(codes.view([histories.len() as i64, -1]).to_device(vqvae.vs.device()))
 }
 
 /// The future clip's codes that p_θ1 alone predicts from history codes `[B, L]`
@@ -219,21 +239,7 @@ impl Policy {
     /// `instructions`: what benchmarks and smoke tests run.
     pub fn random(config: &Config, instructions: &[&str]) -> Result<Self> {
         let dev = vpdd_models::vqvae::device(config);
-        let vq_vs = nn::VarStore::new(dev);
-        let model = vpdd_models::VqVae::new(&vq_vs.root(), config);
-        let vqvae = TrainedVqVae {
-            model,
-            vs: vq_vs,
-            meta: vpdd_models::vqvae::VqVaeCheckpoint {
-                step: 0,
-                data: config.data.clone(),
-                vqvae: config.vqvae.clone(),
-                inputs: serde_json::Value::Null,
-            },
-            config: config.clone(),
-            hash: "random".into(),
-            weights: "(random)".into(),
-        };
+        let vqvae = vpdd_models::testing::random_vqvae(config, "random");
         let dim = RANDOM_INSTRUCTION_DIM;
         let codebook = vqvae.model.codebook.embeddings.detach();
         let video_vs = nn::VarStore::new(dev);

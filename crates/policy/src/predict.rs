@@ -4,6 +4,7 @@
 use crate::{predict_future, Policy};
 use anyhow::{ensure, Result};
 use std::path::Path;
+use vpdd_data::clips::{psnr, ssim};
 use vpdd_data::tokens::clip_ending_at;
 use vpdd_data::visual::{frames_to_images, grid, save_gif, upscale};
 use vpdd_models::vqvae::{decode_codes, encode_clips};
@@ -28,9 +29,20 @@ pub fn predict_at_step(policy: &Policy, frames: &[u8], step: usize, instruction:
     Ok((history, decode_codes(&policy.vqvae, &future)?, real))
 }
 
+/// How close a predicted clip is to the real future, beside the trivial
+/// prediction that copies the history clip.
+#[derive(Debug, Clone, Copy)]
+pub struct PredictionScores {
+    pub psnr_predicted: f64,
+    pub psnr_copy_history: f64,
+    pub ssim_predicted: f64,
+    pub ssim_copy_history: f64,
+}
+
 /// [`predict_at_step`] as a GIF at `path`: the history's frames twice, then
-/// the predicted | real future frames side by side, 3× upscaled.
-pub fn save_prediction_gif(policy: &Policy, frames: &[u8], step: usize, instruction: &str, path: &Path) -> Result<()> {
+/// the predicted | real future frames side by side, 3× upscaled; returns
+/// the prediction's scores.
+pub fn save_prediction_gif(policy: &Policy, frames: &[u8], step: usize, instruction: &str, path: &Path) -> Result<PredictionScores> {
     let (history, predicted, real) = predict_at_step(policy, frames, step, instruction)?;
     let (size, views) = (policy.config.data.frame_size, policy.config.data.views());
     let images_of = |frames: &[u8]| frames_to_images(frames, size, views);
@@ -38,7 +50,13 @@ pub fn save_prediction_gif(policy: &Policy, frames: &[u8], step: usize, instruct
     let mut images: Vec<_> = h.iter().map(|x| upscale(&grid(&[x.clone(), x.clone()], 2), 3)).collect();
     images.extend(p.iter().zip(&r).map(|(p, r)| upscale(&grid(&[p.clone(), r.clone()], 2), 3)));
     save_gif(&images, 4, path)?;
-    Ok(())
+    let s = size as usize;
+    Ok(PredictionScores {
+        psnr_predicted: psnr(&predicted, &real),
+        psnr_copy_history: psnr(&history, &real),
+        ssim_predicted: ssim(&predicted, &real, s),
+        ssim_copy_history: ssim(&history, &real, s),
+    })
 }
 
 #[cfg(test)]

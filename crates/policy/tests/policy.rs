@@ -4,6 +4,7 @@
 //! same loop.
 
 use vpdd_config::Config;
+use vpdd_policy::offline::{evaluate_offline, markdown};
 use vpdd_policy::{evaluate, Actor, EvalOptions, Policy};
 
 const TASK: &str = "reach-v3";
@@ -31,6 +32,7 @@ fn eval_options(out: &std::path::Path, episodes: u32, max_steps: u32) -> EvalOpt
         python: vpdd_sim::find_python(),
         timeout: std::time::Duration::from_secs(120),
         progress: false,
+        shift: Default::default(),
     }
 }
 
@@ -86,8 +88,8 @@ fn an_evaluation_runs_in_the_simulator_and_writes_its_report() {
 /// stacked, the policy imagines both (twice the tokens of one), p_θ2's
 /// frame keypoints read the stacked frame, and the rollout GIF shows both
 /// views of the real and the imagined frames.
-#[test]
-fn a_two_view_policy_runs_in_the_simulator() {
+/// A small random policy on two views (corner2 above corner).
+fn two_view_policy() -> Policy {
     tch::manual_seed(0);
     let mut c: Config = vpdd_models::testing::small_diffusion_config();
     c.actions.dims = 4;
@@ -97,7 +99,13 @@ fn a_two_view_policy_runs_in_the_simulator() {
     c.data.cameras = vec![c.data.camera.clone(), "corner".into()];
     c.finetune.warmup_steps = 0; // tiny's warm-up is longer than these few steps
     Config::from_toml_str(&c.to_toml(), "test").unwrap();
-    let policy = Policy::random(&c, &[vpdd_sim::tasks::instruction(TASK).unwrap()]).unwrap();
+    Policy::random(&c, &[vpdd_sim::tasks::instruction(TASK).unwrap()]).unwrap()
+}
+
+#[test]
+fn a_two_view_policy_runs_in_the_simulator() {
+    let policy = two_view_policy();
+    let c = &policy.config;
     assert_eq!(c.tokens_per_clip(), 2 * 2 * 8 * 8);
     let out = std::env::temp_dir().join(format!("vpdd-eval-views-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
@@ -147,4 +155,69 @@ fn the_wilson_interval_matches_its_formula() {
     assert!((lo - 0.2993).abs() < 1e-3 && (hi - 0.7007).abs() < 1e-3, "[{lo}, {hi}]");
     let [lo, hi] = vpdd_policy::eval::wilson95(0, 20);
     assert!(lo == 0.0 && (hi - 0.1611).abs() < 1e-3, "[{lo}, {hi}]");
+}
+
+/// The offline diagnostic on a real held-out demo: SSIM of every sample
+/// beside PSNR, and, given I3D weights (random here), FVD of the predicted
+/// and of the copied clips, each view a video of its own.
+#[test]
+fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
+    let mut policy = two_view_policy();
+    let dir = std::env::temp_dir().join(format!("vpdd-offline-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut opts = vpdd_sim::CollectOptions::from_config(&policy.config, dir.join("heldout"));
+    (opts.tasks, opts.demos_per_task, opts.processes, opts.progress) = (vec![TASK.into()], 1, 1, false);
+    opts.python = vpdd_sim::find_python();
+    vpdd_sim::collect_demos(&opts).unwrap();
+    let ds = vpdd_data::EpisodeDataset::open(&dir.join("heldout")).unwrap();
+
+    let r = evaluate_offline(&policy, &ds, 3, 2, &dir.join("plain")).unwrap();
+    let t = &r.tasks[0];
+    assert_eq!(t.samples, 3);
+    assert!(t.ssim_predicted > -1.0 && t.ssim_predicted < 1.0, "{t:?}");
+    assert!(t.ssim_copy_clip > 0.0 && t.ssim_copy_clip <= 1.0, "consecutive frames of one scene are alike: {t:?}");
+    assert!(t.fvd_predicted.is_none() && !markdown(&r).contains("FVD"));
+
+    let weights = dir.join("i3d.safetensors");
+    vpdd_models::testing::save_random_i3d(&weights, 1);
+    policy.config.eval.i3d = Some(weights);
+    let r = evaluate_offline(&policy, &ds, 3, 2, &dir.join("fvd")).unwrap();
+    for t in r.tasks.iter().chain([&r.mean]) {
+        let (p, h) = (t.fvd_predicted.unwrap(), t.fvd_copy_clip.unwrap());
+        assert!(p.is_finite() && h.is_finite() && p > -1e-6 && h > -1e-6, "{t:?}");
+    }
+    assert!(r.tasks[0].fvd_predicted.unwrap() > 0.0, "random predictions are not the real clips");
+    assert!(markdown(&r).contains("predicted FVD"), "{}", markdown(&r));
+    let json = std::fs::read_to_string(dir.join("fvd/offline.json")).unwrap();
+    assert!(json.contains("fvd_predicted"), "{json}");
+    policy.config.eval.i3d = Some(dir.join("absent.safetensors"));
+    let e = format!("{:#}", evaluate_offline(&policy, &ds, 3, 2, &dir.join("x")).err().unwrap());
+    assert!(e.contains("absent.safetensors"), "{e}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// Video-MTDT decides through the same evaluation loop as VPDD: H planned
+/// actions inside the tokenizer's bounds, no imagined future, and rollouts
+/// of the real frames alone.
+#[test]
+fn video_mtdt_runs_through_the_same_evaluation_loop() {
+    let policy = vpdd_policy::mtdt::MtdtPolicy::random_beside(random_policy());
+    let c = &policy.config;
+    let clip = c.data.clip_frames as usize * c.data.frame_bytes();
+    let instruction = vpdd_sim::tasks::instruction(TASK).unwrap();
+    let decisions = policy.act(&[vec![90u8; clip], vec![10u8; clip]], &vec![vec![0.0, 0.6, 0.2, 1.0]; 2], &[instruction; 2]).unwrap();
+    for d in &decisions {
+        assert_eq!(d.plan.len(), c.actions.horizon as usize);
+        assert!(d.plan.iter().flatten().all(|x| (-1.0..=1.0).contains(x)) && d.imagined.is_empty(), "{d:?}");
+    }
+    let e = policy.act(&[vec![0u8; clip]], &[], &[instruction]).unwrap_err().to_string();
+    assert!(e.contains("proprioceptive"), "{e}");
+    let out = std::env::temp_dir().join(format!("vpdd-eval-mtdt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let report = evaluate(&Actor::Mtdt(&policy), &eval_options(&out, 1, 3)).unwrap();
+    assert_eq!((report.actor.as_str(), report.episodes.len(), report.sample_steps), ("video-mtdt", 1, None));
+    let gif = image::open(out.join(&report.gifs[0])).unwrap();
+    assert_eq!((gif.width(), gif.height()), (3 * 16, 3 * 16), "the real frames alone");
+    assert!(vpdd_policy::eval::markdown(&report).contains("Video-MTDT"));
+    std::fs::remove_dir_all(out).unwrap();
 }

@@ -147,6 +147,42 @@ pub struct EnvSpec {
     /// rendered at `size / crop`, cropped to `size`.
     pub crop: f64,
     pub max_steps: u32,
+    /// A visual shift to evaluate under (none by default).
+    pub shift: VisualShift,
+}
+
+/// The paper's visual shifts (its "shifted camera" and texture figures):
+/// every camera orbited about the table's vertical axis, and the table's
+/// wood swapped for the scene's metal texture. Only the rendering changes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VisualShift {
+    /// Degrees the cameras orbit (positive: anticlockwise seen from above); 0: none.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub camera_degrees: f64,
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub texture: bool,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+impl VisualShift {
+    pub fn is_none(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// `none`, `camera` (an orbit of `degrees`) or `texture`, as
+    /// `vpdd eval metaworld --shift` names them.
+    pub fn named(name: &str, degrees: f64) -> Result<Self, String> {
+        match name {
+            "none" => Ok(Self::default()),
+            "camera" if degrees != 0.0 && degrees.abs() <= 90.0 => Ok(Self { camera_degrees: degrees, texture: false }),
+            "camera" => Err(format!("a camera shift of {degrees}° is none or past 90°; give --shift-degrees in [-90, 90], not 0")),
+            "texture" => Ok(Self { camera_degrees: 0.0, texture: true }),
+            other => Err(format!("unknown shift `{other}`: none, camera or texture")),
+        }
+    }
 }
 
 /// One observation: after a reset (no action) or after a step.
@@ -203,7 +239,7 @@ impl MetaWorld {
         let timeout = std::mem::replace(&mut p.timeout, STARTUP_TIMEOUT);
         let made = p.request(&json!({
             "cmd": "make", "task": spec.task, "cameras": spec.cameras,
-            "size": spec.size, "crop": spec.crop, "max_steps": spec.max_steps,
+            "size": spec.size, "crop": spec.crop, "max_steps": spec.max_steps, "shift": spec.shift,
         }));
         p.timeout = timeout;
         made.map(|_| ())

@@ -216,7 +216,14 @@ fn demo_seed_slots(opts: &CollectOptions, tasks: &[String]) -> anyhow::Result<Ha
     let mut out = HashMap::new();
     let mut env: Option<MetaWorld> = None;
     for task in tasks {
-        let spec = EnvSpec { task: task.clone(), cameras: opts.cameras[..1].to_vec(), size: 16, crop: 1.0, max_steps: opts.max_steps };
+        let spec = EnvSpec {
+            task: task.clone(),
+            cameras: opts.cameras[..1].to_vec(),
+            size: 16,
+            crop: 1.0,
+            max_steps: opts.max_steps,
+            shift: Default::default(),
+        };
         match env.as_mut() {
             Some(e) => e.set_spec(spec)?,
             None => env = Some(MetaWorld::with_env(spec, &opts.python, opts.timeout, opts.sim_env.clone())?),
@@ -284,6 +291,7 @@ fn collect_worker(opts: &CollectOptions, queue: &Mutex<VecDeque<Job>>, stop: &At
             size: opts.frame_size,
             crop: opts.view_crop,
             max_steps: opts.max_steps,
+            shift: Default::default(),
         };
         let ready = match env.as_mut() {
             Some(e) => e.set_spec(spec),
@@ -459,7 +467,8 @@ pub fn bench_collect(
     steps: u32,
     max_processes: usize,
 ) -> anyhow::Result<Vec<CollectBench>> {
-    let spec = EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size, crop, max_steps: steps };
+    let spec =
+        EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size, crop, max_steps: steps, shift: Default::default() };
     let mut envs: Vec<MetaWorld> =
         (0..max_processes).map(|_| MetaWorld::new(spec.clone(), python, Duration::from_secs(120))).collect::<Result<_, _>>()?;
     let mut out = Vec::new();

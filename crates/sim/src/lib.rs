@@ -11,7 +11,7 @@ pub mod collect;
 mod protocol;
 pub mod tasks;
 
-pub use client::{find_python, EnvSpec, MetaWorld, SimProcess, Step};
+pub use client::{find_python, EnvSpec, MetaWorld, SimProcess, Step, VisualShift};
 pub use collect::{collect_demos, CollectOptions, TaskSummary};
 pub use protocol::{read_reply, Reply, SimError};
 

@@ -5,7 +5,7 @@ use std::time::Duration;
 use vpdd_config::ActionLabels;
 use vpdd_data::EpisodeDataset;
 use vpdd_sim::collect::{collect_demos, expert_episode, CollectOptions};
-use vpdd_sim::{find_python, EnvSpec, MetaWorld, SimError};
+use vpdd_sim::{find_python, EnvSpec, MetaWorld, SimError, VisualShift};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("vpdd-sim-{name}-{}", std::process::id()));
@@ -66,7 +66,14 @@ fn collects_successful_demos_that_reopen_and_replay() {
     }
     // The recorded seed replays the same episode.
     let ep = ds.episode(0).unwrap();
-    let spec = EnvSpec { task: ep.record.task.clone(), cameras: vec!["corner2".into()], size: 32, crop: 1.0, max_steps: 150 };
+    let spec = EnvSpec {
+        task: ep.record.task.clone(),
+        cameras: vec!["corner2".into()],
+        size: 32,
+        crop: 1.0,
+        max_steps: 150,
+        shift: Default::default(),
+    };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let again = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed, None).unwrap();
     assert_eq!(again.actions, ep.actions);
@@ -94,7 +101,8 @@ fn a_simulator_that_dies_mid_episode_is_a_clear_error_and_leaves_no_complete_dat
 
 #[test]
 fn a_killed_process_is_restarted_at_the_next_episode_and_bad_names_are_listed() {
-    let spec = EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 0.5, max_steps: 50 };
+    let spec =
+        EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 0.5, max_steps: 50, shift: Default::default() };
     let mut env = MetaWorld::new(spec.clone(), &find_python(), Duration::from_secs(60)).unwrap();
     env.reset(1).unwrap();
     env.step(&[0.1, 0.0, 0.0, 0.0]).unwrap();
@@ -118,7 +126,8 @@ fn a_killed_process_is_restarted_at_the_next_episode_and_bad_names_are_listed() 
 fn a_process_whose_pipes_closed_is_replaced_even_before_it_exits() {
     // The simulated crash closes its pipes and lives on for 20 s, so the
     // reset after it cannot learn from the process table that it died.
-    let spec = EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 0.5, max_steps: 50 };
+    let spec =
+        EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 0.5, max_steps: 50, shift: Default::default() };
     let env_vars = vec![("VPDD_SIM_DIE_AFTER_STEPS".into(), "2".into()), ("VPDD_SIM_LINGER_SECONDS".into(), "20".into())];
     let mut env = MetaWorld::with_env(spec, &find_python(), Duration::from_secs(60), env_vars).unwrap();
     env.reset(1).unwrap();
@@ -135,7 +144,14 @@ fn a_process_whose_pipes_closed_is_replaced_even_before_it_exits() {
 /// top to bottom in the order named, after a reset and after a step.
 #[test]
 fn a_multi_view_frame_is_each_cameras_frame_stacked() {
-    let one = |camera: &str| EnvSpec { task: "button-press-v3".into(), cameras: vec![camera.into()], size: 32, crop: 0.5, max_steps: 20 };
+    let one = |camera: &str| EnvSpec {
+        task: "button-press-v3".into(),
+        cameras: vec![camera.into()],
+        size: 32,
+        crop: 0.5,
+        max_steps: 20,
+        shift: Default::default(),
+    };
     let frames = |spec: EnvSpec| {
         let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
         let reset = env.reset(3).unwrap().frame;
@@ -154,7 +170,14 @@ fn a_multi_view_frame_is_each_cameras_frame_stacked() {
 /// size: `crop` 0.5 at 32 px renders at 64 and keeps [16, 48) of each axis.
 #[test]
 fn a_cropped_frame_is_the_centre_of_the_larger_render() {
-    let whole = EnvSpec { task: "door-open-v3".into(), cameras: vec!["corner2".into()], size: 64, crop: 1.0, max_steps: 50 };
+    let whole = EnvSpec {
+        task: "door-open-v3".into(),
+        cameras: vec!["corner2".into()],
+        size: 64,
+        crop: 1.0,
+        max_steps: 50,
+        shift: Default::default(),
+    };
     let mut env = MetaWorld::new(whole.clone(), &find_python(), Duration::from_secs(60)).unwrap();
     let big = env.reset(5).unwrap().frame;
     env.set_spec(EnvSpec { size: 32, crop: 0.5, ..whole }).unwrap();
@@ -163,7 +186,14 @@ fn a_cropped_frame_is_the_centre_of_the_larger_render() {
     let centre: Vec<u8> = (16..48).flat_map(|y| big[(y * 64 + 16) * 3..(y * 64 + 48) * 3].to_vec()).collect();
     assert_eq!(small, centre);
     let e = env
-        .set_spec(EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 0.0, max_steps: 5 })
+        .set_spec(EnvSpec {
+            task: "reach-v3".into(),
+            cameras: vec!["corner2".into()],
+            size: 32,
+            crop: 0.0,
+            max_steps: 5,
+            shift: Default::default(),
+        })
         .unwrap_err()
         .to_string();
     assert!(e.contains("crop"), "{e}");
@@ -175,7 +205,8 @@ fn a_cropped_frame_is_the_centre_of_the_larger_render() {
 /// reproduces the frames.
 #[test]
 fn noisy_demos_can_record_the_experts_clean_actions() {
-    let spec = EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 1.0, max_steps: 40 };
+    let spec =
+        EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 1.0, max_steps: 40, shift: Default::default() };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let executed = expert_episode(&mut env, 11, 0.3, ActionLabels::Executed, None).unwrap();
     let clean = expert_episode(&mut env, 11, 0.3, ActionLabels::Expert, None).unwrap();
@@ -211,7 +242,14 @@ fn actionless_robot_video_keeps_frames_and_instructions_only() {
     assert_eq!(ep.frames.len(), (ep.record.length as usize + 1) * 32 * 32 * 3);
     assert_eq!(ep.record.instruction, vpdd_sim::tasks::instruction("reach-v3").unwrap());
     // the same episode as the expert plays it from that seed, frame for frame
-    let spec = EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 1.0, max_steps: 150 };
+    let spec = EnvSpec {
+        task: "reach-v3".into(),
+        cameras: vec!["corner2".into()],
+        size: 32,
+        crop: 1.0,
+        max_steps: 150,
+        shift: Default::default(),
+    };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let played = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed, None).unwrap();
     assert_eq!(played.frames, ep.frames);
@@ -225,7 +263,14 @@ fn actionless_robot_video_keeps_frames_and_instructions_only() {
 /// steps as the demo that stops there, then more, to exactly that length.
 #[test]
 fn a_fixed_length_demo_goes_on_past_the_first_success() {
-    let spec = EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 1.0, max_steps: 150 };
+    let spec = EnvSpec {
+        task: "reach-v3".into(),
+        cameras: vec!["corner2".into()],
+        size: 32,
+        crop: 1.0,
+        max_steps: 150,
+        shift: Default::default(),
+    };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let seed = vpdd_sim::collect::episode_seed(0, "reach-v3", 0, 0);
     let short = expert_episode(&mut env, seed, 0.0, ActionLabels::Executed, None).unwrap();
@@ -255,7 +300,14 @@ fn spread_demo_goals_are_the_farthest_point_choice_of_the_candidates() {
     collect_demos(&o).unwrap();
     let ds = EpisodeDataset::open(&out).unwrap();
     assert_eq!(ds.meta.spec.settings["demo_goals"], "spread");
-    let spec = EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 16, crop: 1.0, max_steps: 150 };
+    let spec = EnvSpec {
+        task: "reach-v3".into(),
+        cameras: vec!["corner2".into()],
+        size: 16,
+        crop: 1.0,
+        max_steps: 150,
+        shift: Default::default(),
+    };
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let seeds: Vec<u64> = (0..24).map(|slot| vpdd_sim::collect::episode_seed(0, "reach-v3", slot, 0)).collect();
     let goals: Vec<[f32; 3]> = seeds.iter().map(|&s| vpdd_sim::object_and_goal(&env.reset(s).unwrap().state).unwrap().1).collect();
@@ -274,4 +326,48 @@ fn spread_demo_goals_are_the_farthest_point_choice_of_the_candidates() {
     };
     assert!(closest(&chosen) > closest(&[0, 1, 2]), "spread {} m apart at least, random slots {} m", closest(&chosen), closest(&[0, 1, 2]));
     std::fs::remove_dir_all(out).unwrap();
+}
+
+/// The visual shifts change the rendering and nothing else: the same seed
+/// gives the same state and, after the same action, the same next state,
+/// while every shifted frame differs from the unshifted one; a shift does
+/// not outlive its `make` (back to none, the frames are the original ones).
+#[test]
+fn visual_shifts_change_the_frames_and_not_the_physics() {
+    let base = EnvSpec {
+        task: "button-press-v3".into(),
+        cameras: vec!["corner2".into()],
+        size: 32,
+        crop: 0.5,
+        max_steps: 20,
+        shift: Default::default(),
+    };
+    let mut env = MetaWorld::new(base.clone(), &find_python(), Duration::from_secs(60)).unwrap();
+    let mut observe = |shift: VisualShift| {
+        env.set_spec(EnvSpec { shift, ..base.clone() }).unwrap();
+        let first = env.reset(3).unwrap();
+        let next = env.step(&[0.5, -0.2, 0.3, 1.0]).unwrap();
+        (first.frame, first.state, next.state)
+    };
+    let (frame, state, next) = observe(VisualShift::default());
+    let shifts = [
+        VisualShift::named("camera", 15.0).unwrap(),
+        VisualShift::named("camera", -15.0).unwrap(),
+        VisualShift::named("texture", 15.0).unwrap(),
+    ];
+    let mut shifted = Vec::new();
+    for shift in shifts {
+        let (f, s, n) = observe(shift);
+        assert_eq!((&s, &n), (&state, &next), "{shift:?} changed the physics");
+        let changed = f.iter().zip(&frame).filter(|(a, b)| a != b).count();
+        assert!(changed > frame.len() / 10, "{shift:?} changed only {changed} of {} bytes", frame.len());
+        shifted.push(f);
+    }
+    assert_ne!(shifted[0], shifted[1], "the orbit's direction matters");
+    assert_eq!(observe(VisualShift::default()).0, frame, "no shift left behind");
+
+    assert!(VisualShift::named("camera", 0.0).unwrap_err().contains("--shift-degrees"));
+    assert!(VisualShift::named("fog", 15.0).unwrap_err().contains("none, camera or texture"));
+    let e = env.set_spec(EnvSpec { shift: VisualShift { camera_degrees: 120.0, texture: false }, ..base }).unwrap_err().to_string();
+    assert!(e.contains("camera_degrees"), "{e}");
 }

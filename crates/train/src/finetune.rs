@@ -125,6 +125,28 @@ pub fn proprio_stats(datasets: &[TokenDataset], dims: usize, demos_per_task: Opt
     Ok((t.mean_dim(0, false, tch::Kind::Float), t.std_dim(0, false, false)))
 }
 
+/// What an action model trains on from robot demo tokens: their shared
+/// action tokenizer, every acting step of the demos used, the bins that pad
+/// a plan past an episode's end, and the robot state's size (0: none used).
+pub struct DemoSteps {
+    pub tokenizer: ActionTokenizer,
+    pub items: Vec<crate::batches::Item>,
+    pub pad: Vec<u16>,
+    pub proprio_dims: u32,
+}
+
+/// The [`DemoSteps`] of the token datasets `datasets` (opened from `dirs`) under `c`.
+pub fn demo_steps(c: &Config, dirs: &[PathBuf], datasets: &[TokenDataset]) -> Result<DemoSteps> {
+    let tokenizer = shared_action_tokenizer(dirs)?;
+    let items = acting_clips(datasets, c.finetune.demos_per_task)?;
+    if items.is_empty() {
+        bail!("the token datasets hold no action step");
+    }
+    let pad = zero_action_bins(&tokenizer)?;
+    let proprio_dims = proprio_dims_of(c, datasets)?;
+    Ok(DemoSteps { tokenizer, items, pad, proprio_dims })
+}
+
 pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     let c = &opts.config;
     let dev = vpdd_models::vqvae::device(c);
@@ -139,13 +161,7 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
             opts.instructions.encoder
         );
     }
-    let tokenizer = shared_action_tokenizer(&opts.tokens)?;
-    let items = acting_clips(&datasets, c.finetune.demos_per_task)?;
-    if items.is_empty() {
-        bail!("the token datasets hold no action step");
-    }
-    let pad = zero_action_bins(&tokenizer)?;
-    let proprio_dims = proprio_dims_of(c, &datasets)?;
+    let DemoSteps { tokenizer, items, pad, proprio_dims } = demo_steps(c, &opts.tokens, &datasets)?;
     let frames = (c.action_model.frame_keypoints > 0).then(|| DemoFrames::load(&datasets)).transpose()?;
     // The initial weights follow from the seed alone, so a run is reproducible
     // and a resumed run continues the one it resumes.

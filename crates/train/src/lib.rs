@@ -8,6 +8,7 @@ pub mod curves;
 pub mod decode;
 pub mod encode;
 pub mod finetune;
+pub mod mtdt;
 pub mod pretrain;
 pub mod stage;
 pub mod vqvae;

@@ -139,7 +139,36 @@ impl StageTrainer {
         resume: bool,
         progress: bool,
     ) -> Result<Self> {
-        let timesteps = diffusion.timesteps as usize;
+        Self::start_stage(name, vs, out, settings, inputs, Some(diffusion), resume, progress)
+    }
+
+    /// [`Self::start`] for a stage trained without diffusion (a baseline
+    /// trained by cross-entropy): no k-sampler; its curves are the loss and
+    /// the `accuracy` it logs.
+    pub fn start_supervised(
+        name: &str,
+        vs: &mut nn::VarStore,
+        out: &Path,
+        settings: &TrainConfig,
+        inputs: serde_json::Value,
+        resume: bool,
+        progress: bool,
+    ) -> Result<Self> {
+        Self::start_stage(name, vs, out, settings, inputs, None, resume, progress)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn start_stage(
+        name: &str,
+        vs: &mut nn::VarStore,
+        out: &Path,
+        settings: &TrainConfig,
+        inputs: serde_json::Value,
+        diffusion: Option<&DiffusionConfig>,
+        resume: bool,
+        progress: bool,
+    ) -> Result<Self> {
+        let timesteps = diffusion.map(|d| d.timesteps as usize);
         let mut resume_at = None;
         if out.join(STATE_FILE).exists() {
             if !resume {
@@ -155,32 +184,35 @@ impl StageTrainer {
                     inputs
                 );
             }
-            let sampler = (state.sampler_counts.len() == timesteps).then_some((state.sampler_loss_sq, state.sampler_counts));
+            let sampler = (Some(state.sampler_counts.len()) == timesteps).then_some((state.sampler_loss_sq, state.sampler_counts));
             resume_at = Some(ResumePoint { step: state.step, sampler });
         }
         let (stage, total) = (name.to_string(), settings.steps);
+        let curves = match diffusion {
+            Some(_) => (name.into(), vec!["loss", "vlb", "masked_accuracy"], vec!["loss", "vlb"]),
+            None => (name.into(), vec!["loss", "accuracy"], vec!["loss"]),
+        };
         let spec = LoopSpec {
             name: name.into(),
             settings: settings.clone(),
             model_file: MODEL_FILE,
             ema: true,
-            sampler: Some(TimestepSampler::new(timesteps, diffusion.importance_warmup as u64)),
+            sampler: diffusion.map(|d| TimestepSampler::new(d.timesteps as usize, d.importance_warmup as u64)),
             record: StageRecordFile {
                 file: STATE_FILE,
                 write: Box::new(move |step, sampler| {
-                    let sampler = sampler.expect("a diffusion stage samples k");
                     let state = StageState {
                         stage: stage.clone(),
                         step,
                         total_steps: total,
                         inputs: inputs.clone(),
-                        sampler_loss_sq: sampler.loss_sq.clone(),
-                        sampler_counts: sampler.counts.clone(),
+                        sampler_loss_sq: sampler.map(|s| s.loss_sq.clone()).unwrap_or_default(),
+                        sampler_counts: sampler.map(|s| s.counts.clone()).unwrap_or_default(),
                     };
                     Ok(serde_json::to_string_pretty(&state)?.into_bytes())
                 }),
             },
-            curves: (name.into(), vec!["loss", "vlb", "masked_accuracy"], vec!["loss", "vlb"]),
+            curves,
         };
         Self::open(spec, vs, out, resume_at, progress)
     }

@@ -544,3 +544,54 @@ fn demos_per_task_takes_the_first_demos_of_each_task() {
     assert!(items.iter().all(|i| i.episode != 0));
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// Video-MTDT learns its demos by behaviour cloning (its loss falls), logs
+/// and checkpoints like the diffusion stages, resumes its step count and
+/// refuses tokens of another VQ-VAE.
+#[test]
+fn video_mtdt_learns_its_demos_and_resumes() {
+    use vpdd_train::mtdt::{train_mtdt, MtdtOptions};
+    tch::manual_seed(4);
+    let mut c = small_diffusion_config();
+    c.action_model.proprio = true;
+    c.finetune.steps = 80;
+    c.finetune.checkpoint_every = 40;
+    c.finetune.warmup_steps = 0;
+    let tokens = tmp("mtdt-tokens");
+    token_dataset(&tokens, &c, "vq1");
+    let vqvae = vpdd_models::testing::random_vqvae(&c, "vq1");
+    let out = tmp("mtdt");
+    let mut opts = MtdtOptions {
+        tokens: vec![tokens.clone()],
+        vqvae: &vqvae,
+        out: out.clone(),
+        config: c.clone(),
+        instructions: instructions(8),
+        resume: false,
+        progress: false,
+    };
+    train_mtdt(&opts).unwrap();
+    let losses: Vec<f64> = std::fs::read_to_string(out.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"].as_f64().unwrap())
+        .collect();
+    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
+    let (first, last) = (mean(&losses[..10]), mean(&losses[70..]));
+    assert!(last < 0.5 * first, "behaviour cloning did not fit the demos: {first:.3} → {last:.3}");
+    for f in ["model.safetensors", "ema.safetensors", "state.json", "actions.json", "curves.png"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let state = vpdd_models::checkpoint::read_state(&out).unwrap();
+    assert_eq!((state.stage.as_str(), state.inputs["proprio_dims"].as_u64()), ("mtdt", Some(4)));
+    opts.resume = true;
+    opts.config.finetune.steps = 90;
+    train_mtdt(&opts).unwrap();
+    assert_eq!(steps_logged(&out), (1..=90).collect::<Vec<_>>(), "the resumed run continues at step 81");
+    let other = vpdd_models::testing::random_vqvae(&c, "vq2");
+    let e = train_mtdt(&MtdtOptions { vqvae: &other, out: tmp("mtdt2"), resume: false, ..opts }).unwrap_err().to_string();
+    assert!(e.contains("not by vq2"), "{e}");
+    for d in [tokens, out] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}

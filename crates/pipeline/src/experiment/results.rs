@@ -51,10 +51,16 @@ pub fn markdown(r: &ExperimentResults) -> String {
                 None => " — |".into(),
             };
         }
-        let db = match (c.psnr_predicted, c.psnr_copy_history) {
+        let mut db = match (c.psnr_predicted, c.psnr_copy_history) {
             (Some(p), Some(h)) => format!("{p:.2} vs {h:.2} dB"),
             _ => "—".into(),
         };
+        if let (Some(p), Some(h)) = (c.ssim_predicted, c.ssim_copy_history) {
+            db += &format!(", SSIM {p:.3} vs {h:.3}");
+        }
+        if let (Some(p), Some(h)) = (c.fvd_predicted, c.fvd_copy_history) {
+            db += &format!(", FVD {p:.1} vs {h:.1}");
+        }
         md += &format!(" {} | {db} | {:.1} |\n", c.action_error.map_or("—".into(), |e| format!("{e:.3}")), c.cpu_minutes);
     }
     md += &format!("\nShared stages (collection, VQ-VAE, encoding, the random p_θ1): {:.0} CPU minutes.\n", r.shared_cpu_minutes);
