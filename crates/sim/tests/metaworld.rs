@@ -13,6 +13,11 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// The simulator of `task` through the corner2 camera, unshifted.
+fn corner2(task: impl Into<String>, size: u32, crop: f64, max_steps: u32) -> EnvSpec {
+    EnvSpec { task: task.into(), cameras: vec!["corner2".into()], size, crop, max_steps, shift: Default::default() }
+}
+
 fn options(out: PathBuf) -> CollectOptions {
     CollectOptions {
         out,
@@ -66,14 +71,7 @@ fn collects_successful_demos_that_reopen_and_replay() {
     }
     // The recorded seed replays the same episode.
     let ep = ds.episode(0).unwrap();
-    let spec = EnvSpec {
-        task: ep.record.task.clone(),
-        cameras: vec!["corner2".into()],
-        size: 32,
-        crop: 1.0,
-        max_steps: 150,
-        shift: Default::default(),
-    };
+    let spec = corner2(ep.record.task.clone(), 32, 1.0, 150);
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let again = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed, None).unwrap();
     assert_eq!(again.actions, ep.actions);
@@ -101,8 +99,7 @@ fn a_simulator_that_dies_mid_episode_is_a_clear_error_and_leaves_no_complete_dat
 
 #[test]
 fn a_killed_process_is_restarted_at_the_next_episode_and_bad_names_are_listed() {
-    let spec =
-        EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 0.5, max_steps: 50, shift: Default::default() };
+    let spec = corner2("reach-v3", 32, 0.5, 50);
     let mut env = MetaWorld::new(spec.clone(), &find_python(), Duration::from_secs(60)).unwrap();
     env.reset(1).unwrap();
     env.step(&[0.1, 0.0, 0.0, 0.0]).unwrap();
@@ -126,8 +123,7 @@ fn a_killed_process_is_restarted_at_the_next_episode_and_bad_names_are_listed() 
 fn a_process_whose_pipes_closed_is_replaced_even_before_it_exits() {
     // The simulated crash closes its pipes and lives on for 20 s, so the
     // reset after it cannot learn from the process table that it died.
-    let spec =
-        EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 0.5, max_steps: 50, shift: Default::default() };
+    let spec = corner2("reach-v3", 32, 0.5, 50);
     let env_vars = vec![("VPDD_SIM_DIE_AFTER_STEPS".into(), "2".into()), ("VPDD_SIM_LINGER_SECONDS".into(), "20".into())];
     let mut env = MetaWorld::with_env(spec, &find_python(), Duration::from_secs(60), env_vars).unwrap();
     env.reset(1).unwrap();
@@ -170,14 +166,7 @@ fn a_multi_view_frame_is_each_cameras_frame_stacked() {
 /// size: `crop` 0.5 at 32 px renders at 64 and keeps [16, 48) of each axis.
 #[test]
 fn a_cropped_frame_is_the_centre_of_the_larger_render() {
-    let whole = EnvSpec {
-        task: "door-open-v3".into(),
-        cameras: vec!["corner2".into()],
-        size: 64,
-        crop: 1.0,
-        max_steps: 50,
-        shift: Default::default(),
-    };
+    let whole = corner2("door-open-v3", 64, 1.0, 50);
     let mut env = MetaWorld::new(whole.clone(), &find_python(), Duration::from_secs(60)).unwrap();
     let big = env.reset(5).unwrap().frame;
     env.set_spec(EnvSpec { size: 32, crop: 0.5, ..whole }).unwrap();
@@ -185,17 +174,7 @@ fn a_cropped_frame_is_the_centre_of_the_larger_render() {
     assert_eq!(small.len(), 32 * 32 * 3);
     let centre: Vec<u8> = (16..48).flat_map(|y| big[(y * 64 + 16) * 3..(y * 64 + 48) * 3].to_vec()).collect();
     assert_eq!(small, centre);
-    let e = env
-        .set_spec(EnvSpec {
-            task: "reach-v3".into(),
-            cameras: vec!["corner2".into()],
-            size: 32,
-            crop: 0.0,
-            max_steps: 5,
-            shift: Default::default(),
-        })
-        .unwrap_err()
-        .to_string();
+    let e = env.set_spec(corner2("reach-v3", 32, 0.0, 5)).unwrap_err().to_string();
     assert!(e.contains("crop"), "{e}");
 }
 
@@ -205,8 +184,7 @@ fn a_cropped_frame_is_the_centre_of_the_larger_render() {
 /// reproduces the frames.
 #[test]
 fn noisy_demos_can_record_the_experts_clean_actions() {
-    let spec =
-        EnvSpec { task: "reach-v3".into(), cameras: vec!["corner2".into()], size: 32, crop: 1.0, max_steps: 40, shift: Default::default() };
+    let spec = corner2("reach-v3", 32, 1.0, 40);
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let executed = expert_episode(&mut env, 11, 0.3, ActionLabels::Executed, None).unwrap();
     let clean = expert_episode(&mut env, 11, 0.3, ActionLabels::Expert, None).unwrap();
@@ -242,14 +220,7 @@ fn actionless_robot_video_keeps_frames_and_instructions_only() {
     assert_eq!(ep.frames.len(), (ep.record.length as usize + 1) * 32 * 32 * 3);
     assert_eq!(ep.record.instruction, vpdd_sim::tasks::instruction("reach-v3").unwrap());
     // the same episode as the expert plays it from that seed, frame for frame
-    let spec = EnvSpec {
-        task: "reach-v3".into(),
-        cameras: vec!["corner2".into()],
-        size: 32,
-        crop: 1.0,
-        max_steps: 150,
-        shift: Default::default(),
-    };
+    let spec = corner2("reach-v3", 32, 1.0, 150);
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let played = expert_episode(&mut env, ep.record.seed, 0.0, ActionLabels::Executed, None).unwrap();
     assert_eq!(played.frames, ep.frames);
@@ -263,14 +234,7 @@ fn actionless_robot_video_keeps_frames_and_instructions_only() {
 /// steps as the demo that stops there, then more, to exactly that length.
 #[test]
 fn a_fixed_length_demo_goes_on_past_the_first_success() {
-    let spec = EnvSpec {
-        task: "reach-v3".into(),
-        cameras: vec!["corner2".into()],
-        size: 32,
-        crop: 1.0,
-        max_steps: 150,
-        shift: Default::default(),
-    };
+    let spec = corner2("reach-v3", 32, 1.0, 150);
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let seed = vpdd_sim::collect::episode_seed(0, "reach-v3", 0, 0);
     let short = expert_episode(&mut env, seed, 0.0, ActionLabels::Executed, None).unwrap();
@@ -300,14 +264,7 @@ fn spread_demo_goals_are_the_farthest_point_choice_of_the_candidates() {
     collect_demos(&o).unwrap();
     let ds = EpisodeDataset::open(&out).unwrap();
     assert_eq!(ds.meta.spec.settings["demo_goals"], "spread");
-    let spec = EnvSpec {
-        task: "reach-v3".into(),
-        cameras: vec!["corner2".into()],
-        size: 16,
-        crop: 1.0,
-        max_steps: 150,
-        shift: Default::default(),
-    };
+    let spec = corner2("reach-v3", 16, 1.0, 150);
     let mut env = MetaWorld::new(spec, &find_python(), Duration::from_secs(60)).unwrap();
     let seeds: Vec<u64> = (0..24).map(|slot| vpdd_sim::collect::episode_seed(0, "reach-v3", slot, 0)).collect();
     let goals: Vec<[f32; 3]> = seeds.iter().map(|&s| vpdd_sim::object_and_goal(&env.reset(s).unwrap().state).unwrap().1).collect();
@@ -334,14 +291,7 @@ fn spread_demo_goals_are_the_farthest_point_choice_of_the_candidates() {
 /// not outlive its `make` (back to none, the frames are the original ones).
 #[test]
 fn visual_shifts_change_the_frames_and_not_the_physics() {
-    let base = EnvSpec {
-        task: "button-press-v3".into(),
-        cameras: vec!["corner2".into()],
-        size: 32,
-        crop: 0.5,
-        max_steps: 20,
-        shift: Default::default(),
-    };
+    let base = corner2("button-press-v3", 32, 0.5, 20);
     let mut env = MetaWorld::new(base.clone(), &find_python(), Duration::from_secs(60)).unwrap();
     let mut observe = |shift: VisualShift| {
         env.set_spec(EnvSpec { shift, ..base.clone() }).unwrap();
