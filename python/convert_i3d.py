@@ -69,8 +69,9 @@ def main():
     wrong = [k for k, v in keep.items() if k in expected and tuple(v.shape) != tuple(expected[k].shape)]
     if wrong:
         sys.exit(f"{a.input}: {wrong[0]} is {tuple(keep[wrong[0]].shape)}, I3D's is {tuple(expected[wrong[0]].shape)}")
-    write_safetensors({k: v.float() for k, v in keep.items() if k in expected}, a.output)
-    print(f"wrote {a.output}: {len(keep)} tensors")
+    written = {k: v.float() for k, v in keep.items() if k in expected}
+    write_safetensors(written, a.output)
+    print(f"wrote {a.output}: {len(written)} tensors")
 
 
 if __name__ == "__main__":

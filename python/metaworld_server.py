@@ -141,6 +141,8 @@ class Server:
             pivot = np.array(self.PIVOT)
             for camera in self.cameras:
                 c = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+                if model.cam_bodyid[c] != 0:
+                    raise ValueError(f"camera `{camera}` rides on a body; a camera shift orbits cameras fixed in the world")
                 model.cam_pos[c] = rot @ (model.cam_pos[c] - pivot) + pivot
                 q = np.zeros(4)
                 mujoco.mju_mulQuat(q, yaw, model.cam_quat[c].copy())

@@ -9,7 +9,9 @@
 //!   video: robot episodes of the same tasks and of other tasks on goals of
 //!   their own (frames and instructions only), and human clips;
 //! - `without-human`: the paper's "VPDD w/o human", the same without the
-//!   human clips (robot video only).
+//!   human clips (robot video only) in p_θ1's pre-training; the VQ-VAE every
+//!   cell shares was still trained on all the experiment's video, human
+//!   clips included when `actionless.human` is on.
 //!
 //! Everything the cells share is made once in the experiment's folder (demos,
 //! actionless video, one VQ-VAE over all of it, the tokens); each cell has a

@@ -302,8 +302,10 @@ impl Weights<'_> {
     }
 
     fn identity(&self, c: &Config) -> serde_json::Value {
+        // I3D weights change the offline diagnostic's FVD, not what the policy does.
+        let eval = vpdd_config::EvalConfig { i3d: None, ..c.eval.clone() };
         serde_json::json!({
-            "finetune": self.inputs, "finetune_step": c.finetune.steps, "pretrain_step": c.pretrain.steps, "eval": c.eval,
+            "finetune": self.inputs, "finetune_step": c.finetune.steps, "pretrain_step": c.pretrain.steps, "eval": eval,
         })
     }
 }
@@ -314,6 +316,12 @@ pub(crate) fn offline(stages: &mut Stages, c: &Config, w: &Weights, heldout: &Pa
     let mut inputs = w.identity(c);
     inputs["heldout"] = serde_json::to_value(&heldout_demos.meta)?;
     inputs["samples"] = OFFLINE_SAMPLES.into();
+    // 2: SSIM beside PSNR; diagnostics recorded before it are made again.
+    inputs["metrics"] = 2.into();
+    if let Some(i3d) = &c.eval.i3d {
+        let bytes = std::fs::read(i3d).with_context(|| format!("eval.i3d: cannot read {}", i3d.display()))?;
+        inputs["i3d"] = vpdd_config::hash_bytes(&bytes).into();
+    }
     let inputs_path = out.join("inputs.json");
     if read_json(&inputs_path) == Some(inputs.clone()) && out.join("offline.json").is_file() {
         return stages.skip("offline", format!("{} holds the offline diagnostic of these weights", out.display()));

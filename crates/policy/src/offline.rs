@@ -312,7 +312,9 @@ pub fn markdown(r: &OfflineReport) -> String {
         r.sample_steps
     );
     if fvd {
-        s += "FVD: Fréchet distance of I3D logits (eval.i3d), each task over its samples, the mean row over all of them.\n";
+        s += "FVD: Fréchet distance of I3D logits (eval.i3d), each task over its samples, the mean row over all of them; \
+              with fewer samples than the logits' 400 dimensions the covariances are rank-deficient, so compare rows of one \
+              table, not these figures with published FVD.\n";
     }
     s
 }
