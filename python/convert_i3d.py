@@ -58,7 +58,8 @@ def main():
     try:
         state = torch.load(a.input, map_location="cpu", weights_only=True)
     except Exception as e:  # a foreign or truncated file
-        sys.exit(f"{a.input}: not a PyTorch state_dict ({e})")
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        sys.exit(f"{a.input}: not a PyTorch state_dict ({first})")
     if not isinstance(state, dict):
         sys.exit(f"{a.input}: holds a {type(state).__name__}, not a state_dict")
     expected = InceptionI3d().state_dict()

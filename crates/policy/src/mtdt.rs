@@ -3,7 +3,7 @@
 //! network decodes the H planned actions token by token, and the evaluation
 //! loop executes them as it does VPDD's. It imagines no future.
 
-use crate::policy::{decode_plan, history_codes, proprio_tensor, require_frames_of};
+use crate::policy::{decode_plan, history_codes, proprio_tensor, require_frames_of, require_trained_on};
 use crate::Decision;
 use anyhow::{bail, ensure, Context, Result};
 use serde_json::json;
@@ -38,21 +38,7 @@ impl MtdtPolicy {
         if inputs["action_model"] != json!(config.action_model) || inputs["actions"] != json!(config.actions) {
             bail!("Video-MTDT in {} was trained with another [action_model] or [actions] than this config's", dir.display());
         }
-        ensure!(
-            inputs["vqvae"] == json!(vqvae.hash),
-            "Video-MTDT in {} was trained on tokens of VQ-VAE {}, not of {} ({})",
-            dir.display(),
-            inputs["vqvae"],
-            vqvae.hash,
-            vqvae.weights.display()
-        );
-        ensure!(
-            inputs["language"]["encoder"] == json!(instructions.encoder),
-            "Video-MTDT in {} was trained with instructions embedded by {}, not by {}",
-            dir.display(),
-            inputs["language"]["encoder"],
-            instructions.encoder
-        );
+        require_trained_on("Video-MTDT", dir, inputs, &vqvae, &instructions)?;
         let dim = inputs["language"]["dim"].as_i64().context("state.json: language.dim")?;
         let proprio_dims = inputs["proprio_dims"].as_i64().unwrap_or(0);
         let mut vs = nn::VarStore::new(vqvae.vs.device());

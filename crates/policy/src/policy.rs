@@ -47,21 +47,7 @@ impl Policy {
         let dev = vqvae.vs.device();
         require_frames_of(&vqvae, config)?;
         let (video_vs, video, video_inputs) = vpdd_models::perceiver::load_video_model(pretrain, config, dev, true)?;
-        ensure!(
-            video_inputs["vqvae"] == serde_json::json!(vqvae.hash),
-            "p_θ1 in {} was trained on tokens of VQ-VAE {}, not of {} ({})",
-            pretrain.display(),
-            video_inputs["vqvae"],
-            vqvae.hash,
-            vqvae.weights.display()
-        );
-        ensure!(
-            video_inputs["language"]["encoder"] == serde_json::json!(instructions.encoder),
-            "p_θ1 in {} was trained with instructions embedded by {}, not by {}",
-            pretrain.display(),
-            video_inputs["language"]["encoder"],
-            instructions.encoder
-        );
+        require_trained_on("p_θ1", pretrain, &video_inputs, &vqvae, &instructions)?;
         let (action_vs, action, tokenizer, action_inputs) =
             vpdd_models::gpt2::load_action_model(finetune, config, video.width(), dev, true)?;
         ensure!(
@@ -177,6 +163,34 @@ pub(crate) fn require_frames_of(vqvae: &TrainedVqVae, config: &Config) -> Result
         vqvae.config.data.cameras().join(" + "),
         config.data.frame_size,
         config.data.cameras().join(" + ")
+    );
+    Ok(())
+}
+
+/// Refuses a network (`what`, trained in `dir` with the stage `inputs`)
+/// whose tokens came from another VQ-VAE than `vqvae`, or whose
+/// instructions another encoder embedded than `instructions`'.
+pub(crate) fn require_trained_on(
+    what: &str,
+    dir: &Path,
+    inputs: &serde_json::Value,
+    vqvae: &TrainedVqVae,
+    instructions: &Instructions,
+) -> Result<()> {
+    ensure!(
+        inputs["vqvae"] == serde_json::json!(vqvae.hash),
+        "{what} in {} was trained on tokens of VQ-VAE {}, not of {} ({})",
+        dir.display(),
+        inputs["vqvae"],
+        vqvae.hash,
+        vqvae.weights.display()
+    );
+    ensure!(
+        inputs["language"]["encoder"] == serde_json::json!(instructions.encoder),
+        "{what} in {} was trained with instructions embedded by {}, not by {}",
+        dir.display(),
+        inputs["language"]["encoder"],
+        instructions.encoder
     );
     Ok(())
 }
