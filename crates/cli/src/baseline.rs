@@ -1,13 +1,17 @@
-//! `vpdd baseline mtdt train|eval`: the paper's Video-MTDT baseline, trained
-//! on the same demo tokens as p_θ2 and evaluated by the same loop as VPDD.
+//! `vpdd baseline mtdt|features train|eval`: the paper's baselines, trained
+//! on the same demos as p_θ2 and evaluated by the same loop as VPDD:
+//! Video-MTDT over the same video tokens, and R3M-/VC-1-Diffusion (p_θ2's
+//! action head on a frozen released encoder's features).
 
 use crate::embed::EncoderArgs;
 use crate::stages::{set_execute, timed, EpisodeArgs, StageArgs};
 use anyhow::Result;
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
+use vpdd_models::feature_head::EncoderKind;
 use vpdd_models::vqvae::load_vqvae;
 use vpdd_pipeline::instructions_of;
+use vpdd_policy::features::FeaturePolicy;
 use vpdd_policy::mtdt::MtdtPolicy;
 use vpdd_policy::Actor;
 
@@ -19,6 +23,90 @@ pub enum BaselineCommand {
         #[command(subcommand)]
         what: MtdtCommand,
     },
+    /// R3M-Diffusion and VC-1-Diffusion: p_θ2's action denoiser on the frozen features of a
+    /// released R3M or VC-1 encoder (weights converted by python/convert_encoders.py).
+    Features {
+        #[command(subcommand)]
+        what: FeaturesCommand,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum FeaturesCommand {
+    /// Train the head on robot demo tokens (their frames are read from the demos they were
+    /// encoded from), with p_θ2's sizes and the `[finetune]` schedule.
+    Train(FeaturesTrainArgs),
+    /// Closed-loop evaluation in the simulator, as `vpdd eval metaworld` runs VPDD.
+    Eval(FeaturesEvalArgs),
+}
+
+/// Which encoder, by its converted weights (python/convert_encoders.py).
+#[derive(Args, Debug)]
+#[group(required = true, multiple = false)]
+pub struct EncoderWeightsArgs {
+    /// R3M's ResNet (R3M-Diffusion): its model.pt converted to safetensors.
+    #[arg(long)]
+    r3m: Option<PathBuf>,
+    /// VC-1's ViT (VC-1-Diffusion): its vc1_vitl.pth converted to safetensors.
+    #[arg(long)]
+    vc1: Option<PathBuf>,
+}
+
+impl EncoderWeightsArgs {
+    fn choice(&self) -> (EncoderKind, PathBuf) {
+        match (&self.r3m, &self.vc1) {
+            (Some(p), _) => (EncoderKind::R3m, p.clone()),
+            (None, Some(p)) => (EncoderKind::Vc1, p.clone()),
+            (None, None) => unreachable!("clap requires one of --r3m and --vc1"),
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct FeaturesTrainArgs {
+    /// Robot demo token datasets (with actions).
+    #[arg(long = "tokens", required = true)]
+    tokens: Vec<PathBuf>,
+    #[command(flatten)]
+    features: EncoderWeightsArgs,
+    #[command(flatten)]
+    stage: StageArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct FeaturesEvalArgs {
+    #[command(flatten)]
+    features: EncoderWeightsArgs,
+    #[command(flatten)]
+    eval: BaselineEvalArgs,
+}
+
+/// What evaluating any baseline takes beside its own weights.
+#[derive(Args, Debug)]
+pub struct BaselineEvalArgs {
+    /// The baseline's training folder (`vpdd baseline ... train --out`).
+    #[arg(long)]
+    model: PathBuf,
+    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
+    config: String,
+    /// Planned actions executed per decision (default: eval.execute).
+    #[arg(long)]
+    execute: Option<u32>,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
+}
+
+impl BaselineEvalArgs {
+    /// The config (with --execute), the tasks and their instructions' embeddings.
+    fn prepare(&self) -> Result<(vpdd_config::Config, Vec<String>, vpdd_text::Instructions)> {
+        let mut config = crate::commands::load_config(&self.config)?;
+        set_execute(&mut config, self.execute)?;
+        let (tasks, texts) = self.episodes.tasks(&config)?;
+        let instructions = instructions_of(&self.encoder.load()?, &[], &texts)?;
+        Ok((config, tasks, instructions))
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -45,18 +133,8 @@ pub struct MtdtTrainArgs {
 pub struct MtdtEvalArgs {
     #[arg(long)]
     vqvae: PathBuf,
-    /// The training folder of `vpdd baseline mtdt train`.
-    #[arg(long)]
-    model: PathBuf,
-    #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
-    config: String,
-    /// Planned actions executed per decision (default: eval.execute).
-    #[arg(long)]
-    execute: Option<u32>,
     #[command(flatten)]
-    encoder: EncoderArgs,
-    #[command(flatten)]
-    episodes: EpisodeArgs,
+    eval: BaselineEvalArgs,
 }
 
 impl BaselineCommand {
@@ -64,6 +142,8 @@ impl BaselineCommand {
         match self {
             BaselineCommand::Mtdt { what: MtdtCommand::Train(a) } => a.run(),
             BaselineCommand::Mtdt { what: MtdtCommand::Eval(a) } => a.run(),
+            BaselineCommand::Features { what: FeaturesCommand::Train(a) } => a.run(),
+            BaselineCommand::Features { what: FeaturesCommand::Eval(a) } => a.run(),
         }
     }
 }
@@ -81,12 +161,40 @@ impl MtdtTrainArgs {
 
 impl MtdtEvalArgs {
     fn run(self) -> Result<()> {
-        let mut config = crate::commands::load_config(&self.config)?;
-        set_execute(&mut config, self.execute)?;
-        let (tasks, texts) = self.episodes.tasks(&config)?;
+        let (config, tasks, instructions) = self.eval.prepare()?;
         let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
-        let instructions = instructions_of(&self.encoder.load()?, &[], &texts)?;
-        let policy = MtdtPolicy::load(&config, vqvae, &self.model, instructions)?;
-        self.episodes.run(&config, tasks, &Actor::Mtdt(&policy))
+        let policy = MtdtPolicy::load(&config, vqvae, &self.eval.model, instructions)?;
+        self.eval.episodes.run(&config, tasks, &Actor::Mtdt(&policy))
+    }
+}
+
+impl FeaturesTrainArgs {
+    fn run(self) -> Result<()> {
+        let config = self.stage.config(|c| &mut c.finetune)?;
+        let instructions = instructions_of(&self.stage.encoder.load()?, &self.tokens, &[])?;
+        let (kind, weights) = self.features.choice();
+        let features = kind.load(&weights, vpdd_models::vqvae::device(&config))?;
+        let (out, resume, steps) = (self.stage.training.out, self.stage.training.resume, config.finetune.steps);
+        let opts = vpdd_train::features::FeatureOptions {
+            tokens: self.tokens,
+            encoder: kind,
+            weights,
+            features: &*features,
+            out,
+            config,
+            instructions,
+            resume,
+            progress: true,
+        };
+        timed(kind.baseline(), steps, &opts.out, || vpdd_train::features::train_feature_head(&opts))
+    }
+}
+
+impl FeaturesEvalArgs {
+    fn run(self) -> Result<()> {
+        let (config, tasks, instructions) = self.eval.prepare()?;
+        let (kind, weights) = self.features.choice();
+        let policy = FeaturePolicy::load(&config, kind, &weights, &self.eval.model, instructions)?;
+        self.eval.episodes.run(&config, tasks, &Actor::Features(&policy))
     }
 }

@@ -188,6 +188,9 @@ pub enum EvalCommand {
     /// Where an evaluation's episodes failed: success against the start position of the task's
     /// object and goal (replayed in the simulator for reports written before it was recorded).
     Placements(crate::placements::PlacementArgs),
+    /// Two evaluations of the same goals episode by episode: successes under each, the
+    /// episodes only one of them won, and the exact McNemar p of those.
+    Compare(crate::compare::CompareArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -271,6 +274,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Eval { what: EvalCommand::Expert(args) } => args.run(),
         Command::Eval { what: EvalCommand::Offline(args) } => args.run(),
         Command::Eval { what: EvalCommand::Placements(args) } => args.run(),
+        Command::Eval { what: EvalCommand::Compare(args) } => args.run(),
         Command::Predict(args) => args.run(),
         Command::Baseline { what } => what.run(),
         Command::Embed(args) => args.run(),

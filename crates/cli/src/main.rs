@@ -6,6 +6,7 @@ mod bench_models;
 mod bench_text;
 mod collect;
 mod commands;
+mod compare;
 mod embed;
 mod ingest;
 mod lerobot;

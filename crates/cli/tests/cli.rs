@@ -179,6 +179,33 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     let (code, _, why) = vpdd(&[&eval[..], &["--model", &mtdt, "--out", &format!("{o}/mtdt-bad"), "--shift", "fog"]].concat());
     assert!(code != 0 && why.contains("unknown shift `fog`"), "{why}");
 
+    // R3M-Diffusion on the run's demos through the same loop, on random ResNet-18 weights
+    // saved as R3M releases them and converted; Video-MTDT's folder is not taken for a head.
+    let python = vpdd_data::locate::in_project_venv("bin/python").expect("the project's .venv");
+    let script = |name: &str| format!("{}/../../python/{name}", env!("CARGO_MANIFEST_DIR"));
+    let (released, r3m) = (format!("{o}/r3m18.pt"), format!("{o}/r3m18.safetensors"));
+    for args in [
+        vec![script("encoders_reference.py"), "random".into(), "r3m".into(), released.clone(), "--depth".into(), "18".into()],
+        vec![script("convert_encoders.py"), "r3m".into(), released.clone(), r3m.clone()],
+    ] {
+        let out = Command::new(&python).args(&args).output().unwrap();
+        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let head = format!("{o}/r3m-head");
+    let train = ["--threads", "1", "baseline", "features", "train", "--config", "micro", "--tokens", &format!("{o}/tokens"), "--r3m", &r3m];
+    let (code, said, why) = vpdd(&[&train[..], &["--out", &head, "--steps", "4"]].concat());
+    assert!(code == 0 && said.contains("r3m-diffusion trained to step 4"), "{why}");
+    let eval =
+        ["--threads", "1", "baseline", "features", "eval", "--config", "micro", "--r3m", &r3m, "--episodes", "1", "--max-steps", "4"];
+    let (code, table, why) = vpdd(&[&eval[..], &["--model", &head, "--out", &format!("{o}/r3m-eval")]].concat());
+    assert!(code == 0 && table.contains("r3m-diffusion: "), "{why}\n{table}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(format!("{o}/r3m-eval/eval.json")).unwrap()).unwrap();
+    assert_eq!((report["actor"].as_str(), report["mean"]["episodes"].as_u64()), (Some("r3m-diffusion"), Some(2)), "{report}");
+    let (code, _, why) = vpdd(&[&eval[..], &["--model", &mtdt, "--out", &format!("{o}/r3m-bad")]].concat());
+    assert!(code != 0 && why.contains("not a feature baseline's") && !why.contains("panicked"), "{why}");
+    let (code, _, why) = vpdd(&[&eval[..], &["--model", &head, "--vc1", &r3m, "--out", &format!("{o}/r3m-bad")]].concat());
+    assert!(code != 0 && why.contains("cannot be used with"), "{why}");
+
     // The trained policy served over HTTP: its health names the run's tasks,
     // an answer holds H actions, and a second server on the same address is refused.
     let policy_args = ["--vqvae", &format!("{o}/vqvae"), "--pretrained", &format!("{o}/pretrain"), "--finetuned", &format!("{o}/finetune")]

@@ -13,7 +13,6 @@
 use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
 use crate::frame::FrameEncoder;
 use crate::layers::{grid_coordinate_features, linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
-use crate::perceiver::VideoPrediction;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::Path;
@@ -177,16 +176,21 @@ impl ActionDenoiser {
     /// code vectors), the instruction embeddings `[B, D_l]` and, for a model
     /// with proprioception, the robot's state `[B, P]`, and for a model with
     /// `frame_keypoints`, the current frame `[B, 3, S, S]` in [0, 1].
+    /// z is p_θ1's hidden states `[B, L, W]` (`VideoPrediction::hidden` of [`crate::perceiver`]) and,
+    /// for a model with `history_input`, `history_codes` the history's code
+    /// vectors `[B, L, d]` (`VideoPrediction::history`); a feature
+    /// baseline's z is a frozen encoder's features, with no history codes.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
-        video: &VideoPrediction,
+        z: &Tensor,
+        history_codes: Option<&Tensor>,
         x_k: &Tensor,
         k: &Tensor,
         language: &Tensor,
         proprio: Option<&Tensor>,
         frame: Option<&Tensor>,
     ) -> Tensor {
-        let z = &video.hidden;
         let b = x_k.size()[0];
         let a = self.steps * self.dims;
         assert_eq!(x_k.size(), [b, a], "noisy action tokens [B, H·D]");
@@ -194,7 +198,8 @@ impl ActionDenoiser {
         let ids = (x_k - self.first_action_id).clamp(0, self.bins);
         let mut video_in = self.video.forward(&z.detach());
         if let Some(history) = &self.history {
-            video_in = video_in + history.forward(&video.history.detach());
+            let codes = history_codes.expect("p_θ2 with history_input is called with the history's code vectors");
+            video_in = video_in + history.forward(&codes.detach());
         }
         if let Some((features, projection)) = &self.coordinates {
             video_in = video_in + projection.forward(features);

@@ -7,12 +7,16 @@
 //! - [`frame`]: the current frame as keypoints, an input of p_θ2 beyond the paper;
 //! - [`i3d`]: the I3D video network and the Fréchet distance of its features (FVD);
 //! - [`mtdt`]: Video-MTDT, the paper's Decision Transformer baseline;
+//! - [`r3m`], [`vc1`]: the frozen R3M ResNet and VC-1 ViT of the feature
+//!   baselines, read from their released weights ([`released`]), and the
+//!   action head those baselines put on them ([`feature_head`]);
 //! - [`checkpoint`]: weights on disk and the files of a trained stage, read
 //!   by every user of a trained model (training writes them);
 //! - [`layers`]: pieces several models share (attention, blocks, embeddings);
 //! - [`precision`]: bf16 matrix products with f32 weights (mixed precision).
 
 pub mod checkpoint;
+pub mod feature_head;
 pub mod frame;
 pub mod gpt2;
 pub mod i3d;
@@ -20,6 +24,9 @@ pub mod layers;
 pub mod mtdt;
 pub mod perceiver;
 pub mod precision;
+pub mod r3m;
+pub mod released;
+pub mod vc1;
 pub mod vqvae;
 
 pub use gpt2::ActionDenoiser;

@@ -3,6 +3,7 @@
 //! step is one batched reverse process for all of them; success is Meta-World's
 //! `info.success` at any step.
 
+use crate::features::FeaturePolicy;
 use crate::mtdt::MtdtPolicy;
 use crate::policy::{Decision, Policy};
 use anyhow::{Context, Result};
@@ -21,6 +22,8 @@ use vpdd_sim::{EnvSpec, MetaWorld, VisualShift};
 pub enum Actor<'a> {
     Policy(&'a Policy),
     Mtdt(&'a MtdtPolicy),
+    /// R3M- or VC-1-Diffusion: p_θ2's head on a frozen encoder's features.
+    Features(&'a FeaturePolicy),
     Expert(&'a vpdd_config::Config),
 }
 
@@ -29,7 +32,18 @@ impl Actor<'_> {
         match self {
             Actor::Policy(p) => &p.config,
             Actor::Mtdt(p) => &p.config,
+            Actor::Features(p) => &p.config,
             Actor::Expert(c) => c,
+        }
+    }
+
+    /// Its batched decisions; the expert has none (the simulator acts for it).
+    fn decider(&self) -> Option<Box<Decide<'_>>> {
+        match *self {
+            Actor::Policy(p) => Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i))),
+            Actor::Mtdt(p) => Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i))),
+            Actor::Features(p) => Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i))),
+            Actor::Expert(_) => None,
         }
     }
 
@@ -38,6 +52,7 @@ impl Actor<'_> {
         match self {
             Actor::Policy(_) => "vpdd",
             Actor::Mtdt(_) => "video-mtdt",
+            Actor::Features(p) => p.kind.baseline(),
             Actor::Expert(_) => "expert",
         }
     }
@@ -191,7 +206,9 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
             run_to_end(actor, &mut running, task, instruction, opts.max_steps, &mut timing, &bar)?;
             match actor {
                 Actor::Policy(p) => save_rollouts(c, Some(&p.vqvae), &running, task, slot as usize, &opts.out, &mut gifs, &mut videos)?,
-                Actor::Mtdt(_) => save_rollouts(c, None, &running, task, slot as usize, &opts.out, &mut gifs, &mut videos)?,
+                Actor::Mtdt(_) | Actor::Features(_) => {
+                    save_rollouts(c, None, &running, task, slot as usize, &opts.out, &mut gifs, &mut videos)?
+                }
                 Actor::Expert(_) => {}
             }
             let successes = running.iter().filter(|r| r.done.as_ref().is_some_and(|d| d.success)).count();
@@ -211,12 +228,13 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         actor: actor.name().into(),
         sample_steps: match actor {
             Actor::Policy(p) => Some(p.steps),
+            Actor::Features(p) => Some(p.steps),
             Actor::Mtdt(_) | Actor::Expert(_) => None,
         },
         ms_per_decision: timing.ms / timing.decisions.max(1) as f64,
         ms_per_action: timing.ms / timing.actions.max(1) as f64,
         execute: match actor {
-            Actor::Policy(_) | Actor::Mtdt(_) => c.eval.execute as usize,
+            Actor::Policy(_) | Actor::Mtdt(_) | Actor::Features(_) => c.eval.execute as usize,
             Actor::Expert(_) => 1,
         },
         decisions: timing.decisions,
@@ -286,14 +304,9 @@ fn run_to_end(
         if active.is_empty() {
             break;
         }
-        let chosen: Vec<(usize, Option<Vec<f32>>)> = match actor {
-            Actor::Policy(p) => {
-                next_actions(&p.config, &|h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i), running, &active, instruction, timing)?
-            }
-            Actor::Mtdt(p) => {
-                next_actions(&p.config, &|h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i), running, &active, instruction, timing)?
-            }
-            Actor::Expert(_) => active.iter().map(|&i| (i, None)).collect(),
+        let chosen: Vec<(usize, Option<Vec<f32>>)> = match actor.decider() {
+            Some(decide) => next_actions(actor.config(), &*decide, running, &active, instruction, timing)?,
+            None => active.iter().map(|&i| (i, None)).collect(),
         };
         for (i, success) in step_all(running, &chosen)? {
             let r = &mut running[i];
@@ -469,9 +482,13 @@ pub fn markdown(r: &EvalReport) -> String {
         ),
         None => "\nMeta-World's scripted expert (no sampling)\n".to_string(),
         Some(k) => format!(
-            "\n{k} reverse steps per decision, {} planned action(s) executed per decision; {:.0} ms per batched decision, \
+            "\n{}{k} reverse steps per decision, {} planned action(s) executed per decision; {:.0} ms per batched decision, \
              {:.0} ms of decision per action; {:.1} episodes per minute\n",
-            r.execute, r.ms_per_decision, r.ms_per_action, r.episodes_per_minute
+            if r.actor == "vpdd" { String::new() } else { format!("{}: ", r.actor) },
+            r.execute,
+            r.ms_per_decision,
+            r.ms_per_action,
+            r.episodes_per_minute
         ),
     };
     if r.shift.camera_degrees != 0.0 {

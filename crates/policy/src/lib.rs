@@ -3,7 +3,9 @@
 //! ([`offline`]), where in the scene it fails ([`placement`]), and video
 //! prediction ([`predict`]).
 
+pub mod compare;
 pub mod eval;
+pub mod features;
 pub mod mtdt;
 pub mod offline;
 pub mod placement;

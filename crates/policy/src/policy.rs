@@ -112,11 +112,7 @@ impl Policy {
         let b = histories.len();
         let proprio = proprio_tensor(proprio, b, self.proprio_dims(), dev)?;
         // The current frame is each history clip's last.
-        let frame = self.action.takes_frames().then(|| {
-            let (size, bytes) = (self.config.data.frame_size as usize, self.config.data.frame_bytes());
-            let last: Vec<u8> = histories.iter().flat_map(|h| h[h.len().saturating_sub(bytes)..].iter().copied()).collect();
-            vpdd_models::frame::frames_to_tensor(&last, size, self.config.data.views() as usize, dev)
-        });
+        let frame = self.action.takes_frames().then(|| current_frames(&self.config, histories, dev));
         let layout = self.layout();
         let (l, a) = (layout.video as i64, layout.action as i64);
         let history = history_codes(&self.vqvae, histories)?;
@@ -129,28 +125,60 @@ impl Policy {
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
             let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
             let video = self.video.forward(&history, &x_k.narrow(1, 0, l), &kt, &language);
-            let action = self.action.forward(&video, &x_k.narrow(1, l, a), &kt, &language, proprio.as_ref(), frame.as_ref());
+            let action = self.action.forward(
+                &video.hidden,
+                Some(&video.history),
+                &x_k.narrow(1, l, a),
+                &kt,
+                &language,
+                proprio.as_ref(),
+                frame.as_ref(),
+            );
             let log_x0 = d.log_x0_from_logits(&layout, Some(&video.logits), Some(&action));
             last_action_logits = Some(action);
             log_x0
         });
-        let x = match (self.config.eval.action_decoding, last_action_logits) {
-            (ActionDecoding::Argmax, Some(logits)) => Tensor::cat(&[x.narrow(1, 0, l), logits.argmax(-1, false).to_kind(x.kind()) + j], 1),
-            _ => x,
-        };
-        let x = Vec::<i64>::try_from(x.to_device(Device::Cpu).to_kind(Kind::Int64).flatten(0, -1))?;
-        x.chunks(layout.len())
-            .map(|row| {
-                let (video, actions) = row.split_at(layout.video);
-                let bins: Vec<u16> = actions
-                    .iter()
-                    .map(|&id| u16::try_from(id - j).context("a sampled action id outside the action bins"))
-                    .collect::<Result<_>>()?;
-                let plan = decode_plan(&self.tokenizer, &bins)?;
-                Ok(Decision { action: plan[0].clone(), plan, imagined: video.iter().map(|&c| c as u16).collect() })
-            })
-            .collect()
+        decisions_of(&self.tokenizer, &with_argmax_actions(&self.config, x, last_action_logits, l), layout.video, j)
     }
+}
+
+/// The current frame of each history clip (its last) `[B, 3, views·S, S]` in [0, 1].
+pub(crate) fn current_frames(config: &Config, histories: &[Vec<u8>], dev: Device) -> Tensor {
+    let (size, bytes) = (config.data.frame_size as usize, config.data.frame_bytes());
+    let last: Vec<u8> = histories.iter().flat_map(|h| h[h.len().saturating_sub(bytes)..].iter().copied()).collect();
+    vpdd_models::frame::frames_to_tensor(&last, size, config.data.views() as usize, dev)
+}
+
+/// The sampled sequences `x` `[B, L + A]` with their action positions
+/// replaced by the argmax of p_θ2's last logits where `eval.action_decoding`
+/// says so.
+pub(crate) fn with_argmax_actions(config: &Config, x: Tensor, last_action_logits: Option<Tensor>, l: i64) -> Tensor {
+    match (config.eval.action_decoding, last_action_logits) {
+        (ActionDecoding::Argmax, Some(logits)) => {
+            let j = config.vocab().video as i64;
+            Tensor::cat(&[x.narrow(1, 0, l), logits.argmax(-1, false).to_kind(x.kind()) + j], 1)
+        }
+        _ => x,
+    }
+}
+
+/// The decisions of sampled sequences `x` `[B, video + A]`: the first
+/// `video` positions are the imagined future clip's codes, the rest action
+/// ids (`first_action`, J, + bin).
+pub(crate) fn decisions_of(tokenizer: &ActionTokenizer, x: &Tensor, video: usize, first_action: i64) -> Result<Vec<Decision>> {
+    let len = x.size()[1] as usize;
+    let x = Vec::<i64>::try_from(x.to_device(Device::Cpu).to_kind(Kind::Int64).flatten(0, -1))?;
+    x.chunks(len)
+        .map(|row| {
+            let (codes, actions) = row.split_at(video);
+            let bins: Vec<u16> = actions
+                .iter()
+                .map(|&id| u16::try_from(id - first_action).context("a sampled action id outside the action bins"))
+                .collect::<Result<_>>()?;
+            let plan = decode_plan(tokenizer, &bins)?;
+            Ok(Decision { action: plan[0].clone(), plan, imagined: codes.iter().map(|&c| c as u16).collect() })
+        })
+        .collect()
 }
 
 /// Refuses a VQ-VAE trained on other frames (size, cameras) than `config`'s.

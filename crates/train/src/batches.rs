@@ -46,7 +46,8 @@ impl DemoFrames {
     pub fn load(datasets: &[TokenDataset]) -> Result<Self> {
         let (mut episodes, mut views) = (Vec::new(), 1);
         for ds in datasets {
-            let demos = crate::encode::source_of(ds).context("p_θ2 with action_model.frame_keypoints reads the demos' frames")?;
+            let demos =
+                crate::encode::source_of(ds).context("the demos' frames are read from the episodes their tokens were encoded from")?;
             views = demos.meta.spec.views();
             if demos.meta.spec.frame_size != ds.meta.frame_size {
                 bail!(
@@ -63,11 +64,31 @@ impl DemoFrames {
         Ok(Self { size, views, episodes })
     }
 
+    /// Every frame of source episode `source` of dataset `dataset`, unshifted, back to back.
+    pub fn source_frames(&self, dataset: usize, source: u32) -> Result<&[u8]> {
+        Ok(self.episodes[dataset].get(source as usize).context("a token episode without its source episode")?)
+    }
+
+    /// Bytes of one frame (all its views).
+    pub fn frame_bytes(&self) -> usize {
+        self.views * self.size * self.size * 3
+    }
+
+    /// Cameras per frame, stacked along its height.
+    pub fn views(&self) -> usize {
+        self.views
+    }
+
+    /// A frame's side in pixels.
+    pub fn size(&self) -> usize {
+        self.size
+    }
+
     /// Frame `step` (what the robot saw before action `step`) of the episode
     /// of dataset `dataset` that `record` describes.
     pub fn frame(&self, dataset: usize, record: &TokenEpisode, step: usize) -> Result<Vec<u8>> {
-        let bytes = self.views * self.size * self.size * 3;
-        let frames = self.episodes[dataset].get(record.source_episode as usize).context("a token episode without its source episode")?;
+        let bytes = self.frame_bytes();
+        let frames = self.source_frames(dataset, record.source_episode)?;
         let frame = frames.get(step * bytes..(step + 1) * bytes).context("a step past its source episode's frames")?;
         Ok(crate::encode::frames_as_encoded(frame, record.shift, self.size).into_owned())
     }
@@ -135,6 +156,20 @@ pub fn acting_clips(datasets: &[TokenDataset], demos_per_task: Option<u32>) -> R
 }
 
 /// `batch` items drawn uniformly with torch's generator.
+/// A robot batch of `items` as every action model trains on it: the
+/// config's future gap and action horizon, `pad` past an episode's end.
+pub fn demo_batch(
+    c: &vpdd_config::Config,
+    datasets: &[TokenDataset],
+    items: &[Item],
+    instructions: &Instructions,
+    pad: &[u16],
+    frames: Option<&DemoFrames>,
+    device: Device,
+) -> Result<Batch> {
+    make_batch(datasets, items, instructions, c.data.future_gap as usize, c.actions.horizon as usize, pad, frames, device)
+}
+
 pub fn draw(items: &[Item], batch: usize) -> Vec<Item> {
     let idx = Vec::<i64>::try_from(Tensor::randint(items.len() as i64, [batch as i64], (Kind::Int64, Device::Cpu))).expect("indices");
     idx.into_iter().map(|i| items[i as usize]).collect()

@@ -2,7 +2,7 @@
 //! next H actions of robot demos, fed at every diffusion step the hidden
 //! states z that the frozen p_θ1 computes on the same noisy sequence.
 
-use crate::batches::{acting_clips, draw, make_batch, open_tokens, zero_action_bins, Batch, DemoFrames};
+use crate::batches::{acting_clips, demo_batch, draw, open_tokens, zero_action_bins, Batch, DemoFrames};
 use crate::pretrain::{diffusion_of, token_hashes};
 use crate::stage::StageTrainer;
 use anyhow::{bail, Context, Result};
@@ -51,18 +51,41 @@ pub fn shared_action_tokenizer(dirs: &[PathBuf]) -> Result<ActionTokenizer> {
 pub fn action_loss(video: &VideoDenoiser, action: &ActionDenoiser, d: &Diffusion, batch: &Batch, k: &[usize]) -> (Tensor, f64) {
     let Batch { history, future, language, .. } = batch;
     let bins = batch.actions.as_ref().expect("robot batches hold actions");
-    let proprio = if action.proprio_dims() > 0 { batch.proprio.as_ref() } else { None };
     let (l, a) = (future.size()[1], bins.size()[1]);
     let x0 = Tensor::cat(&[future.shallow_clone(), bins + d.vocab.video as i64], 1);
     let x_k = d.q_sample(&x0, k);
-    let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(future.device());
+    let kt = k_tensor(k, future.device());
     let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language));
-    let logits = action.forward(&z, &x_k.narrow(1, l, a), &kt, language, proprio, batch.frame.as_ref());
-    let layout = SeqLayout::new(0, a as usize);
-    let log_x0 = d.log_x0_from_logits(&layout, None, Some(&logits));
-    let x0_a = x0.narrow(1, l, a);
-    let per_sequence = d.vlb_loss(&log_x0, &x0_a, &x_k.narrow(1, l, a), k, &layout.positions(false, true, future.device()));
-    let accuracy = crate::stage::masked_accuracy(&logits, bins, &x_k.narrow(1, l, a), d.vocab.mask() as i64);
+    let x_k_a = x_k.narrow(1, l, a);
+    let logits = action.forward(&z.hidden, Some(&z.history), &x_k_a, &kt, language, proprio_for(action, batch), batch.frame.as_ref());
+    action_vlb(d, batch, &logits, &x_k_a, k)
+}
+
+/// The diffusion steps `k` as a `[B]` tensor on `device`.
+pub fn k_tensor(k: &[usize], device: tch::Device) -> Tensor {
+    Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(device)
+}
+
+/// The robot's state for `action`, if it takes one.
+pub fn proprio_for<'a>(action: &ActionDenoiser, batch: &'a Batch) -> Option<&'a Tensor> {
+    if action.proprio_dims() > 0 {
+        batch.proprio.as_ref()
+    } else {
+        None
+    }
+}
+
+/// p_θ2's loss given its `logits` `[B, A, J*]` for the noisy action tokens
+/// `x_k_a` `[B, A]` at steps `k`: (per-sequence VLB over the action
+/// positions `[B]`, bin accuracy at masked positions). VPDD's p_θ2 reads
+/// p_θ1's hidden states; a feature baseline's head a frozen encoder's features.
+pub fn action_vlb(d: &Diffusion, batch: &Batch, logits: &Tensor, x_k_a: &Tensor, k: &[usize]) -> (Tensor, f64) {
+    let bins = batch.actions.as_ref().expect("robot batches hold actions");
+    let layout = SeqLayout::new(0, bins.size()[1] as usize);
+    let log_x0 = d.log_x0_from_logits(&layout, None, Some(logits));
+    let x0_a = bins + d.vocab.video as i64;
+    let per_sequence = d.vlb_loss(&log_x0, &x0_a, x_k_a, k, &layout.positions(false, true, bins.device()));
+    let accuracy = crate::stage::masked_accuracy(logits, bins, x_k_a, d.vocab.mask() as i64);
     (per_sequence, accuracy)
 }
 
@@ -178,13 +201,11 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
     tokenizer.save(&opts.out.join("actions.json"))?;
     let d = diffusion_of(c);
     let b = c.finetune.batch_size as usize;
-    let horizon = c.actions.horizon as usize;
     // Matrix products in the config's precision; weights and optimizer stay f32.
     let _precision = vpdd_models::precision::products_in(c.precision);
     while !t.done() {
         t.seed_step(c.seed);
-        let batch =
-            make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, horizon, &pad, frames.as_ref(), dev)?;
+        let batch = demo_batch(c, &datasets, &draw(&items, b), &opts.instructions, &pad, frames.as_ref(), dev)?;
         let (k, pk) = t.sample_k(b);
         let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch, &k);
         t.update_vlb(&per_sequence, &k, &pk, accuracy)?;

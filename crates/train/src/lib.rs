@@ -7,6 +7,7 @@ pub mod commit;
 pub mod curves;
 pub mod decode;
 pub mod encode;
+pub mod features;
 pub mod finetune;
 pub mod mtdt;
 pub mod pretrain;

@@ -5,7 +5,7 @@
 //! The same batches (history clip, action bins, robot state), the same
 //! `[finetune]` schedule and the same checkpoints and resume as fine-tuning.
 
-use crate::batches::{draw, make_batch, open_tokens, Batch};
+use crate::batches::{demo_batch, draw, open_tokens, Batch};
 use crate::finetune::{demo_steps, proprio_stats, DemoSteps};
 use crate::pretrain::token_hashes;
 use crate::stage::StageTrainer;
@@ -79,16 +79,7 @@ pub fn train_mtdt(opts: &MtdtOptions) -> Result<()> {
     let _precision = vpdd_models::precision::products_in(c.precision);
     while !t.done() {
         t.seed_step(c.seed);
-        let batch = make_batch(
-            &datasets,
-            &draw(&items, b),
-            &opts.instructions,
-            c.data.future_gap as usize,
-            c.actions.horizon as usize,
-            &pad,
-            None,
-            dev,
-        )?;
+        let batch = demo_batch(c, &datasets, &draw(&items, b), &opts.instructions, &pad, None, dev)?;
         let (loss, accuracy) = bc_loss(&model, &batch);
         let mut metrics = serde_json::Map::new();
         metrics.insert("accuracy".into(), accuracy.into());

@@ -595,3 +595,44 @@ fn video_mtdt_learns_its_demos_and_resumes() {
         std::fs::remove_dir_all(d).unwrap();
     }
 }
+
+/// A feature baseline's head (R3M-/VC-1-Diffusion) learns from z alone: two
+/// sequences alike in everything but their frames' features `[2, T, F]`,
+/// with different target actions, are told apart when the features differ
+/// and not when they are equal; its loss falls as it fits them.
+#[test]
+fn feature_head_tells_apart_by_the_frame_features_alone() {
+    use vpdd_models::feature_head::feature_head_config;
+    use vpdd_train::features::feature_action_loss;
+    let c = small_diffusion_config();
+    let (t, f) = (c.data.clip_frames as i64, 32i64);
+    let d = diffusion_of(&c);
+    let a = (c.actions.horizon * c.actions.dims) as i64;
+    let targets = Tensor::stack(&[Tensor::full([a], 1, (Kind::Int64, Device::Cpu)), Tensor::full([a], 6, (Kind::Int64, Device::Cpu))], 0);
+    let accuracy_with = |z: &Tensor| {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let head = ActionDenoiser::new(&vs.root(), feature_head_config(&c), f, 8, 0);
+        let none = Tensor::zeros([2, 1], (Kind::Int64, Device::Cpu));
+        let batch = Batch {
+            history: none.shallow_clone(),
+            future: none,
+            language: Tensor::randn([1, 8], (Kind::Float, Device::Cpu)).repeat([2, 1]),
+            actions: Some(targets.shallow_clone()),
+            proprio: None,
+            frame: None,
+        };
+        let k = [100usize, 100];
+        let (first, last) = overfit(&vs, 60, || feature_action_loss(&head, &d, &batch, z, &k).0);
+        tch::manual_seed(7);
+        (first, last, feature_action_loss(&head, &d, &batch, z, &k).1)
+    };
+    tch::manual_seed(5);
+    let distinct = Tensor::randn([2, t, f], (Kind::Float, Device::Cpu));
+    let (first, last, with) = accuracy_with(&distinct);
+    let (.., without) = accuracy_with(&distinct.get(0).unsqueeze(0).repeat([2, 1, 1]));
+    eprintln!("feature head: loss {first:.3} → {last:.3}; accuracy with distinct features {with:.2}, equal {without:.2}");
+    assert!(last < first / 4.0, "the head's loss {first:.3} → {last:.3} did not fall");
+    assert!(with > 0.99, "distinct features make the two targets learnable: accuracy {with:.2}");
+    assert!(without < 0.75, "equal features leave them indistinguishable: accuracy {without:.2}");
+}
