@@ -4,7 +4,10 @@
 //! (LayerNorm eps 1e-6, 64-wide heads, exact GELU) — whose feature is the
 //! final-normed CLS token (1024 values for ViT-L, 768 for ViT-B). VC-1's
 //! forward adds the positions to the patches and the CLS token separately
-//! and has no dropout at inference. Weights: the released `vc1_vitl.pth`
+//! and has no dropout at inference. Its frames are prepared as R3M's
+//! ([`crate::released::imagenet_input`]): eai-vc's own `vit_transforms`
+//! could not be read here, so that preparation is assumed, not checked.
+//! Weights: the released `vc1_vitl.pth`
 //! (or `vc1_vitb.pth`) converted by `python/convert_encoders.py vc1`; the
 //! width, depth and patch size are read from the file.
 
