@@ -29,6 +29,10 @@ pub struct DiffusionBench {
     timesteps: usize,
     #[arg(long, default_value_t = 10)]
     repeats: usize,
+    /// The random logits' scale: 1 gives flat x̃0 rows, where the top-r
+    /// truncation keeps many classes; a trained model's rows are peaked (try 8).
+    #[arg(long, default_value_t = 1.0)]
+    logit_scale: f64,
     /// Also write the figures as JSON here.
     #[arg(long)]
     json: Option<std::path::PathBuf>,
@@ -68,13 +72,17 @@ impl DiffusionBench {
         let layout = SeqLayout::new(self.video_tokens, self.action_tokens);
         let b = self.batch as i64;
         let x0 = vpdd_diffusion::self_check::random_tokens(&d.vocab, &layout, b);
-        let video_logits = Tensor::randn([b, self.video_tokens as i64, self.codes as i64], (Kind::Float, Device::Cpu));
-        let action_logits = Tensor::randn([b, self.action_tokens as i64, self.bins as i64], (Kind::Float, Device::Cpu));
+        let video_logits = Tensor::randn([b, self.video_tokens as i64, self.codes as i64], (Kind::Float, Device::Cpu)) * self.logit_scale;
+        let action_logits = Tensor::randn([b, self.action_tokens as i64, self.bins as i64], (Kind::Float, Device::Cpu)) * self.logit_scale;
+        let allowed = d.allowed_classes(&layout, Kind::Float, Device::Cpu);
         let mask = layout.positions(true, true, Device::Cpu);
         let sampler = TimestepSampler::new(self.timesteps, 10);
         let _no_grad = tch::no_grad_guard();
 
         let (mut q_sample, mut loss, mut posterior, mut total) = (vec![], vec![], vec![], vec![]);
+        // One reverse step's bookkeeping beside the denoisers: x̃0 from the
+        // logits, its top-r truncation, the posterior, the draw.
+        let (mut from_logits, mut truncation, mut draw, mut step) = (vec![], vec![], vec![], vec![]);
         for rep in 0..=self.repeats {
             let (k, _) = sampler.sample(self.batch);
             let s: Vec<usize> = k.iter().map(|k| k - 1).collect();
@@ -87,24 +95,45 @@ impl DiffusionBench {
             let t_p = time_ms(|| {
                 let _ = d.q_posterior(&model, &x_k, &k, &s).sum(Kind::Float).double_value(&[]);
             });
+            let mut log_x0 = Tensor::new();
+            let t_x0 = time_ms(|| log_x0 = d.log_x0_from_logits(&layout, Some(&video_logits), Some(&action_logits)));
+            let t_tr = time_ms(|| log_x0 = vpdd_diffusion::truncate_top_r(&log_x0, 0.88));
+            let post = d.q_posterior(&log_x0, &x_k, &k, &s);
+            let t_draw = time_ms(|| {
+                let _ = vpdd_diffusion::sample_categorical(&(post + &allowed)).sum(Kind::Int64).int64_value(&[]);
+            });
             if rep > 0 {
                 // the first repeat warms the allocator and is dropped
                 q_sample.push(t_q);
                 loss.push(t_l);
                 posterior.push(t_p);
                 total.push(t_q + t_l + t_p);
+                from_logits.push(t_x0);
+                truncation.push(t_tr);
+                draw.push(t_draw);
+                step.push(t_x0 + t_tr + t_p + t_draw);
             }
         }
-        let rows =
-            [("q_sample", median(q_sample)), ("vlb_loss", median(loss)), ("q_posterior", median(posterior)), ("total", median(total))];
+        let posterior = median(posterior);
+        let rows = [
+            ("q_sample", median(q_sample)),
+            ("vlb_loss", median(loss)),
+            ("q_posterior", posterior),
+            ("total", median(total)),
+            ("reverse step: x̃0 from logits", median(from_logits)),
+            ("reverse step: top-r truncation", median(truncation)),
+            ("reverse step: q_posterior", posterior),
+            ("reverse step: draw", median(draw)),
+            ("reverse step: all", median(step)),
+        ];
         println!(
             "diffusion core: batch {} × ({} video + {} action) tokens, J={}, J*={}, K={}, {} threads, median of {}",
             self.batch, self.video_tokens, self.action_tokens, self.codes, self.bins, self.timesteps, threads, self.repeats
         );
-        println!("| part        | ms      |");
-        println!("|-------------|---------|");
+        println!("| part | ms |");
+        println!("|---|---:|");
         for (name, ms) in rows {
-            println!("| {name:<11} | {ms:>7.1} |");
+            println!("| {name} | {ms:.1} |");
         }
         if let Some(path) = &self.json {
             let json = serde_json::json!({

@@ -167,9 +167,20 @@ fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64,
 }
 
 /// Train-step times (ms) of p_θ1 and p_θ2, and per-action latency (ms) of the
-/// policy at `latency_steps` reverse steps each, at `config`'s sizes.
-pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_steps: &[usize], threads: usize) -> Result<Vec<Figure>> {
+/// policy at `latency_steps` reverse steps each, at `config`'s sizes; for
+/// each of `decision_batches` above 1, the latency of one decision for that
+/// many histories at once (as the evaluation batches its episodes), with
+/// where its time went.
+pub fn bench_denoisers(
+    config: &Config,
+    batch: i64,
+    repeats: usize,
+    latency_steps: &[usize],
+    decision_batches: &[usize],
+    threads: usize,
+) -> Result<Vec<Figure>> {
     ensure!(repeats >= 1 && batch >= 1, "repeats and batch must be at least 1");
+    ensure!(decision_batches.iter().all(|&b| b >= 1), "decision batches must be at least 1");
     let (p1, p2) = train_step_times(config, batch, repeats)?;
     let fig = |what, batch, median, unit, repeats| Figure::of(config, what, batch, median, unit, threads, repeats);
     let mut figures =
@@ -184,6 +195,28 @@ pub fn bench_denoisers(config: &Config, batch: i64, repeats: usize, latency_step
         let reps = if steps >= 50 { repeats.min(2) } else { repeats };
         let t = timed_after_warmup(reps, || policy.act(&history, &state, &["bench"]).map(drop))?;
         figures.push(fig(format!("per-action latency, {} reverse steps", policy.steps), 1, median(t), "ms", reps));
+        for &b in decision_batches.iter().filter(|&&b| b > 1) {
+            let (histories, states) = (vec![history[0].clone(); b], vec![state[0].clone(); b]);
+            let mut times = Vec::new();
+            timed_after_warmup(reps, || {
+                times.push(policy.act_timed(&histories, &states, &vec!["bench"; b])?.1);
+                Ok(())
+            })?;
+            // The warm-up's times are dropped, as the total's are.
+            let times = &times[1..];
+            let part = |f: fn(&vpdd_policy::policy::DecisionTimes) -> f64| median(times.iter().map(f).collect());
+            let what = |part: &str| format!("decision of {b}, {} reverse steps: {part}", policy.steps);
+            for (name, value) in [
+                ("total", part(|t| t.total_ms)),
+                ("VQ-VAE encoding and inputs", part(|t| t.encode_ms)),
+                ("shared embeddings, once", part(|t| t.shared_ms)),
+                ("p_θ1 forwards", part(|t| t.video_ms)),
+                ("p_θ2 forwards", part(|t| t.action_ms)),
+                ("sampler bookkeeping", part(|t| t.bookkeeping_ms)),
+            ] {
+                figures.push(fig(what(name), b as i64, value, "ms", reps));
+            }
+        }
     }
     Ok(figures)
 }
@@ -200,6 +233,12 @@ pub struct DenoiserBench {
     /// Reverse steps at which the per-action latency is measured (K is capped at the config's).
     #[arg(long, value_delimiter = ',', default_value = "100,10")]
     latency_steps: Vec<usize>,
+    /// Histories per batched decision, beside the batch of 1 (the
+    /// evaluation decides for all its parallel episodes at once), each with
+    /// its time split into VQ-VAE encoding, shared embeddings, p_θ1, p_θ2 and
+    /// the sampler's bookkeeping.
+    #[arg(long, value_delimiter = ',', default_value = "20")]
+    decision_batch: Vec<usize>,
     #[arg(long, default_value_t = 3)]
     repeats: usize,
     /// Precisions of the matrix products, each measured in the same run.
@@ -245,7 +284,14 @@ fn parse_precision(s: &str) -> Result<Precision, String> {
 impl DenoiserBench {
     pub fn run(&self, threads: usize) -> Result<()> {
         let figures = per_preset_and_precision(&self.presets, &self.precisions, |config| {
-            bench_denoisers(config, batch_of(&self.batch, config, config.pretrain.batch_size), self.repeats, &self.latency_steps, threads)
+            bench_denoisers(
+                config,
+                batch_of(&self.batch, config, config.pretrain.batch_size),
+                self.repeats,
+                &self.latency_steps,
+                &self.decision_batch,
+                threads,
+            )
         })?;
         print_figures("p_θ1 / p_θ2 and the policy (random weights)", &figures);
         if let Some(path) = &self.json {
@@ -280,7 +326,7 @@ impl SuiteBench {
             let batch = batch_of(&self.batch, &config, config.pretrain.batch_size);
             for config in in_each_precision(&config, &[Precision::F32, Precision::Bf16]) {
                 figures.extend(bench_vqvae(&config, vq_batch, 16, self.repeats, threads)?);
-                figures.extend(bench_denoisers(&config, batch, self.repeats, &[config.diffusion.timesteps as usize, 10], threads)?);
+                figures.extend(bench_denoisers(&config, batch, self.repeats, &[config.diffusion.timesteps as usize, 10], &[], threads)?);
             }
             eprintln!("bench: {} done", config.name);
         }

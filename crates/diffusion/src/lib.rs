@@ -18,20 +18,29 @@ mod layout;
 mod loss;
 mod posterior;
 mod process;
+mod reverse;
 mod sampler;
 mod schedule;
 pub mod self_check;
 
 pub use layout::SeqLayout;
 pub use loss::TimestepSampler;
+pub use process::sample_categorical;
 pub use sampler::{step_schedule, truncate_top_r};
 pub use schedule::{Schedule, Transition};
 pub use vpdd_config::Vocab;
 
+use tch::{Device, Tensor};
 use vpdd_config::DiffusionConfig;
 
 /// log(0) as used throughout: finite, but exp() of it underflows to exactly 0.
 pub const LOG_ZERO: f64 = -1.0e4;
+
+/// Diffusion steps `k`, one per sequence, as the `[B]` int64 tensor on
+/// `device` that the denoisers take.
+pub fn steps_tensor(k: &[usize], device: Device) -> Tensor {
+    Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(device)
+}
 
 /// The diffusion process for one vocabulary and schedule.
 #[derive(Debug, Clone)]

@@ -14,30 +14,30 @@ use crate::{Diffusion, Transition, LOG_ZERO};
 use tch::{Kind, Tensor};
 
 /// What the posterior needs of x̃0 at each position, `[B, L, 1]` each (logs).
-struct X0Summary {
+pub(crate) struct X0Summary {
     /// x̃0(x_k).
-    at_xk: Tensor,
+    pub(crate) at_xk: Tensor,
     /// x̃0's mass on each modality without the entry at x_k (summed without
     /// it, so that X - x̃0(x_k) never cancels catastrophically).
-    rest_video: Tensor,
-    rest_action: Tensor,
+    pub(crate) rest_video: Tensor,
+    pub(crate) rest_action: Tensor,
     /// x̃0([MASK]).
-    at_mask: Tensor,
+    pub(crate) at_mask: Tensor,
 }
 
 /// The per-position scalars of the posterior, `[B, L, 1]` each.
-struct Terms {
-    a_video: Tensor,
-    b_video: Tensor,
-    a_action: Tensor,
-    b_action: Tensor,
+pub(crate) struct Terms {
+    pub(crate) a_video: Tensor,
+    pub(crate) b_video: Tensor,
+    pub(crate) a_action: Tensor,
+    pub(crate) b_action: Tensor,
     /// The entry at c = x_k.
-    at_xk: Tensor,
+    pub(crate) at_xk: Tensor,
     /// log ᾱ_s, `[B, 1, 1]`.
-    alpha_s: Tensor,
+    pub(crate) alpha_s: Tensor,
 }
 
-struct Cases {
+pub(crate) struct Cases {
     x: Tensor,
     is_mask: Tensor,
     is_video: Tensor,
@@ -54,7 +54,7 @@ fn log_diag(alpha: &Tensor, beta: &Tensor) -> Tensor {
 }
 
 impl Diffusion {
-    fn cases(&self, x_k: &Tensor) -> Cases {
+    pub(crate) fn cases(&self, x_k: &Tensor) -> Cases {
         let x = x_k.unsqueeze(-1);
         let is_mask = x.eq(self.vocab.mask() as i64);
         let is_video = x.lt(self.vocab.video as i64);
@@ -91,7 +91,7 @@ impl Diffusion {
         }
     }
 
-    fn terms(&self, x0: &X0Summary, c: &Cases, k: &[usize], s: &[usize]) -> Terms {
+    pub(crate) fn terms(&self, x0: &X0Summary, c: &Cases, k: &[usize], s: &[usize]) -> Terms {
         assert_eq!(k.len(), s.len());
         let coefficients = |ts: Vec<Transition>| self.log_coefficients(&ts, &x0.at_xk);
         let ck = coefficients(k.iter().map(|&k| self.schedule.cumulative(k)).collect());

@@ -66,58 +66,82 @@ where
 {
     let shape = log_p.size();
     let n = *shape.last().expect("classes") as usize;
-    let flat = log_p.view([-1]);
-    let values = Vec::<T>::try_from(&flat).expect("float values");
-    let probs = Vec::<T>::try_from(flat.exp()).expect("float values");
+    let values = Vec::<T>::try_from(&log_p.view([-1])).expect("float values");
     let mut out = vec![T::from_f64(LOG_ZERO); values.len()];
-    let mut kept: Vec<usize> = Vec::with_capacity(n);
-    let mut cut: Vec<u128> = Vec::with_capacity(n);
-    for ((row, p), o) in values.chunks(n).zip(probs.chunks(n)).zip(out.chunks_mut(n)) {
-        let v = |i: usize| -> f64 { row[i].into() };
-        let q = |i: usize| -> f64 { p[i].into() };
-        let top = (0..n).max_by(|&a, &b| v(a).total_cmp(&v(b))).expect("classes");
-        // A confident row (the usual case late in sampling) keeps its top class alone.
-        if q(top) >= r {
-            o[top] = T::from_f64(0.0);
-            continue;
+    let mut top_r = TopR::default();
+    for (row, o) in values.chunks(n).zip(out.chunks_mut(n)) {
+        for &(i, v) in top_r.of_row(row, r) {
+            o[i] = T::from_f64(v);
         }
+    }
+    Tensor::from_slice(&out).view(shape.as_slice())
+}
+
+/// The top-r truncation of one row at a time, with its scratch space kept
+/// between rows.
+#[derive(Default)]
+pub(crate) struct TopR {
+    kept: Vec<(usize, f64)>,
+    probs: Vec<f64>,
+    cut: Vec<u128>,
+}
+
+impl TopR {
+    /// The classes that the top-`r` truncation keeps of `row` (normalised
+    /// log-probabilities), each with its renormalised log-probability.
+    pub(crate) fn of_row<T: Copy + Into<f64>>(&mut self, row: &[T], r: f64) -> &[(usize, f64)] {
+        let n = row.len();
+        let v = |i: usize| -> f64 { row[i].into() };
+        self.kept.clear();
+        let top = (0..n).max_by(|&a, &b| v(a).total_cmp(&v(b))).expect("classes");
         let hi = v(top);
+        // A confident row (the usual case late in sampling) keeps its top class alone.
+        if r >= 1.0 || hi.exp() >= r {
+            if r >= 1.0 {
+                self.kept.extend((0..n).map(|i| (i, v(i))));
+            } else {
+                self.kept.push((top, 0.0));
+            }
+            return &self.kept;
+        }
+        self.probs.clear();
+        self.probs.extend((0..n).map(|i| v(i).exp()));
+        let q = &self.probs;
         let lo = (0..n).map(v).fold(hi, f64::min).max(hi - BUCKET_SPAN);
         let width = ((hi - lo) / BUCKETS as f64).max(f64::MIN_POSITIVE);
         let bucket = |x: f64| (((hi - x) / width) as usize).min(BUCKETS - 1);
         let mut in_bucket = [0.0f64; BUCKETS];
-        for i in 0..n {
-            in_bucket[bucket(v(i))] += q(i);
+        for (i, &p) in q.iter().enumerate() {
+            in_bucket[bucket(v(i))] += p;
         }
         let (mut mass, mut c) = (0.0, 0);
         while c < BUCKETS - 1 && mass + in_bucket[c] < r {
             mass += in_bucket[c];
             c += 1;
         }
-        kept.clear();
-        cut.clear();
+        self.cut.clear();
         for i in 0..n {
             match bucket(v(i)).cmp(&c) {
-                std::cmp::Ordering::Less => kept.push(i),
-                std::cmp::Ordering::Equal => cut.push(descending_key(v(i), i)),
+                std::cmp::Ordering::Less => self.kept.push((i, 0.0)),
+                std::cmp::Ordering::Equal => self.cut.push(descending_key(v(i), i)),
                 std::cmp::Ordering::Greater => {}
             }
         }
-        cut.sort_unstable();
-        for &key in &cut {
+        self.cut.sort_unstable();
+        for &key in &self.cut {
             if mass >= r {
                 break;
             }
             let i = key as u64 as usize;
-            mass += q(i);
-            kept.push(i);
+            mass += q[i];
+            self.kept.push((i, 0.0));
         }
         let log_mass = mass.ln();
-        for &i in &kept {
-            o[i] = T::from_f64(v(i) - log_mass);
+        for (i, lv) in self.kept.iter_mut() {
+            *lv = v(*i) - log_mass;
         }
+        &self.kept
     }
-    Tensor::from_slice(&out).view(shape.as_slice())
 }
 
 /// The float types a truncated row is written in.
@@ -202,9 +226,13 @@ impl Diffusion {
         let mut x = Tensor::full([batch as i64, layout.len() as i64], self.vocab.mask() as i64, (Kind::Int64, device));
         for pair in ks.windows(2) {
             let (k, s) = (vec![pair[0]; batch], vec![pair[1]; batch]);
-            let log_x0 = truncate_top_r(&denoise(&x, &k), truncation);
-            let post = self.q_posterior(&log_x0, &x, &k, &s);
-            x = sample_categorical(&(post + allowed.to_kind(log_x0.kind())));
+            let log_x0 = denoise(&x, &k);
+            x = if device == Device::Cpu {
+                self.reverse_step_rows(layout, &log_x0, &x, &k, &s, truncation)
+            } else {
+                let post = self.q_posterior(&truncate_top_r(&log_x0, truncation), &x, &k, &s);
+                sample_categorical(&(post + allowed.to_kind(log_x0.kind())))
+            };
         }
         x
     }

@@ -191,18 +191,31 @@ impl ActionDenoiser {
         proprio: Option<&Tensor>,
         frame: Option<&Tensor>,
     ) -> Tensor {
-        let b = x_k.size()[0];
-        let a = self.steps * self.dims;
-        assert_eq!(x_k.size(), [b, a], "noisy action tokens [B, H·D]");
-        assert_eq!(z.size()[..2], [b, self.video_tokens], "z [B, L, W]");
-        let ids = (x_k - self.first_action_id).clamp(0, self.bins);
-        let mut video_in = self.video.forward(&z.detach());
-        if let Some(history) = &self.history {
-            let codes = history_codes.expect("p_θ2 with history_input is called with the history's code vectors");
-            video_in = video_in + history.forward(&codes.detach());
-        }
+        self.forward_in(&self.context(history_codes, language, proprio, frame), z, x_k, k)
+    }
+
+    /// The inputs that every reverse step of one decision shares, embedded
+    /// once: the condition token (instruction, proprioception, the current
+    /// frame's keypoints) and what is added at each z position beside z
+    /// (history codes, grid coordinates). Arguments as [`Self::forward`]'s.
+    pub fn context(
+        &self,
+        history_codes: Option<&Tensor>,
+        language: &Tensor,
+        proprio: Option<&Tensor>,
+        frame: Option<&Tensor>,
+    ) -> ActionContext {
+        let mut beside_z = match (&self.history, history_codes) {
+            (Some(history), Some(codes)) => Some(history.forward(&codes.detach())),
+            (Some(_), None) => panic!("p_θ2 with history_input is called with the history's code vectors"),
+            (None, _) => None,
+        };
         if let Some((features, projection)) = &self.coordinates {
-            video_in = video_in + projection.forward(features);
+            let c = projection.forward(features);
+            beside_z = Some(match beside_z {
+                Some(h) => h + c,
+                None => c.unsqueeze(0),
+            });
         }
         let mut condition = self.language.forward(language);
         match (&self.proprio, proprio) {
@@ -217,8 +230,25 @@ impl ActionDenoiser {
             (Some(_), None) => panic!("p_θ2 was built with frame keypoints and is called without a frame"),
             (None, Some(_)) => panic!("p_θ2 was built without frame keypoints and is called with a frame"),
         }
-        let seq = Tensor::cat(&[self.time.forward(k).unsqueeze(1), condition.unsqueeze(1), video_in, self.action.forward(&ids)], 1)
-            + &self.position;
+        ActionContext { condition: condition.unsqueeze(1), beside_z }
+    }
+
+    /// [`Self::forward`] with the decision's shared inputs already embedded
+    /// ([`Self::context`]): what a sampler calls at each reverse step.
+    pub fn forward_in(&self, context: &ActionContext, z: &Tensor, x_k: &Tensor, k: &Tensor) -> Tensor {
+        let b = x_k.size()[0];
+        let a = self.steps * self.dims;
+        assert_eq!(x_k.size(), [b, a], "noisy action tokens [B, H·D]");
+        assert_eq!(z.size()[..2], [b, self.video_tokens], "z [B, L, W]");
+        assert_eq!(context.condition.size()[0], b, "a context of as many sequences as x_k");
+        let ids = (x_k - self.first_action_id).clamp(0, self.bins);
+        let mut video_in = self.video.forward(&z.detach());
+        if let Some(beside) = &context.beside_z {
+            video_in = video_in + beside;
+        }
+        let seq =
+            Tensor::cat(&[self.time.forward(k).unsqueeze(1), context.condition.shallow_clone(), video_in, self.action.forward(&ids)], 1)
+                + &self.position;
         let mut h = seq;
         for block in &self.blocks {
             h = block.forward(&h, true);
@@ -227,6 +257,15 @@ impl ActionDenoiser {
         let per_dim: Vec<Tensor> = self.heads.iter().enumerate().map(|(d, head)| head.forward(&h.select(2, d as i64))).collect();
         Tensor::stack(&per_dim, 2).view([b, a, self.bins])
     }
+}
+
+/// p_θ2's embeddings of the inputs one decision's reverse steps share
+/// ([`ActionDenoiser::context`]).
+pub struct ActionContext {
+    /// `[B, 1, W]`: the condition token.
+    condition: Tensor,
+    /// `[B or 1, L, W]`: added at each z position beside z's projection.
+    beside_z: Option<Tensor>,
 }
 
 /// p_θ2 as trained in `dir`, frozen, with the action tokenizer it was trained with.

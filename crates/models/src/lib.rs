@@ -29,8 +29,8 @@ pub mod released;
 pub mod vc1;
 pub mod vqvae;
 
-pub use gpt2::ActionDenoiser;
-pub use perceiver::{VideoDenoiser, VideoPrediction};
+pub use gpt2::{ActionContext, ActionDenoiser};
+pub use perceiver::{VideoContext, VideoDenoiser, VideoPrediction};
 pub use vqvae::{VqVae, VqVaeError};
 
 /// Small configs that tests of this and later crates share.

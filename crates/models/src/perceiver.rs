@@ -131,22 +131,42 @@ impl VideoDenoiser {
         v * is_code.unsqueeze(-1).to_kind(Kind::Float)
     }
 
+    /// The part of the input that every reverse step of one decision shares:
+    /// the history clip's codes `[B, L]` and the instruction embeddings
+    /// `[B, D_l]`, embedded once. The timestep multiplies every input before
+    /// the layer norm, so nothing past the embeddings (the read-in's keys and
+    /// values included) is the same from one step to the next.
+    pub fn context(&self, history: &Tensor, language: &Tensor) -> VideoContext {
+        assert_eq!(history.size(), [history.size()[0], self.tokens], "history tokens [B, L]");
+        let history_codes = self.code_vectors(history);
+        let skip = self.skip.as_ref().map(|skip| skip.forward(&history_codes));
+        VideoContext {
+            language: self.language.forward(language).unsqueeze(1),
+            history: self.history.forward(&history_codes),
+            skip,
+            history_codes,
+        }
+    }
+
     /// x̃0's logits and z for the noisy future clip `x_k` `[B, L]` (unified
     /// ids) at steps `k` `[B]`, given the history clip's codes `[B, L]` and the
     /// instruction embeddings `[B, D_l]`.
     pub fn forward(&self, history: &Tensor, x_k: &Tensor, k: &Tensor, language: &Tensor) -> VideoPrediction {
+        self.forward_in(&self.context(history, language), x_k, k)
+    }
+
+    /// [`Self::forward`] with the history and instruction already embedded
+    /// ([`Self::context`]): what a sampler calls at each reverse step.
+    pub fn forward_in(&self, context: &VideoContext, x_k: &Tensor, k: &Tensor) -> VideoPrediction {
         let b = x_k.size()[0];
         assert_eq!(x_k.size(), [b, self.tokens], "noisy future tokens [B, L]");
-        assert_eq!(history.size(), [b, self.tokens], "history tokens [B, L]");
+        assert_eq!(context.history.size()[0], b, "a context of as many sequences as x_k");
         let h_t = self.time.forward(k).unsqueeze(1);
-        let h_l = self.language.forward(language).unsqueeze(1);
-        let history_codes = self.code_vectors(history);
-        let h_x = self.history.forward(&history_codes);
         let mut h_y = self.future.forward(&self.code_vectors(x_k));
-        if let Some(skip) = &self.skip {
-            h_y = h_y + skip.forward(&history_codes);
+        if let Some(skip) = &context.skip {
+            h_y = h_y + skip;
         }
-        let parts = Tensor::cat(&[h_l, h_t.shallow_clone(), h_x, h_y], 1);
+        let parts = Tensor::cat(&[context.language.shallow_clone(), h_t.shallow_clone(), context.history.shallow_clone(), h_y], 1);
         let h = self.ln_in.forward(&(parts * &h_t + &self.position));
         let mut latents = self.read_in.forward(&self.latents.unsqueeze(0).expand([b, -1, -1], false), &h);
         for block in &self.blocks {
@@ -155,7 +175,26 @@ impl VideoDenoiser {
         // Only the future positions are read back out: nothing downstream uses the others.
         let queries = h.narrow(1, 2 + self.tokens, self.tokens);
         let hidden = self.ln_out.forward(&self.read_out.forward(&queries, &latents));
-        VideoPrediction { logits: self.head.forward(&hidden), hidden, history: history_codes }
+        VideoPrediction { logits: self.head.forward(&hidden), hidden, history: context.history_codes.shallow_clone() }
+    }
+}
+
+/// p_θ1's embeddings of one batch's history clips and instructions
+/// ([`VideoDenoiser::context`]).
+pub struct VideoContext {
+    /// `[B, L, d]`: the history's code vectors.
+    history_codes: Tensor,
+    /// `[B, 1, W]`, `[B, L, W]`: the instruction's and the history's inputs.
+    language: Tensor,
+    history: Tensor,
+    /// With `history_skip`: `[B, L, W]`, added to the future positions.
+    skip: Option<Tensor>,
+}
+
+impl VideoContext {
+    /// `[B, L, d]`: the history clip's code vectors (p_θ2's `history_input`).
+    pub fn history_codes(&self) -> &Tensor {
+        &self.history_codes
     }
 }
 

@@ -5,7 +5,7 @@
 
 use crate::features::FeaturePolicy;
 use crate::mtdt::MtdtPolicy;
-use crate::policy::{Decision, Policy};
+use crate::policy::{Decision, DecisionTimes, Policy};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -40,9 +40,11 @@ impl Actor<'_> {
     /// Its batched decisions; the expert has none (the simulator acts for it).
     fn decider(&self) -> Option<Box<Decide<'_>>> {
         match *self {
-            Actor::Policy(p) => Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i))),
-            Actor::Mtdt(p) => Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i))),
-            Actor::Features(p) => Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act(h, s, i))),
+            Actor::Policy(p) => {
+                Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| p.act_timed(h, s, i).map(|(d, t)| (d, Some(t)))))
+            }
+            Actor::Mtdt(p) => Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| Ok((p.act(h, s, i)?, None)))),
+            Actor::Features(p) => Some(Box::new(move |h: &[Vec<u8>], s: &[Vec<f32>], i: &[&str]| Ok((p.act(h, s, i)?, None)))),
             Actor::Expert(_) => None,
         }
     }
@@ -59,7 +61,8 @@ impl Actor<'_> {
 }
 
 /// One batched decision: histories, robot states, instructions → decisions.
-type Decide<'a> = dyn Fn(&[Vec<u8>], &[Vec<f32>], &[&str]) -> Result<Vec<Decision>> + 'a;
+/// Batched decisions, with where their time went where the actor says.
+type Decide<'a> = dyn Fn(&[Vec<u8>], &[Vec<f32>], &[&str]) -> Result<(Vec<Decision>, Option<DecisionTimes>)> + 'a;
 
 pub struct EvalOptions {
     pub tasks: Vec<String>,
@@ -116,6 +119,9 @@ pub struct EvalReport {
     pub sample_steps: Option<usize>,
     /// Mean wall time of one batched decision, and per action (÷ episodes in the batch).
     pub ms_per_decision: f64,
+    /// Where a mean decision's time went (a VPDD policy; absent in older reports).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decision_parts: Option<DecisionTimes>,
     pub ms_per_action: f64,
     /// Planned actions executed per decision (`eval.execute`); 1 for the expert.
     pub execute: usize,
@@ -232,6 +238,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
             Actor::Mtdt(_) | Actor::Expert(_) => None,
         },
         ms_per_decision: timing.ms / timing.decisions.max(1) as f64,
+        decision_parts: timing.parts.map(|p| p.scaled(1.0 / timing.decisions.max(1) as f64)),
         ms_per_action: timing.ms / timing.actions.max(1) as f64,
         execute: match actor {
             Actor::Policy(_) | Actor::Mtdt(_) | Actor::Features(_) => c.eval.execute as usize,
@@ -326,6 +333,8 @@ struct DecisionTiming {
     decisions: usize,
     ms: f64,
     actions: usize,
+    /// Summed over the decisions, for a VPDD policy.
+    parts: Option<DecisionTimes>,
 }
 
 /// The action each of the `active` episodes executes next: the episodes
@@ -349,7 +358,10 @@ fn next_actions(
             .collect();
         let proprio: Vec<Vec<f32>> = deciding.iter().map(|&i| running[i].proprio.clone()).collect();
         let start = Instant::now();
-        let plan = decide(&histories, &proprio, &vec![instruction; deciding.len()])?;
+        let (plan, parts) = decide(&histories, &proprio, &vec![instruction; deciding.len()])?;
+        if let Some(parts) = parts {
+            timing.parts.get_or_insert_with(DecisionTimes::default).add(&parts);
+        }
         timing.ms += start.elapsed().as_secs_f64() * 1e3;
         timing.decisions += 1;
         let execute = (c.eval.execute as usize).max(1);
@@ -491,6 +503,18 @@ pub fn markdown(r: &EvalReport) -> String {
             r.episodes_per_minute
         ),
     };
+    if let Some(p) = &r.decision_parts {
+        s += &format!(
+            "A mean decision: VQ-VAE encoding and inputs {:.0} ms, shared embeddings {:.0} ms, p_θ1 {:.0} ms, p_θ2 {:.0} ms, \
+             sampler bookkeeping {:.0} ms ({:.0} % of the reverse steps).\n",
+            p.encode_ms,
+            p.shared_ms,
+            p.video_ms,
+            p.action_ms,
+            p.bookkeeping_ms,
+            100.0 * p.bookkeeping_share()
+        );
+    }
     if r.shift.camera_degrees != 0.0 {
         s += &format!("Under a visual shift: every camera orbited {}° about the table's vertical axis.\n", r.shift.camera_degrees);
     }

@@ -125,9 +125,10 @@ impl FeaturePolicy {
         let layout = SeqLayout::new(0, self.config.action_tokens() as usize);
         let d = &self.diffusion;
         let mut last_action_logits: Option<Tensor> = None;
+        let context = self.head.context(None, &language, proprio.as_ref(), frame.as_ref());
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
-            let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
-            let logits = self.head.forward(&z, None, x_k, &kt, &language, proprio.as_ref(), frame.as_ref());
+            let kt = vpdd_diffusion::steps_tensor(k, dev);
+            let logits = self.head.forward_in(&context, &z, x_k, &kt);
             let log_x0 = d.log_x0_from_logits(&layout, None, Some(&logits));
             last_action_logits = Some(logits);
             log_x0

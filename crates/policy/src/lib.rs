@@ -13,4 +13,4 @@ pub mod policy;
 pub mod predict;
 
 pub use eval::{evaluate, Actor, EvalOptions, EvalReport};
-pub use policy::{predict_future, Decision, Policy};
+pub use policy::{predict_future, Decision, DecisionTimes, Policy};

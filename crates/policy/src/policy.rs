@@ -6,6 +6,7 @@
 
 use anyhow::{ensure, Context, Result};
 use std::path::Path;
+use std::time::Instant;
 use tch::nn;
 use tch::{Device, Kind, Tensor};
 use vpdd_config::{ActionDecoding, Config};
@@ -106,6 +107,12 @@ impl Policy {
     /// history's last frame (ignored, and may be empty, for a policy that
     /// takes none).
     pub fn act(&self, histories: &[Vec<u8>], proprio: &[Vec<f32>], instructions: &[&str]) -> Result<Vec<Decision>> {
+        Ok(self.act_timed(histories, proprio, instructions)?.0)
+    }
+
+    /// [`Self::act`], with where its time went.
+    pub fn act_timed(&self, histories: &[Vec<u8>], proprio: &[Vec<f32>], instructions: &[&str]) -> Result<(Vec<Decision>, DecisionTimes)> {
+        let start = Instant::now();
         ensure!(histories.len() == instructions.len() && !histories.is_empty(), "one instruction per history, at least one");
         let _guard = tch::no_grad_guard();
         let dev = self.device();
@@ -118,28 +125,81 @@ impl Policy {
         let history = history_codes(&self.vqvae, histories)?;
         let _precision = vpdd_models::precision::products_in(self.config.precision);
         let language = self.instructions.batch(instructions, dev)?;
+        let mut times = DecisionTimes { encode_ms: ms_since(start), ..Default::default() };
+        let shared = Instant::now();
         let d = &self.diffusion;
         let j = self.config.vocab().video as i64;
         // p_θ2's logits at the last reverse step, for argmax decoding.
         let mut last_action_logits: Option<Tensor> = None;
+        // What the reverse steps share is embedded once per decision.
+        let video_context = self.video.context(&history, &language);
+        let action_context = self.action.context(Some(video_context.history_codes()), &language, proprio.as_ref(), frame.as_ref());
+        times.shared_ms = ms_since(shared);
+        let sampling = Instant::now();
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
-            let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
-            let video = self.video.forward(&history, &x_k.narrow(1, 0, l), &kt, &language);
-            let action = self.action.forward(
-                &video.hidden,
-                Some(&video.history),
-                &x_k.narrow(1, l, a),
-                &kt,
-                &language,
-                proprio.as_ref(),
-                frame.as_ref(),
-            );
+            let kt = vpdd_diffusion::steps_tensor(k, dev);
+            let t = Instant::now();
+            let video = self.video.forward_in(&video_context, &x_k.narrow(1, 0, l), &kt);
+            times.video_ms += ms_since(t);
+            let t = Instant::now();
+            let action = self.action.forward_in(&action_context, &video.hidden, &x_k.narrow(1, l, a), &kt);
+            times.action_ms += ms_since(t);
             let log_x0 = d.log_x0_from_logits(&layout, Some(&video.logits), Some(&action));
             last_action_logits = Some(action);
             log_x0
         });
-        decisions_of(&self.tokenizer, &with_argmax_actions(&self.config, x, last_action_logits, l), layout.video, j)
+        times.bookkeeping_ms = ms_since(sampling) - times.video_ms - times.action_ms;
+        let decisions = decisions_of(&self.tokenizer, &with_argmax_actions(&self.config, x, last_action_logits, l), layout.video, j)?;
+        times.total_ms = ms_since(start);
+        Ok((decisions, times))
     }
+}
+
+/// Where one batched decision's time went, in ms (libtorch on the CPU runs
+/// each op to completion, so wall times split exactly).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DecisionTimes {
+    /// The VQ-VAE's encoding of the histories, frames, proprioception, language.
+    pub encode_ms: f64,
+    /// The per-decision embeddings every reverse step shares (p_θ1's and p_θ2's contexts).
+    pub shared_ms: f64,
+    /// p_θ1's and p_θ2's forwards, summed over the reverse steps.
+    pub video_ms: f64,
+    pub action_ms: f64,
+    /// The sampler's own work: truncation, posterior, draws.
+    pub bookkeeping_ms: f64,
+    pub total_ms: f64,
+}
+
+impl DecisionTimes {
+    pub fn add(&mut self, o: &Self) {
+        *self = self.zip(o, |a, b| a + b);
+    }
+
+    pub fn scaled(&self, f: f64) -> Self {
+        self.zip(self, |a, _| a * f)
+    }
+
+    /// The sampler's bookkeeping as a share of the reverse steps (bookkeeping
+    /// and both networks' forwards).
+    pub fn bookkeeping_share(&self) -> f64 {
+        self.bookkeeping_ms / (self.bookkeeping_ms + self.video_ms + self.action_ms).max(1e-9)
+    }
+
+    fn zip(&self, o: &Self, f: impl Fn(f64, f64) -> f64) -> Self {
+        Self {
+            encode_ms: f(self.encode_ms, o.encode_ms),
+            shared_ms: f(self.shared_ms, o.shared_ms),
+            video_ms: f(self.video_ms, o.video_ms),
+            action_ms: f(self.action_ms, o.action_ms),
+            bookkeeping_ms: f(self.bookkeeping_ms, o.bookkeeping_ms),
+            total_ms: f(self.total_ms, o.total_ms),
+        }
+    }
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
 }
 
 /// The current frame of each history clip (its last) `[B, 3, views·S, S]` in [0, 1].
@@ -255,9 +315,10 @@ pub fn predict_future(video: &VideoDenoiser, config: &Config, history: &Tensor, 
     let d = Diffusion::from_config(config.vocab(), &config.diffusion);
     let layout = SeqLayout::new(config.tokens_per_clip() as usize, 0);
     let dev = history.device();
+    let context = video.context(history, language);
     d.sample(&layout, history.size()[0] as usize, steps, config.diffusion.truncation, dev, |x_k, k| {
-        let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(dev);
-        d.log_x0_from_logits(&layout, Some(&video.forward(history, x_k, &kt, language).logits), None)
+        let kt = vpdd_diffusion::steps_tensor(k, dev);
+        d.log_x0_from_logits(&layout, Some(&video.forward_in(&context, x_k, &kt).logits), None)
     })
 }
 
@@ -338,6 +399,23 @@ mod tests {
         let histories: Vec<Vec<u8>> = (0..6).map(|i| vec![(i * 40) as u8; clip]).collect();
         let decisions = p.act(&histories, &[], &["reach the goal"; 6]).unwrap();
         decisions.iter().flat_map(|d| d.plan.iter().flat_map(|a| p.tokenizer.encode(a).unwrap())).collect()
+    }
+
+    /// A decision's time splits into its parts: both networks ran, none is
+    /// negative, and they add up to no more than the whole.
+    #[test]
+    fn a_timed_decision_splits_into_its_parts() {
+        let p = policy_preferring_bin_7(ActionDecoding::Sample);
+        let clip = p.config.data.clip_frames as usize * p.config.data.frame_bytes();
+        let (decisions, t) = p.act_timed(&vec![vec![90u8; clip]; 3], &[], &["reach the goal"; 3]).unwrap();
+        assert_eq!(decisions.len(), 3);
+        let parts = [t.encode_ms, t.shared_ms, t.video_ms, t.action_ms, t.bookkeeping_ms];
+        assert!(parts.iter().all(|&x| x >= 0.0) && t.video_ms > 0.0 && t.action_ms > 0.0, "{t:?}");
+        assert!(parts.iter().sum::<f64>() <= t.total_ms * 1.0001, "{t:?}");
+        let share = t.bookkeeping_share();
+        assert!((share - t.bookkeeping_ms / (t.bookkeeping_ms + t.video_ms + t.action_ms)).abs() < 1e-12 && share < 1.0);
+        let mean = t.scaled(0.5);
+        assert_eq!((mean.total_ms, mean.action_ms), (t.total_ms / 2.0, t.action_ms / 2.0));
     }
 
     /// Argmax decoding takes x̃0's most probable bin at every action

@@ -7,7 +7,7 @@
 //! the shifted copies of random-shift augmentation reuse their source's.
 
 use crate::batches::{demo_batch, draw, open_tokens, Batch, DemoFrames, Item};
-use crate::finetune::{action_vlb, demo_steps, k_tensor, proprio_for, proprio_stats, DemoSteps};
+use crate::finetune::{action_vlb, demo_steps, proprio_for, proprio_stats, DemoSteps};
 use crate::pretrain::{diffusion_of, token_hashes};
 use crate::stage::StageTrainer;
 use anyhow::{bail, Context, Result};
@@ -104,7 +104,7 @@ impl DemoFeatures {
 pub fn feature_action_loss(head: &ActionDenoiser, d: &Diffusion, batch: &Batch, z: &Tensor, k: &[usize]) -> (Tensor, f64) {
     let bins = batch.actions.as_ref().expect("robot batches hold actions");
     let x_k = d.q_sample(&(bins + d.vocab.video as i64), k);
-    let kt = k_tensor(k, bins.device());
+    let kt = vpdd_diffusion::steps_tensor(k, bins.device());
     let logits = head.forward(z, None, &x_k, &kt, &batch.language, proprio_for(head, batch), batch.frame.as_ref());
     action_vlb(d, batch, &logits, &x_k, k)
 }

@@ -54,16 +54,11 @@ pub fn action_loss(video: &VideoDenoiser, action: &ActionDenoiser, d: &Diffusion
     let (l, a) = (future.size()[1], bins.size()[1]);
     let x0 = Tensor::cat(&[future.shallow_clone(), bins + d.vocab.video as i64], 1);
     let x_k = d.q_sample(&x0, k);
-    let kt = k_tensor(k, future.device());
+    let kt = vpdd_diffusion::steps_tensor(k, future.device());
     let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language));
     let x_k_a = x_k.narrow(1, l, a);
     let logits = action.forward(&z.hidden, Some(&z.history), &x_k_a, &kt, language, proprio_for(action, batch), batch.frame.as_ref());
     action_vlb(d, batch, &logits, &x_k_a, k)
-}
-
-/// The diffusion steps `k` as a `[B]` tensor on `device`.
-pub fn k_tensor(k: &[usize], device: tch::Device) -> Tensor {
-    Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(device)
 }
 
 /// The robot's state for `action`, if it takes one.

@@ -61,7 +61,7 @@ pub fn video_loss(
 ) -> (Tensor, f64) {
     let layout = SeqLayout::new(future.size()[1] as usize, 0);
     let x_k = d.q_sample(future, k);
-    let kt = Tensor::from_slice(&k.iter().map(|&k| k as i64).collect::<Vec<_>>()).to_device(future.device());
+    let kt = vpdd_diffusion::steps_tensor(k, future.device());
     let pred = model.forward(history, &x_k, &kt, language);
     let log_x0 = d.log_x0_from_logits(&layout, Some(&pred.logits), None);
     let mask = layout.positions(true, false, future.device());
