@@ -249,11 +249,13 @@ impl ActionDenoiser {
         let seq =
             Tensor::cat(&[self.time.forward(k).unsqueeze(1), context.condition.shallow_clone(), video_in, self.action.forward(&ids)], 1)
                 + &self.position;
+        // Only the action positions are read out, so the last block computes those rows alone.
+        let (last, rest) = self.blocks.split_last().expect("p_θ2 has a block");
         let mut h = seq;
-        for block in &self.blocks {
+        for block in rest {
             h = block.forward(&h, true);
         }
-        let h = self.ln_f.forward(&h.narrow(1, 2 + self.video_tokens, a)).view([b, self.steps, self.dims, -1]);
+        let h = self.ln_f.forward(&last.forward_last(&h, true, a)).view([b, self.steps, self.dims, -1]);
         let per_dim: Vec<Tensor> = self.heads.iter().enumerate().map(|(d, head)| head.forward(&h.select(2, d as i64))).collect();
         Tensor::stack(&per_dim, 2).view([b, a, self.bins])
     }

@@ -69,15 +69,37 @@ impl SelfAttention {
         let qkv = self.qkv.forward(x).view([n, l, 3, self.heads.count, self.heads.dim]).permute([2, 0, 3, 1, 4]);
         self.out.forward(&attend(&qkv.get(0), &qkv.get(1), &qkv.get(2), causal))
     }
+
+    /// [`Self::forward_masked`] at the last `rows` positions only: every
+    /// position's keys and values, the queries of those rows alone.
+    pub fn forward_last(&self, x: &Tensor, causal: bool, rows: i64) -> Tensor {
+        let (n, l, _) = x.size3().expect("[N, L, C]");
+        let Heads { count, dim: dh } = self.heads;
+        let inner = self.heads.inner();
+        let (ws, bs) = (&self.qkv.0.ws, self.qkv.0.bs.as_ref());
+        let part = |t: &Tensor, from: i64, len: i64| product(t, &ws.narrow(0, from, len), bs.map(|b| b.narrow(0, from, len)).as_ref());
+        let q = part(&x.narrow(1, l - rows, rows), 0, inner).view([n, rows, count, dh]).transpose(1, 2);
+        let kv = part(x, inner, 2 * inner).view([n, l, 2, count, dh]).permute([2, 0, 3, 1, 4]);
+        // Row i sits at position l - rows + i: causally it sees positions up to there.
+        let mask = causal.then(|| {
+            let col = Tensor::arange(l, (Kind::Int64, x.device())).view([1, l]);
+            let row = Tensor::arange(rows, (Kind::Int64, x.device())).view([rows, 1]) + (l - rows);
+            col.le_tensor(&row)
+        });
+        self.out.forward(&attend_where(&q, &kv.get(0), &kv.get(1), mask.as_ref(), false))
+    }
 }
 
 /// Scaled dot-product attention of heads `[N, heads, Lq, dh]` over `[N, heads, Lk, dh]`,
 /// returned with the heads merged: `[N, Lq, heads·dh]`.
 pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool) -> Tensor {
+    attend_where(q, k, v, None, causal)
+}
+
+/// [`attend`], each query seeing only the keys where `mask` `[Lq, Lk]` is true.
+fn attend_where(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, causal: bool) -> Tensor {
     let (n, heads, lq, dh) = q.size4().expect("[N, heads, L, dh]");
-    let y = in_product_precision(&[q, k, v], |t| {
-        Tensor::scaled_dot_product_attention(&t[0], &t[1], &t[2], None::<&Tensor>, 0.0, causal, None, false)
-    });
+    let y = in_product_precision(&[q, k, v], |t| Tensor::scaled_dot_product_attention(&t[0], &t[1], &t[2], mask, 0.0, causal, None, false));
     y.transpose(1, 2).contiguous().view([n, lq, heads * dh])
 }
 
@@ -195,6 +217,14 @@ impl Block {
 
     pub fn forward(&self, x: &Tensor, causal: bool) -> Tensor {
         let x = x + self.attn.forward_masked(&self.ln1.forward(x), causal);
+        &x + self.ff.forward(&self.ln2.forward(&x))
+    }
+
+    /// [`Self::forward`]'s output at the last `rows` positions alone, for a
+    /// last block whose other outputs nothing reads (p_θ2's z positions).
+    pub fn forward_last(&self, x: &Tensor, causal: bool, rows: i64) -> Tensor {
+        let l = x.size()[1];
+        let x = x.narrow(1, l - rows, rows) + self.attn.forward_last(&self.ln1.forward(x), causal, rows);
         &x + self.ff.forward(&self.ln2.forward(&x))
     }
 }
@@ -378,6 +408,28 @@ mod tests {
         let erf_gelu = &h2 * 0.5 * ((&h2 / 2f64.sqrt()).erf() + 1.0);
         let expected = (h1 * erf_gelu).matmul(&wb.tr()) + bb;
         assert!(ff.forward(&x).allclose(&expected, 1e-5, 1e-6, false));
+    }
+
+    /// A last block computed at its last rows alone gives the full block's
+    /// output there, causal or not, at any row count.
+    #[test]
+    fn a_block_at_its_last_rows_is_the_full_block_there() {
+        tch::manual_seed(2);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let block = Block::new(vs.root(), 16, 4, 32);
+        let x = Tensor::randn([3, 11, 16], (Kind::Float, Device::Cpu));
+        for causal in [true, false] {
+            let full = block.forward(&x, causal);
+            for rows in [1, 4, 11] {
+                let last = block.forward_last(&x, causal, rows);
+                let want = full.narrow(1, 11 - rows, rows);
+                let diff = f64::try_from((&last - &want).abs().max()).unwrap();
+                assert!(diff < 1e-5, "causal {causal}, {rows} rows: {diff}");
+            }
+        }
+        // Causality matters at the rows: their outputs differ with and without it.
+        let (c, nc) = (block.forward_last(&x, true, 4), block.forward_last(&x, false, 4));
+        assert!(f64::try_from((c - nc).abs().max()).unwrap() > 1e-3);
     }
 
     /// Attention whose heads are narrower than the model (1 head of 4 in a
