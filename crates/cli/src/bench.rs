@@ -83,6 +83,8 @@ impl DiffusionBench {
         // One reverse step's bookkeeping beside the denoisers: x̃0 from the
         // logits, its top-r truncation, the posterior, the draw.
         let (mut from_logits, mut truncation, mut draw, mut step) = (vec![], vec![], vec![], vec![]);
+        // The same step as the CPU sampler takes it: row by row.
+        let mut rows_step = vec![];
         for rep in 0..=self.repeats {
             let (k, _) = sampler.sample(self.batch);
             let s: Vec<usize> = k.iter().map(|k| k - 1).collect();
@@ -102,6 +104,10 @@ impl DiffusionBench {
             let t_draw = time_ms(|| {
                 let _ = vpdd_diffusion::sample_categorical(&(post + &allowed)).sum(Kind::Int64).int64_value(&[]);
             });
+            let log_x0 = d.log_x0_from_logits(&layout, Some(&video_logits), Some(&action_logits));
+            let t_rows = time_ms(|| {
+                let _ = d.reverse_step(&layout, &log_x0, &x_k, &k, &s, 0.88, &allowed).sum(Kind::Int64).int64_value(&[]);
+            });
             if rep > 0 {
                 // the first repeat warms the allocator and is dropped
                 q_sample.push(t_q);
@@ -112,6 +118,7 @@ impl DiffusionBench {
                 truncation.push(t_tr);
                 draw.push(t_draw);
                 step.push(t_x0 + t_tr + t_p + t_draw);
+                rows_step.push(t_x0 + t_rows);
             }
         }
         let posterior = median(posterior);
@@ -124,7 +131,8 @@ impl DiffusionBench {
             ("reverse step: top-r truncation", median(truncation)),
             ("reverse step: q_posterior", posterior),
             ("reverse step: draw", median(draw)),
-            ("reverse step: all", median(step)),
+            ("reverse step: all, tensor ops (a GPU's path)", median(step)),
+            ("reverse step: all, row by row (the CPU's path)", median(rows_step)),
         ];
         println!(
             "diffusion core: batch {} × ({} video + {} action) tokens, J={}, J*={}, K={}, {} threads, median of {}",

@@ -16,7 +16,7 @@ use tch::{Device, Kind, Tensor};
 
 /// One position's posterior as the three parts of a mixture.
 #[derive(Debug, Clone)]
-pub(crate) struct RowPosterior {
+pub(crate) struct Mixture {
     x_k: usize,
     /// The position's modality: its first class and how many.
     first: usize,
@@ -29,7 +29,7 @@ pub(crate) struct RowPosterior {
     kept: Vec<(usize, f64)>,
 }
 
-impl RowPosterior {
+impl Mixture {
     fn in_modality(&self, c: usize) -> bool {
         (self.first..self.first + self.count).contains(&c)
     }
@@ -109,22 +109,14 @@ impl Diffusion {
     /// own modality and [MASK]. Uniforms come from libtorch's generator, so
     /// `tch::manual_seed` makes it reproducible.
     pub(crate) fn reverse_step_rows(&self, layout: &SeqLayout, log_x0: &Tensor, x_k: &Tensor, k: &[usize], s: &[usize], r: f64) -> Tensor {
-        let rows = self.row_posteriors(layout, log_x0, x_k, k, s, r);
+        let rows = self.posteriors(layout, log_x0, x_k, k, s, r);
         let u = Vec::<f64>::try_from(Tensor::rand([2 * rows.len() as i64], (Kind::Double, Device::Cpu))).expect("uniforms");
         let x: Vec<i64> = rows.iter().zip(u.chunks(2)).map(|(p, u)| p.draw(u[0], u[1]) as i64).collect();
         Tensor::from_slice(&x).view(x_k.size().as_slice()).to_device(x_k.device())
     }
 
-    /// The posterior of every position as a [`RowPosterior`], row-major.
-    pub(crate) fn row_posteriors(
-        &self,
-        layout: &SeqLayout,
-        log_x0: &Tensor,
-        x_k: &Tensor,
-        k: &[usize],
-        s: &[usize],
-        r: f64,
-    ) -> Vec<RowPosterior> {
+    /// The posterior of every position as a [`Mixture`], row-major.
+    pub(crate) fn posteriors(&self, layout: &SeqLayout, log_x0: &Tensor, x_k: &Tensor, k: &[usize], s: &[usize], r: f64) -> Vec<Mixture> {
         let (b, l, n) = log_x0.size3().expect("log x̃0 [B, L, N]");
         assert_eq!((l as usize, n as usize), (layout.len(), self.vocab.size()), "log x̃0 [B, L, N] of the layout and vocabulary");
         assert_eq!(x_k.size(), [b, l], "x_k [B, L]");
@@ -170,7 +162,7 @@ impl Diffusion {
                 let xk = xs[i];
                 let video = i % l < layout.video;
                 let (first, count, a, b) = if video { (0, j, a_video[i], b_video[i]) } else { (j, ja, a_action[i], b_action[i]) };
-                let mut row = RowPosterior { x_k: xk, first, count, stay: 0.0, from_x0: 0.0, uniform: 0.0, kept: Vec::new() };
+                let mut row = Mixture { x_k: xk, first, count, stay: 0.0, from_x0: 0.0, uniform: 0.0, kept: Vec::new() };
                 row.kept = row_kept.into_iter().filter(|&(c, _)| row.in_modality(c) && c != xk).map(|(c, v)| (c, v.exp())).collect();
                 let kept_mass: f64 = row.kept.iter().map(|k| k.1).sum();
                 let log_of = |x: f64| if x > 0.0 { x.ln() } else { f64::NEG_INFINITY };
@@ -219,7 +211,7 @@ mod tests {
     /// The mixture's probabilities are the tensor path's posterior, restricted
     /// to each position's modality and [MASK] and renormalised.
     #[test]
-    fn row_posteriors_equal_the_dense_posterior() {
+    fn posteriors_equal_the_dense_posterior() {
         let d = diffusion();
         let layout = SeqLayout::new(5, 4);
         let (log_x0, x_k, k, s) = cases(&d, &layout);
@@ -230,7 +222,7 @@ mod tests {
             let allowed = d.allowed_classes(&layout, Kind::Double, Device::Cpu);
             let post = d.q_posterior(&truncate_top_r(&log_x0, r), &x_k, &k, &s) + allowed;
             let dense = Vec::<f64>::try_from(post.softmax(-1, Kind::Double).view([-1])).unwrap();
-            let rows = d.row_posteriors(&layout, &log_x0, &x_k, &k, &s, r);
+            let rows = d.posteriors(&layout, &log_x0, &x_k, &k, &s, r);
             for (i, row) in rows.iter().enumerate() {
                 let want = &dense[i * n..(i + 1) * n];
                 let got = row.dense(n);
@@ -242,7 +234,7 @@ mod tests {
 
     /// Draws from a position's mixture have its probabilities.
     #[test]
-    fn draws_follow_the_row_posteriors() {
+    fn draws_follow_the_posteriors() {
         let d = diffusion();
         let layout = SeqLayout::new(5, 4);
         let (log_x0, x_k, k, s) = cases(&d, &layout);
@@ -260,7 +252,7 @@ mod tests {
                 0.88,
             )
             .view([draws as i64, -1]);
-        let rows = d.row_posteriors(&layout, &log_x0, &x_k, &k, &s, 0.88);
+        let rows = d.posteriors(&layout, &log_x0, &x_k, &k, &s, 0.88);
         for (i, row) in rows.iter().enumerate() {
             let counts = x.select(1, i as i64).bincount(None::<Tensor>, n as i64);
             let freq = Vec::<f64>::try_from(counts.to_kind(Kind::Double) / draws as f64).unwrap();

@@ -226,14 +226,31 @@ impl Diffusion {
         let mut x = Tensor::full([batch as i64, layout.len() as i64], self.vocab.mask() as i64, (Kind::Int64, device));
         for pair in ks.windows(2) {
             let (k, s) = (vec![pair[0]; batch], vec![pair[1]; batch]);
-            let log_x0 = denoise(&x, &k);
-            x = if device == Device::Cpu {
-                self.reverse_step_rows(layout, &log_x0, &x, &k, &s, truncation)
-            } else {
-                let post = self.q_posterior(&truncate_top_r(&log_x0, truncation), &x, &k, &s);
-                sample_categorical(&(post + allowed.to_kind(log_x0.kind())))
-            };
+            x = self.reverse_step(layout, &denoise(&x, &k), &x, &k, &s, truncation, &allowed);
         }
         x
+    }
+
+    /// One reverse step x_k → x_s from log x̃0 `[B, L, N]`: x̃0 truncated to
+    /// its top-`truncation` mass, the posterior, a draw restricted by
+    /// `allowed` ([`Diffusion::allowed_classes`]). On the CPU, row by row
+    /// (reverse.rs); elsewhere with tensor ops.
+    #[allow(clippy::too_many_arguments)]
+    pub fn reverse_step(
+        &self,
+        layout: &SeqLayout,
+        log_x0: &Tensor,
+        x_k: &Tensor,
+        k: &[usize],
+        s: &[usize],
+        truncation: f64,
+        allowed: &Tensor,
+    ) -> Tensor {
+        if x_k.device() == Device::Cpu {
+            self.reverse_step_rows(layout, log_x0, x_k, k, s, truncation)
+        } else {
+            let post = self.q_posterior(&truncate_top_r(log_x0, truncation), x_k, k, s);
+            sample_categorical(&(post + allowed.to_kind(log_x0.kind())))
+        }
     }
 }

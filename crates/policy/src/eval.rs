@@ -130,6 +130,12 @@ pub struct EvalReport {
     /// The evaluation's wall time, and episodes per minute of it.
     pub wall_s: f64,
     pub episodes_per_minute: f64,
+    /// CPU seconds of the evaluation, its simulators' included, and episodes
+    /// per minute of them (where the OS reports it: Linux).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes_per_cpu_minute: Option<f64>,
     pub episodes: Vec<EpisodeResult>,
     pub gifs: Vec<String>,
     /// The same rollouts as MP4 (H.264), where ffmpeg could write them.
@@ -188,6 +194,7 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         "--parallel, --episodes and --max-steps must be at least 1"
     );
     let started = Instant::now();
+    let cpu_before = cpu_seconds();
     let c = actor.config();
     std::fs::create_dir_all(&opts.out).with_context(|| format!("{}: cannot create", opts.out.display()))?;
     let total = opts.tasks.len() as u64 * opts.episodes as u64;
@@ -225,6 +232,9 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         }
     }
     bar.finish_and_clear();
+    // The simulators' processes end here, so that their CPU time is counted.
+    drop(envs);
+    let cpu_s = cpu_before.zip(cpu_seconds()).map(|(a, b)| b - a);
     let per_task: Vec<TaskResult> =
         opts.tasks.iter().map(|t| summarise(t, &results.iter().filter(|e| &e.task == t).collect::<Vec<_>>())).collect();
     let wall_s = started.elapsed().as_secs_f64();
@@ -247,6 +257,8 @@ pub fn evaluate(actor: &Actor, opts: &EvalOptions) -> Result<EvalReport> {
         decisions: timing.decisions,
         wall_s,
         episodes_per_minute: results.len() as f64 / (wall_s / 60.0).max(1e-9),
+        cpu_s,
+        episodes_per_cpu_minute: cpu_s.map(|s| results.len() as f64 / (s / 60.0).max(1e-9)),
         episodes: results,
         gifs,
         videos,
@@ -325,6 +337,18 @@ fn run_to_end(
         }
     }
     Ok(())
+}
+
+/// CPU seconds this process and its ended (waited-for) children have used,
+/// from /proc/self/stat (Linux; None elsewhere). Its times are in USER_HZ,
+/// 100 a second on every Linux.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The command name may hold spaces; the fields after it are plain numbers.
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    // utime, stime, cutime, cstime: fields 14–17 of the whole line, 12–15 after the name.
+    let ticks: Option<Vec<f64>> = fields.get(11..15)?.iter().map(|f| f.parse::<f64>().ok()).collect();
+    Some(ticks?.iter().sum::<f64>() / 100.0)
 }
 
 /// Batched decisions, their wall time, and the actions executed.
@@ -503,6 +527,9 @@ pub fn markdown(r: &EvalReport) -> String {
             r.episodes_per_minute
         ),
     };
+    if let (Some(cpu), Some(per)) = (r.cpu_s, r.episodes_per_cpu_minute) {
+        s += &format!("{:.0} CPU seconds, the simulators' included: {per:.2} episodes per CPU-minute.\n", cpu);
+    }
     if let Some(p) = &r.decision_parts {
         s += &format!(
             "A mean decision: VQ-VAE encoding and inputs {:.0} ms, shared embeddings {:.0} ms, p_θ1 {:.0} ms, p_θ2 {:.0} ms, \
@@ -522,4 +549,31 @@ pub fn markdown(r: &EvalReport) -> String {
         s += "Under a visual shift: the table's wood texture swapped for the scene's metal.\n";
     }
     s + &crate::placement::placement_table(&r.episodes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::cpu_seconds;
+
+    /// CPU time counts this process's work and an ended child's.
+    #[test]
+    fn cpu_seconds_count_own_work_and_ended_children() {
+        let before = cpu_seconds().expect("Linux reports CPU time");
+        // Spin until the counter shows 0.2 s of work; on a machine that
+        // counted none, give up after a minute of wall time.
+        let start = std::time::Instant::now();
+        let mut x = 0u64;
+        while cpu_seconds().unwrap() - before < 0.2 && start.elapsed().as_secs() < 60 {
+            for _ in 0..100_000 {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(std::hint::black_box(1));
+            }
+        }
+        std::hint::black_box(x);
+        let own = cpu_seconds().unwrap() - before;
+        assert!(own >= 0.2, "a minute of spinning counted as {own} s");
+        let child = std::process::Command::new("sh").arg("-c").arg("i=0; while [ $i -lt 300000 ]; do i=$((i+1)); done").status().unwrap();
+        assert!(child.success());
+        let with_child = cpu_seconds().unwrap() - before - own;
+        assert!(with_child >= 0.05, "the child's work counted as {with_child} s");
+    }
 }
