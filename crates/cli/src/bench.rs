@@ -65,6 +65,11 @@ pub(crate) fn timed_after_warmup(repeats: usize, mut f: impl FnMut() -> Result<(
 impl DiffusionBench {
     pub fn run(&self, threads: usize) -> Result<()> {
         ensure!(self.repeats >= 1, "--repeats must be at least 1");
+        ensure!(
+            self.logit_scale.is_finite() && self.logit_scale > 0.0,
+            "--logit-scale must be a positive number, got {}",
+            self.logit_scale
+        );
         let config = Config::preset("paper")?;
         let mut dcfg = config.diffusion.clone();
         dcfg.timesteps = self.timesteps as u32;
@@ -97,14 +102,13 @@ impl DiffusionBench {
             let t_p = time_ms(|| {
                 let _ = d.q_posterior(&model, &x_k, &k, &s).sum(Kind::Float).double_value(&[]);
             });
-            let mut log_x0 = Tensor::new();
+            let (mut log_x0, mut truncated) = (Tensor::new(), Tensor::new());
             let t_x0 = time_ms(|| log_x0 = d.log_x0_from_logits(&layout, Some(&video_logits), Some(&action_logits)));
-            let t_tr = time_ms(|| log_x0 = vpdd_diffusion::truncate_top_r(&log_x0, 0.88));
-            let post = d.q_posterior(&log_x0, &x_k, &k, &s);
+            let t_tr = time_ms(|| truncated = vpdd_diffusion::truncate_top_r(&log_x0, 0.88));
+            let post = d.q_posterior(&truncated, &x_k, &k, &s);
             let t_draw = time_ms(|| {
                 let _ = vpdd_diffusion::sample_categorical(&(post + &allowed)).sum(Kind::Int64).int64_value(&[]);
             });
-            let log_x0 = d.log_x0_from_logits(&layout, Some(&video_logits), Some(&action_logits));
             let t_rows = time_ms(|| {
                 let _ = d.reverse_step(&layout, &log_x0, &x_k, &k, &s, 0.88, &allowed).sum(Kind::Int64).int64_value(&[]);
             });

@@ -96,12 +96,12 @@ impl TopR {
         let top = (0..n).max_by(|&a, &b| v(a).total_cmp(&v(b))).expect("classes");
         let hi = v(top);
         // A confident row (the usual case late in sampling) keeps its top class alone.
-        if r >= 1.0 || hi.exp() >= r {
-            if r >= 1.0 {
-                self.kept.extend((0..n).map(|i| (i, v(i))));
-            } else {
-                self.kept.push((top, 0.0));
-            }
+        if r >= 1.0 {
+            self.kept.extend((0..n).map(|i| (i, v(i))));
+            return &self.kept;
+        }
+        if hi.exp() >= r {
+            self.kept.push((top, 0.0));
             return &self.kept;
         }
         self.probs.clear();

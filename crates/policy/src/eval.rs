@@ -60,8 +60,8 @@ impl Actor<'_> {
     }
 }
 
-/// One batched decision: histories, robot states, instructions → decisions.
-/// Batched decisions, with where their time went where the actor says.
+/// One batched decision: histories, robot states, instructions → decisions,
+/// with where their time went where the actor reports it.
 type Decide<'a> = dyn Fn(&[Vec<u8>], &[Vec<f32>], &[&str]) -> Result<(Vec<Decision>, Option<DecisionTimes>)> + 'a;
 
 pub struct EvalOptions {
