@@ -160,9 +160,9 @@ fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64,
         })?;
         Ok(median(t))
     };
-    let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0)?;
+    let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0.vlb)?;
     video_vs.freeze();
-    let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &robot, &k).0)?;
+    let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &robot, &k).0.vlb)?;
     Ok((p1, p2))
 }
 

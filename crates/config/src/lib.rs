@@ -359,6 +359,20 @@ pub struct TrainConfig {
     /// actionless robot video) are always all used.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub demos_per_task: Option<u32>,
+    /// Diffusion stages: weight of the auxiliary loss, the cross-entropy of
+    /// x̃0 against x0 at every k, scaled by 2 - (k-1)/K and importance-weighted
+    /// like the VLB (VQ-Diffusion's; the official VPDD code adds it with
+    /// 5e-4; the paper's text names only the VLB). The VLB reaches x̃0 at a
+    /// masked position only through the chance that it is unmasked at this
+    /// step, about 1/k, so the nearly all-[MASK] inputs from which the
+    /// sampler decides get little of the signal; this term gives every k a
+    /// direct one. 0: the VLB alone.
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub aux_loss_weight: f64,
+}
+
+fn is_zero_f64(v: &f64) -> bool {
+    *v == 0.0
 }
 
 fn is_zero_u64(v: &u64) -> bool {

@@ -127,6 +127,7 @@ fn learning_rate_schedules_follow_their_formulas() {
         lr_schedule: LrSchedule::Constant,
         warmup_steps: 0,
         demos_per_task: None,
+        aux_loss_weight: 0.0,
     };
     assert_eq!([base.lr_at(0), base.lr_at(99)], [1e-3, 1e-3]);
     let cosine = TrainConfig { lr_schedule: LrSchedule::Cosine, ..base.clone() };
@@ -144,6 +145,11 @@ fn learning_rate_schedules_follow_their_formulas() {
     assert_eq!((c.pretrain.lr_schedule, c.pretrain.warmup_steps), (LrSchedule::Cosine, 50));
     let paper = Config::preset("paper").unwrap();
     assert_eq!((paper.pretrain.lr_schedule, paper.finetune.lr_schedule), (LrSchedule::Constant, LrSchedule::Constant), "the paper's");
+    assert_eq!((paper.pretrain.aux_loss_weight, paper.finetune.aux_loss_weight), (5e-4, 5e-4), "the official code's");
+    let tiny = Config::preset("tiny").unwrap();
+    assert_eq!((tiny.pretrain.aux_loss_weight, tiny.finetune.aux_loss_weight), (0.0, 0.0), "the VLB alone until measured");
+    let e = err_of(&tiny_with("[pretrain]\n", "[pretrain]\naux_loss_weight = -1\n"));
+    assert!(e.contains("pretrain.aux_loss_weight"), "{e}");
     let e = err_of(&tiny_with("[pretrain]\n", "[pretrain]\nwarmup_steps = 99999\n"));
     assert!(e.contains("pretrain.warmup_steps") && e.contains("pretrain.steps"), "{e}");
     let e = err_of(&tiny_with("[pretrain]\n", "[pretrain]\nlr_schedule = \"linear\"\n"));

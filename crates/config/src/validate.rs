@@ -40,6 +40,7 @@ fn train(section: &str, t: &TrainConfig) -> Check {
     if let Some(n) = t.demos_per_task {
         at_least(&key("demos_per_task"), n.into(), 1)?;
     }
+    in_range(&key("aux_loss_weight"), t.aux_loss_weight, 0.0, 1e6, "in [0, 1e6]")?;
     if t.warmup_steps >= t.steps {
         return fail(&key("warmup_steps"), format!("is {}, must be below {} = {}", t.warmup_steps, key("steps"), t.steps));
     }

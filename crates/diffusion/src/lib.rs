@@ -24,7 +24,7 @@ mod schedule;
 pub mod self_check;
 
 pub use layout::SeqLayout;
-pub use loss::TimestepSampler;
+pub use loss::{LossTerms, TimestepSampler};
 pub use process::sample_categorical;
 pub use sampler::{step_schedule, truncate_top_r};
 pub use schedule::{Schedule, Transition};

@@ -13,7 +13,6 @@ impl Diffusion {
     /// mask (conditions, absent actions, padding) contribute nothing, not even
     /// a NaN.
     pub fn vlb_loss(&self, log_x0_model: &Tensor, x0: &Tensor, x_k: &Tensor, k: &[usize], loss_mask: &Tensor) -> Tensor {
-        let kind = log_x0_model.kind();
         let device = log_x0_model.device();
         let s: Vec<usize> = k.iter().map(|&k| k - 1).collect();
         let log_model = self.q_posterior(log_x0_model, x_k, k, &s);
@@ -22,11 +21,44 @@ impl Diffusion {
         let first: Vec<bool> = k.iter().map(|&k| k == 1).collect();
         let first = Tensor::from_slice(&first).to_device(device).unsqueeze(-1);
         let per_position = decoder_nll.where_self(&first, &kl);
-        let mask = loss_mask.expand_as(&per_position);
-        let counted = per_position.where_self(&mask, &per_position.zeros_like());
-        let n = mask.to_kind(kind).sum_dim_intlist(-1, false, kind).clamp_min(1.0);
-        counted.sum_dim_intlist(-1, false, kind) / n
+        mean_where(&per_position, loss_mask)
     }
+
+    /// The auxiliary term of each sequence, `[B]`: -log x̃0(x0) averaged over
+    /// the positions where `loss_mask` is true, times 2 - (k-1)/K (the
+    /// official code's adaptive weight: 2 at k = 1 down to about 1 at k = K).
+    /// The official code swaps in the decoder NLL at k = 1, where the VLB
+    /// term already is that NLL; this keeps x̃0's cross-entropy at every k.
+    pub fn x0_cross_entropy(&self, log_x0_model: &Tensor, x0: &Tensor, k: &[usize], loss_mask: &Tensor) -> Tensor {
+        let (kind, device) = (log_x0_model.kind(), log_x0_model.device());
+        let nll = -log_x0_model.gather(-1, &x0.unsqueeze(-1), false).squeeze_dim(-1);
+        let kk = self.timesteps() as f64;
+        let scale: Vec<f64> = k.iter().map(|&k| 2.0 - (k - 1) as f64 / kk).collect();
+        mean_where(&nll, loss_mask) * Tensor::from_slice(&scale).to_kind(kind).to_device(device)
+    }
+
+    /// Both per-sequence terms of a diffusion stage's loss at steps `k`.
+    pub fn loss_terms(&self, log_x0_model: &Tensor, x0: &Tensor, x_k: &Tensor, k: &[usize], loss_mask: &Tensor) -> LossTerms {
+        LossTerms { vlb: self.vlb_loss(log_x0_model, x0, x_k, k, loss_mask), x0_ce: self.x0_cross_entropy(log_x0_model, x0, k, loss_mask) }
+    }
+}
+
+/// A diffusion stage's per-sequence loss terms `[B]` at the drawn steps.
+pub struct LossTerms {
+    /// L_{k-1} ([`Diffusion::vlb_loss`]): the importance sampler's statistic.
+    pub vlb: Tensor,
+    /// The auxiliary x̃0 cross-entropy ([`Diffusion::x0_cross_entropy`]).
+    pub x0_ce: Tensor,
+}
+
+/// The mean of `per_position` `[B, L]` over the positions where `mask`
+/// (`[B, L]` or `[L]`) is true, per row; masked-out values (even NaN) are ignored.
+fn mean_where(per_position: &Tensor, mask: &Tensor) -> Tensor {
+    let kind = per_position.kind();
+    let mask = mask.expand_as(per_position);
+    let counted = per_position.where_self(&mask, &per_position.zeros_like());
+    let n = mask.to_kind(kind).sum_dim_intlist(-1, false, kind).clamp_min(1.0);
+    counted.sum_dim_intlist(-1, false, kind) / n
 }
 
 /// Draws k ∈ 1..=K with probability ∝ sqrt(E[L_k²]) once every k has been
@@ -100,6 +132,12 @@ impl TimestepSampler {
     pub fn weighted_loss(&mut self, per_sequence: &Tensor, k: &[usize], pk: &[f64]) -> Tensor {
         let losses: Vec<f64> = per_sequence.detach().to_kind(Kind::Double).to_device(tch::Device::Cpu).try_into().expect("losses");
         self.update(k, &losses);
+        self.weighted(per_sequence, pk)
+    }
+
+    /// The importance-weighted batch mean of per-sequence terms `[B]` drawn
+    /// at probabilities `pk`, recording nothing (for terms beside the VLB).
+    pub fn weighted(&self, per_sequence: &Tensor, pk: &[f64]) -> Tensor {
         let w = Tensor::from_slice(&self.weights(pk)).to_kind(per_sequence.kind()).to_device(per_sequence.device());
         (per_sequence * w).mean(per_sequence.kind())
     }

@@ -77,6 +77,58 @@ fn masked_positions_do_not_count_and_gradients_stay_finite() {
 }
 
 #[test]
+fn x0_cross_entropy_is_the_masked_mean_nll_times_the_adaptive_weight() {
+    tch::manual_seed(2);
+    let (kk, b) = (10usize, 3i64);
+    let d = diffusion(7, 4, kk);
+    let layout = SeqLayout::new(4, 3);
+    let x0 = random_x0(&d, &layout, b);
+    let (v, a) = random_logits(&d, &layout, b);
+    let model = d.log_x0_from_logits(&layout, Some(&v), Some(&a));
+    let ks = vec![1, 4, 10];
+    // A ragged mask: row 0 all positions, row 1 the actions, row 2 one position.
+    let mut m = vec![vec![true; 7], vec![false; 7], vec![false; 7]];
+    m[1][4..].iter_mut().for_each(|x| *x = true);
+    m[2][2] = true;
+    let mask = Tensor::from_slice(&m.concat()).view([b, 7]);
+    let got: Vec<f64> = d.x0_cross_entropy(&model, &x0, &ks, &mask).try_into().unwrap();
+    let x0v: Vec<i64> = x0.view([-1]).try_into().unwrap();
+    for (row, &k) in ks.iter().enumerate() {
+        let (mut sum, mut n) = (0.0, 0.0);
+        for pos in 0..7 {
+            if m[row][pos] {
+                let class = x0v[row * 7 + pos];
+                // -log softmax of the class within its own modality.
+                let (logits, c) =
+                    if pos < 4 { (v.get(row as i64).get(pos as i64), class) } else { (a.get(row as i64).get(pos as i64 - 4), class - 7) };
+                let lse = logits.exp().sum(Kind::Double).log().double_value(&[]);
+                sum += lse - logits.double_value(&[c]);
+                n += 1.0;
+            }
+        }
+        let want = sum / n * (2.0 - (k - 1) as f64 / kk as f64);
+        assert!((got[row] - want).abs() < 1e-9, "row {row}, k = {k}: {} against {want}", got[row]);
+    }
+    // The terms together: the VLB unchanged beside it.
+    let x_k = d.q_sample(&x0, &ks);
+    let terms = d.loss_terms(&model, &x0, &x_k, &ks, &mask);
+    assert!(terms.vlb.allclose(&d.vlb_loss(&model, &x0, &x_k, &ks, &mask), 0.0, 0.0, false));
+}
+
+#[test]
+fn the_plain_importance_weighting_records_nothing() {
+    let mut s = TimestepSampler::new(4, 0);
+    let before = s.clone();
+    let terms = Tensor::from_slice(&[1.0f64, 2.0]);
+    let pk = [0.5, 0.125];
+    // 1 / (K q(k)) = 0.5 and 2: (0.5 * 1 + 2 * 2) / 2.
+    assert!((s.weighted(&terms, &pk).double_value(&[]) - 2.25).abs() < 1e-12);
+    assert_eq!(s, before);
+    assert!((s.weighted_loss(&terms, &[1, 3], &pk).double_value(&[]) - 2.25).abs() < 1e-12);
+    assert_eq!((s.counts[0], s.counts[2]), (1, 1), "the VLB's own weighting records its terms");
+}
+
+#[test]
 fn sampler_with_an_oracle_reproduces_x0_at_any_number_of_steps() {
     let d = diffusion(11, 6, 100);
     let layout = SeqLayout::new(12, 8);

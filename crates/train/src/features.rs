@@ -18,7 +18,7 @@ use std::path::PathBuf;
 use tch::{nn, Device, Kind, Tensor};
 use vpdd_config::Config;
 use vpdd_data::tokens::TokenDataset;
-use vpdd_diffusion::Diffusion;
+use vpdd_diffusion::{Diffusion, LossTerms};
 use vpdd_models::feature_head::{feature_head_config, EncoderKind, FEATURE_BATCH, STAGE};
 use vpdd_models::released::{features_of_frames, FrameFeatures};
 use vpdd_models::ActionDenoiser;
@@ -101,7 +101,7 @@ impl DemoFeatures {
 }
 
 /// The loss of a feature head on a robot batch whose history features are `z`.
-pub fn feature_action_loss(head: &ActionDenoiser, d: &Diffusion, batch: &Batch, z: &Tensor, k: &[usize]) -> (Tensor, f64) {
+pub fn feature_action_loss(head: &ActionDenoiser, d: &Diffusion, batch: &Batch, z: &Tensor, k: &[usize]) -> (LossTerms, f64) {
     let bins = batch.actions.as_ref().expect("robot batches hold actions");
     let x_k = d.q_sample(&(bins + d.vocab.video as i64), k);
     let kt = vpdd_diffusion::steps_tensor(k, bins.device());
@@ -144,8 +144,8 @@ pub fn train_feature_head(opts: &FeatureOptions) -> Result<()> {
         let batch = demo_batch(c, &datasets, &drawn, &opts.instructions, &pad, keypoint_frames, dev)?;
         let z = features.history(&datasets, &drawn, c.data.clip_frames as usize, dev)?;
         let (k, pk) = t.sample_k(b);
-        let (per_sequence, accuracy) = feature_action_loss(&head, &d, &batch, &z, &k);
-        t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
+        let (terms, accuracy) = feature_action_loss(&head, &d, &batch, &z, &k);
+        t.update_vlb(&terms, &k, &pk, accuracy)?;
     }
     t.finish()
 }

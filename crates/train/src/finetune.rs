@@ -13,7 +13,7 @@ use tch::Tensor;
 use vpdd_config::Config;
 use vpdd_data::tokens::TokenDataset;
 use vpdd_data::ActionTokenizer;
-use vpdd_diffusion::{Diffusion, SeqLayout};
+use vpdd_diffusion::{Diffusion, LossTerms, SeqLayout};
 use vpdd_models::perceiver::load_video_model;
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
 use vpdd_text::Instructions;
@@ -46,9 +46,9 @@ pub fn shared_action_tokenizer(dirs: &[PathBuf]) -> Result<ActionTokenizer> {
     found.map(|f| f.0).context("no token dataset given")
 }
 
-/// One loss evaluation of p_θ2 on a robot batch: (per-sequence VLB over the
-/// action positions `[B]`, bin accuracy at masked positions).
-pub fn action_loss(video: &VideoDenoiser, action: &ActionDenoiser, d: &Diffusion, batch: &Batch, k: &[usize]) -> (Tensor, f64) {
+/// One loss evaluation of p_θ2 on a robot batch: (per-sequence loss terms
+/// over the action positions `[B]`, bin accuracy at masked positions).
+pub fn action_loss(video: &VideoDenoiser, action: &ActionDenoiser, d: &Diffusion, batch: &Batch, k: &[usize]) -> (LossTerms, f64) {
     let Batch { history, future, language, .. } = batch;
     let bins = batch.actions.as_ref().expect("robot batches hold actions");
     let (l, a) = (future.size()[1], bins.size()[1]);
@@ -71,17 +71,17 @@ pub fn proprio_for<'a>(action: &ActionDenoiser, batch: &'a Batch) -> Option<&'a 
 }
 
 /// p_θ2's loss given its `logits` `[B, A, J*]` for the noisy action tokens
-/// `x_k_a` `[B, A]` at steps `k`: (per-sequence VLB over the action
+/// `x_k_a` `[B, A]` at steps `k`: (per-sequence loss terms over the action
 /// positions `[B]`, bin accuracy at masked positions). VPDD's p_θ2 reads
 /// p_θ1's hidden states; a feature baseline's head a frozen encoder's features.
-pub fn action_vlb(d: &Diffusion, batch: &Batch, logits: &Tensor, x_k_a: &Tensor, k: &[usize]) -> (Tensor, f64) {
+pub fn action_vlb(d: &Diffusion, batch: &Batch, logits: &Tensor, x_k_a: &Tensor, k: &[usize]) -> (LossTerms, f64) {
     let bins = batch.actions.as_ref().expect("robot batches hold actions");
     let layout = SeqLayout::new(0, bins.size()[1] as usize);
     let log_x0 = d.log_x0_from_logits(&layout, None, Some(logits));
     let x0_a = bins + d.vocab.video as i64;
-    let per_sequence = d.vlb_loss(&log_x0, &x0_a, x_k_a, k, &layout.positions(false, true, bins.device()));
+    let terms = d.loss_terms(&log_x0, &x0_a, x_k_a, k, &layout.positions(false, true, bins.device()));
     let accuracy = crate::stage::masked_accuracy(logits, bins, x_k_a, d.vocab.mask() as i64);
-    (per_sequence, accuracy)
+    (terms, accuracy)
 }
 
 pub fn finetune_inputs(
@@ -202,8 +202,8 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
         t.seed_step(c.seed);
         let batch = demo_batch(c, &datasets, &draw(&items, b), &opts.instructions, &pad, frames.as_ref(), dev)?;
         let (k, pk) = t.sample_k(b);
-        let (per_sequence, accuracy) = action_loss(&video, &model, &d, &batch, &k);
-        t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
+        let (terms, accuracy) = action_loss(&video, &model, &d, &batch, &k);
+        t.update_vlb(&terms, &k, &pk, accuracy)?;
     }
     t.finish()
 }

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::Tensor;
 use vpdd_config::Config;
-use vpdd_diffusion::{Diffusion, SeqLayout};
+use vpdd_diffusion::{Diffusion, LossTerms, SeqLayout};
 use vpdd_models::vqvae::TrainedVqVae;
 use vpdd_models::VideoDenoiser;
 use vpdd_text::Instructions;
@@ -50,7 +50,7 @@ pub fn diffusion_of(config: &Config) -> Diffusion {
     Diffusion::from_config(config.vocab(), &config.diffusion)
 }
 
-/// One loss evaluation of p_θ1 on a batch: (per-sequence VLB `[B]`, x̃0 argmax accuracy at masked positions).
+/// One loss evaluation of p_θ1 on a batch: (per-sequence loss terms `[B]`, x̃0 argmax accuracy at masked positions).
 pub fn video_loss(
     model: &VideoDenoiser,
     d: &Diffusion,
@@ -58,16 +58,16 @@ pub fn video_loss(
     future: &Tensor,
     language: &Tensor,
     k: &[usize],
-) -> (Tensor, f64) {
+) -> (LossTerms, f64) {
     let layout = SeqLayout::new(future.size()[1] as usize, 0);
     let x_k = d.q_sample(future, k);
     let kt = vpdd_diffusion::steps_tensor(k, future.device());
     let pred = model.forward(history, &x_k, &kt, language);
     let log_x0 = d.log_x0_from_logits(&layout, Some(&pred.logits), None);
     let mask = layout.positions(true, false, future.device());
-    let per_sequence = d.vlb_loss(&log_x0, future, &x_k, k, &mask);
+    let terms = d.loss_terms(&log_x0, future, &x_k, k, &mask);
     let accuracy = crate::stage::masked_accuracy(&pred.logits, future, &x_k, d.vocab.mask() as i64);
-    (per_sequence, accuracy)
+    (terms, accuracy)
 }
 
 /// Pre-trains p_θ1 over the VQ-VAE's codebook vectors, in `vqvae`'s device.
@@ -109,8 +109,8 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
         t.seed_step(c.seed);
         let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, 0, &[], None, dev)?;
         let (k, pk) = t.sample_k(b);
-        let (per_sequence, accuracy) = video_loss(&model, &d, &batch.history, &batch.future, &batch.language, &k);
-        t.update_vlb(&per_sequence, &k, &pk, accuracy)?;
+        let (terms, accuracy) = video_loss(&model, &d, &batch.history, &batch.future, &batch.language, &k);
+        t.update_vlb(&terms, &k, &pk, accuracy)?;
     }
     t.finish()
 }

@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::Tensor;
 use vpdd_config::{DiffusionConfig, TrainConfig};
-use vpdd_diffusion::TimestepSampler;
+use vpdd_diffusion::{LossTerms, TimestepSampler};
 use vpdd_models::checkpoint::{self, named_variables, read_state, StageState, EMA_FILE, MODEL_FILE, OPTIMIZER_FILE, STATE_FILE};
 
 /// Whether `dir` holds a checkpoint that a run from `inputs` could not
@@ -55,6 +55,10 @@ pub fn train_inputs(t: &TrainConfig) -> serde_json::Value {
     }
     if let Some(n) = t.demos_per_task {
         v["demos_per_task"] = serde_json::json!(n);
+    }
+    // Only when used, so that checkpoints made before it existed still match.
+    if t.aux_loss_weight != 0.0 {
+        v["aux_loss_weight"] = serde_json::json!(t.aux_loss_weight);
     }
     v
 }
@@ -331,14 +335,23 @@ impl StageTrainer {
     }
 
     /// The optimiser step of a diffusion stage: the importance-weighted batch
-    /// loss from per-sequence VLB terms `[B]` at the drawn `k` (probabilities
-    /// `pk`), logged with the unweighted VLB and x̃0's argmax accuracy at the
-    /// masked positions ([`masked_accuracy`]).
-    pub fn update_vlb(&mut self, per_sequence: &Tensor, k: &[usize], pk: &[f64], accuracy: f64) -> Result<f64> {
-        let vlb = per_sequence.mean(tch::Kind::Float).double_value(&[]);
-        let loss = self.sampler.as_mut().expect("a diffusion stage samples k").weighted_loss(per_sequence, k, pk);
+    /// loss from the per-sequence terms at the drawn `k` (probabilities `pk`),
+    /// the VLB plus `aux_loss_weight` times x̃0's cross-entropy; logged with
+    /// both unweighted terms and x̃0's argmax accuracy at the masked positions
+    /// ([`masked_accuracy`]). Only the VLB steers the sampler of k, as in the
+    /// official code.
+    pub fn update_vlb(&mut self, terms: &LossTerms, k: &[usize], pk: &[f64], accuracy: f64) -> Result<f64> {
+        let mean = |t: &Tensor| t.mean(tch::Kind::Float).double_value(&[]);
+        let (vlb, x0_ce) = (mean(&terms.vlb), mean(&terms.x0_ce));
+        let sampler = self.sampler.as_mut().expect("a diffusion stage samples k");
+        let mut loss = sampler.weighted_loss(&terms.vlb, k, pk);
+        let aux = self.spec.settings.aux_loss_weight;
+        if aux > 0.0 {
+            loss = loss + sampler.weighted(&terms.x0_ce, pk) * aux;
+        }
         let mut m = serde_json::Map::new();
         m.insert("vlb".into(), vlb.into());
+        m.insert("x0_ce".into(), x0_ce.into());
         m.insert("masked_accuracy".into(), accuracy.into());
         self.update(&loss, m)
     }

@@ -152,6 +152,7 @@ fn loop_spec(c: &Config, checkpoint_every: u64, inputs: serde_json::Value) -> Lo
             lr_schedule: Default::default(),
             warmup_steps: 0,
             demos_per_task: None,
+            aux_loss_weight: 0.0,
         },
         model_file: WEIGHTS_FILE,
         ema: false,

@@ -48,6 +48,19 @@ fn finetune_options(tokens: &Path, video_model: &Path, out: &Path, config: &Conf
     }
 }
 
+/// Pre-trains p_θ1 of `c` from scratch on `tokens` (made by VQ-VAE "vq1") into `out`.
+fn pretrain_fresh(tokens: &Path, out: &Path, c: &Config) {
+    let opts = PretrainOptions {
+        tokens: vec![tokens.to_path_buf()],
+        out: out.to_path_buf(),
+        config: c.clone(),
+        instructions: instructions(8),
+        resume: false,
+        progress: false,
+    };
+    pretrain_on(&opts, &codebook(c), "vq1", Path::new("vq")).unwrap();
+}
+
 /// `(per-sequence loss, accuracy)` of a fixed batch at fixed k with fixed noise.
 fn overfit(vs: &nn::VarStore, steps: usize, mut loss: impl FnMut() -> Tensor) -> (f64, f64) {
     let mut opt = nn::Adam::default().build(vs, 3e-3).unwrap();
@@ -94,7 +107,7 @@ fn video_denoiser_overfits(c: &Config, steps: usize) {
     let future = Tensor::randint(j, [4, l], (Kind::Int64, Device::Cpu));
     let lang = Tensor::randn([4, 8], (Kind::Float, Device::Cpu));
     let k = [2usize, 30, 70, 100];
-    let (first, last) = overfit(&vs, steps, || video_loss(&model, &d, &history, &future, &lang, &k).0);
+    let (first, last) = overfit(&vs, steps, || video_loss(&model, &d, &history, &future, &lang, &k).0.vlb);
     eprintln!("p_θ1 overfit: {first:.4} → {last:.4}");
     assert!(last < first / 10.0, "p_θ1 loss {first:.4} → {last:.4}: did not fall 10×");
 }
@@ -134,9 +147,9 @@ fn bf16_comparison_child() {
     let step = |precision: Precision| {
         let _p = vpdd_models::precision::products_in(precision);
         tch::manual_seed(11);
-        let lv = video_loss(&video, &d, &batch.history, &batch.future, &batch.language, &k).0.mean(Kind::Float);
+        let lv = video_loss(&video, &d, &batch.history, &batch.future, &batch.language, &k).0.vlb.mean(Kind::Float);
         tch::manual_seed(11);
-        let la = action_loss(&video, &action, &d, &batch, &k).0.mean(Kind::Float);
+        let la = action_loss(&video, &action, &d, &batch, &k).0.vlb.mean(Kind::Float);
         for vs in [&video_vs, &action_vs] {
             for v in vs.trainable_variables() {
                 let _ = v.grad().defined().then(|| v.grad().zero_());
@@ -189,7 +202,7 @@ fn overfits_one_batch_and_never_changes_the_video_model(c: &Config) {
     let k = [1usize, 25, 60, 100];
     let batch = Batch { history, future, language: lang, actions: Some(bins), proprio: None, frame: None };
     // p_θ2 receives gradient; p_θ1 receives none.
-    let probe = action_loss(&video, &action, &d, &batch, &k).0.mean(Kind::Float);
+    let probe = action_loss(&video, &action, &d, &batch, &k).0.vlb.mean(Kind::Float);
     probe.backward();
     let grad: f64 = vs.trainable_variables().iter().map(|v| v.grad().abs().sum(Kind::Double).double_value(&[])).sum();
     assert!(grad > 0.0, "p_θ2 got no gradient");
@@ -199,7 +212,7 @@ fn overfits_one_batch_and_never_changes_the_video_model(c: &Config) {
     for v in vs.trainable_variables() {
         let _ = v.grad().zero_();
     }
-    let (first, last) = overfit(&vs, 80, || action_loss(&video, &action, &d, &batch, &k).0);
+    let (first, last) = overfit(&vs, 80, || action_loss(&video, &action, &d, &batch, &k).0.vlb);
     eprintln!("p_θ2 overfit: {first:.4} → {last:.4}");
     assert!(last < first / 10.0, "p_θ2 loss {first:.4} → {last:.4}: did not fall 10×");
     for ((n, a), (_, b)) in before.iter().zip(vpdd_models::checkpoint::named_variables(&video_vs)) {
@@ -238,7 +251,7 @@ fn accuracy_on_two_told_apart_by(c: &Config, states: Option<&Tensor>, frames: Op
         proprio: states.map(Tensor::shallow_clone),
         frame: frames.filter(|_| action.takes_frames()).map(Tensor::shallow_clone),
     };
-    let _ = overfit(&vs, 60, || action_loss(&video, &action, &d, &batch, &k).0);
+    let _ = overfit(&vs, 60, || action_loss(&video, &action, &d, &batch, &k).0.vlb);
     tch::manual_seed(7);
     action_loss(&video, &action, &d, &batch, &k).1
 }
@@ -474,15 +487,7 @@ fn every_damaged_checkpoint_file_is_a_one_line_error_naming_it() {
     let dir = tmp("damaged");
     token_dataset(&dir.join("tokens"), &c, "vq1");
     let (pre, fine) = (dir.join("pre"), dir.join("fine"));
-    let opts = PretrainOptions {
-        tokens: vec![dir.join("tokens")],
-        out: pre.clone(),
-        config: c.clone(),
-        instructions: instructions(8),
-        resume: false,
-        progress: false,
-    };
-    pretrain_on(&opts, &codebook(&c), "vq1", Path::new("vq")).unwrap();
+    pretrain_fresh(&dir.join("tokens"), &pre, &c);
     finetune(&finetune_options(&dir.join("tokens"), &pre, &fine, &c)).unwrap();
     let width = c.video_model.width as i64;
     let load_pre = || vpdd_models::perceiver::load_video_model(&pre, &c, Device::Cpu, true).map(|_| ());
@@ -623,7 +628,7 @@ fn feature_head_tells_apart_by_the_frame_features_alone() {
             frame: None,
         };
         let k = [100usize, 100];
-        let (first, last) = overfit(&vs, 60, || feature_action_loss(&head, &d, &batch, z, &k).0);
+        let (first, last) = overfit(&vs, 60, || feature_action_loss(&head, &d, &batch, z, &k).0.vlb);
         tch::manual_seed(7);
         (first, last, feature_action_loss(&head, &d, &batch, z, &k).1)
     };
@@ -635,4 +640,51 @@ fn feature_head_tells_apart_by_the_frame_features_alone() {
     assert!(last < first / 4.0, "the head's loss {first:.3} → {last:.3} did not fall");
     assert!(with > 0.99, "distinct features make the two targets learnable: accuracy {with:.2}");
     assert!(without < 0.75, "equal features leave them indistinguishable: accuracy {without:.2}");
+}
+
+/// `finetune.aux_loss_weight`: the stage's loss is the VLB plus w times x̃0's
+/// cross-entropy (exactly, at step 1, where k is still drawn uniformly so
+/// every weight is 1), both terms are logged, and the weight is one of the
+/// stage's inputs, so a resume with another weight is refused.
+#[test]
+fn the_auxiliary_cross_entropy_adds_to_the_vlb_and_is_a_stage_input() {
+    tch::manual_seed(4);
+    let mut c = small_diffusion_config();
+    let tokens = tmp("aux-tokens");
+    token_dataset(&tokens, &c, "vq1");
+    let pre = tmp("aux-pre");
+    c.pretrain.steps = 2;
+    pretrain_fresh(&tokens, &pre, &c);
+    c.finetune.steps = 40;
+    let first_row = |dir: &Path| -> serde_json::Value {
+        serde_json::from_str(std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().next().unwrap()).unwrap()
+    };
+    let plain = tmp("aux-plain");
+    finetune(&finetune_options(&tokens, &pre, &plain, &c)).unwrap();
+    let with = tmp("aux-with");
+    let w = 0.25;
+    let mut ca = c.clone();
+    ca.finetune.aux_loss_weight = w;
+    finetune(&finetune_options(&tokens, &pre, &with, &ca)).unwrap();
+    let (p, a) = (first_row(&plain), first_row(&with));
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{k} not logged"));
+    assert_eq!(f(&p, "vlb"), f(&a, "vlb"), "the same step 1: the same batch, k and weights");
+    assert!(f(&a, "x0_ce") > 0.0);
+    let want = f(&p, "loss") + w * f(&a, "x0_ce");
+    assert!((f(&a, "loss") - want).abs() < 1e-5 * want, "loss {} against VLB + w CE = {want}", f(&a, "loss"));
+    // Training on the sum lowers x̃0's cross-entropy on the same data.
+    let rows: Vec<serde_json::Value> =
+        std::fs::read_to_string(with.join("metrics.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let mean = |r: &[serde_json::Value]| r.iter().map(|v| f(v, "x0_ce")).sum::<f64>() / r.len() as f64;
+    let (early, late) = (mean(&rows[..10]), mean(&rows[30..]));
+    assert!(late < early, "x0_ce {early:.3} over the first 10 steps, {late:.3} over the last 10");
+    // Resuming with another weight is resuming another stage.
+    let mut other = finetune_options(&tokens, &pre, &with, &c);
+    other.resume = true;
+    other.config.finetune.steps = 41;
+    let e = finetune(&other).unwrap_err().to_string();
+    assert!(e.contains("aux_loss_weight"), "{e}");
+    for d in [tokens, pre, plain, with] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
 }
