@@ -176,8 +176,9 @@ fn is_false(b: &bool) -> bool {
     !*b
 }
 
-fn is_zero(n: &u32) -> bool {
-    *n == 0
+/// serde's `skip_serializing_if` for a number at its default (zero).
+fn is_zero<T: Default + PartialEq>(n: &T) -> bool {
+    *n == T::default()
 }
 
 fn whole_view() -> f64 {
@@ -351,7 +352,7 @@ pub struct TrainConfig {
     #[serde(default, skip_serializing_if = "LrSchedule::is_constant")]
     pub lr_schedule: LrSchedule,
     /// Steps over which the learning rate rises linearly from lr/warmup to lr.
-    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub warmup_steps: u64,
     /// Labelled demos per task this stage trains on, the first n of each
     /// task's (by their index in the demo dataset, so that smaller sets nest
@@ -367,16 +368,8 @@ pub struct TrainConfig {
     /// step, about 1/k, so the nearly all-[MASK] inputs from which the
     /// sampler decides get little of the signal; this term gives every k a
     /// direct one. 0: the VLB alone.
-    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub aux_loss_weight: f64,
-}
-
-fn is_zero_f64(v: &f64) -> bool {
-    *v == 0.0
-}
-
-fn is_zero_u64(v: &u64) -> bool {
-    *v == 0
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
