@@ -1,19 +1,22 @@
-//! `vpdd baseline mtdt|features train|eval`: the paper's baselines, trained
+//! `vpdd baseline mtdt|features|soda ...`: the paper's baselines, trained
 //! on the same demos as p_θ2 and evaluated by the same loop as VPDD:
-//! Video-MTDT over the same video tokens, and R3M-/VC-1-Diffusion (p_θ2's
-//! action head on a frozen released encoder's features).
+//! Video-MTDT over the same video tokens, R3M-/VC-1-Diffusion (p_θ2's
+//! action head on a frozen released encoder's features), and SODA (p_θ2's
+//! head on the bottleneck of a diffusion encoder pre-trained on the same videos).
 
 use crate::embed::EncoderArgs;
-use crate::stages::{set_execute, timed, EpisodeArgs, StageArgs};
+use crate::stages::{set_execute, timed, EpisodeArgs, PretrainArgs, StageArgs};
 use anyhow::Result;
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use vpdd_models::feature_head::EncoderKind;
+use vpdd_models::soda::load_soda;
 use vpdd_models::vqvae::load_vqvae;
 use vpdd_pipeline::instructions_of;
 use vpdd_policy::features::FeaturePolicy;
 use vpdd_policy::mtdt::MtdtPolicy;
 use vpdd_policy::Actor;
+use vpdd_train::features::HeadInput;
 
 #[derive(Subcommand, Debug)]
 pub enum BaselineCommand {
@@ -29,6 +32,46 @@ pub enum BaselineCommand {
         #[command(subcommand)]
         what: FeaturesCommand,
     },
+    /// SODA: an encoder's bottleneck z, pre-trained through a denoiser of the future clip that
+    /// sees only z, then frozen and fed to p_θ2 in place of p_θ1's hidden states.
+    Soda {
+        #[command(subcommand)]
+        what: SodaCommand,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum SodaCommand {
+    /// Pre-train SODA's encoder and denoiser on the same clips and `[pretrain]` schedule as p_θ1.
+    Pretrain(PretrainArgs),
+    /// Train p_θ2 on its frozen z over robot demo tokens, with the `[finetune]` schedule.
+    Train(SodaTrainArgs),
+    /// Closed-loop evaluation in the simulator, as `vpdd eval metaworld` runs VPDD.
+    Eval(SodaEvalArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct SodaTrainArgs {
+    /// Robot demo token datasets (with actions), of the VQ-VAE SODA was pre-trained on.
+    #[arg(long = "tokens", required = true)]
+    tokens: Vec<PathBuf>,
+    /// The SODA pre-training folder (`vpdd baseline soda pretrain --out`), kept frozen.
+    #[arg(long)]
+    soda: PathBuf,
+    #[command(flatten)]
+    stage: StageArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct SodaEvalArgs {
+    /// The VQ-VAE that encodes the history clips.
+    #[arg(long)]
+    vqvae: PathBuf,
+    /// The SODA pre-training folder the head was trained on.
+    #[arg(long)]
+    soda: PathBuf,
+    #[command(flatten)]
+    eval: BaselineEvalArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -144,6 +187,12 @@ impl BaselineCommand {
             BaselineCommand::Mtdt { what: MtdtCommand::Eval(a) } => a.run(),
             BaselineCommand::Features { what: FeaturesCommand::Train(a) } => a.run(),
             BaselineCommand::Features { what: FeaturesCommand::Eval(a) } => a.run(),
+            BaselineCommand::Soda { what: SodaCommand::Pretrain(a) } => {
+                let (opts, vqvae) = a.options()?;
+                timed("SODA", opts.config.pretrain.steps, &opts.out, || vpdd_train::pretrain::pretrain_soda(&opts, &vqvae))
+            }
+            BaselineCommand::Soda { what: SodaCommand::Train(a) } => a.run(),
+            BaselineCommand::Soda { what: SodaCommand::Eval(a) } => a.run(),
         }
     }
 }
@@ -177,9 +226,7 @@ impl FeaturesTrainArgs {
         let (out, resume, steps) = (self.stage.training.out, self.stage.training.resume, config.finetune.steps);
         let opts = vpdd_train::features::FeatureOptions {
             tokens: self.tokens,
-            encoder: kind,
-            weights,
-            features: &*features,
+            input: HeadInput::Frames { encoder: kind, weights, features: &*features },
             out,
             config,
             instructions,
@@ -195,6 +242,34 @@ impl FeaturesEvalArgs {
         let (config, tasks, instructions) = self.eval.prepare()?;
         let (kind, weights) = self.features.choice();
         let policy = FeaturePolicy::load(&config, kind, &weights, &self.eval.model, instructions)?;
+        self.eval.episodes.run(&config, tasks, &Actor::Features(&policy))
+    }
+}
+
+impl SodaTrainArgs {
+    fn run(self) -> Result<()> {
+        let config = self.stage.config(|c| &mut c.finetune)?;
+        let instructions = instructions_of(&self.stage.encoder.load()?, &self.tokens, &[])?;
+        let (_weights, model, inputs) = load_soda(&self.soda, &config, vpdd_models::vqvae::device(&config), true)?;
+        let (out, resume, steps) = (self.stage.training.out, self.stage.training.resume, config.finetune.steps);
+        let opts = vpdd_train::features::FeatureOptions {
+            tokens: self.tokens,
+            input: HeadInput::Soda { model: &model, inputs },
+            out,
+            config,
+            instructions,
+            resume,
+            progress: true,
+        };
+        timed("SODA's head", steps, &opts.out, || vpdd_train::features::train_feature_head(&opts))
+    }
+}
+
+impl SodaEvalArgs {
+    fn run(self) -> Result<()> {
+        let (config, tasks, instructions) = self.eval.prepare()?;
+        let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
+        let policy = FeaturePolicy::load_soda(&config, vqvae, &self.soda, &self.eval.model, instructions)?;
         self.eval.episodes.run(&config, tasks, &Actor::Features(&policy))
     }
 }

@@ -83,6 +83,13 @@ pub struct PretrainArgs {
 
 impl PretrainArgs {
     pub fn run(self) -> Result<()> {
+        let (opts, vqvae) = self.options()?;
+        timed("p_θ1", opts.config.pretrain.steps, &opts.out, || vpdd_train::pretrain::pretrain(&opts, &vqvae))
+    }
+
+    /// What a video model's pre-training on these datasets takes (p_θ1's, or
+    /// the SODA baseline's), and the VQ-VAE that made them.
+    pub(crate) fn options(self) -> Result<(vpdd_train::pretrain::PretrainOptions, vpdd_models::vqvae::TrainedVqVae)> {
         let config = self.stage.config(|c| &mut c.pretrain)?;
         let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
         let mut tokens = self.tokens;
@@ -90,9 +97,8 @@ impl PretrainArgs {
             tokens.extend(self.actionless);
         }
         let instructions = instructions_of(&self.stage.encoder.load()?, &tokens, &[])?;
-        let (out, resume, steps) = (self.stage.training.out, self.stage.training.resume, config.pretrain.steps);
-        let opts = vpdd_train::pretrain::PretrainOptions { tokens, out, config, instructions, resume, progress: true };
-        timed("p_θ1", steps, &opts.out, || vpdd_train::pretrain::pretrain(&opts, &vqvae))
+        let (out, resume) = (self.stage.training.out, self.stage.training.resume);
+        Ok((vpdd_train::pretrain::PretrainOptions { tokens, out, config, instructions, resume, progress: true }, vqvae))
     }
 }
 

@@ -206,6 +206,25 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     let (code, _, why) = vpdd(&[&eval[..], &["--model", &head, "--vc1", &r3m, "--out", &format!("{o}/r3m-bad")]].concat());
     assert!(code != 0 && why.contains("cannot be used with"), "{why}");
 
+    // SODA on the run's tokens: pre-trained on the same clips, its head trained on its frozen z,
+    // evaluated through the same loop; p_θ1's folder is not taken for SODA, nor R3M's head for SODA's.
+    let (soda, soda_head) = (format!("{o}/soda"), format!("{o}/soda-head"));
+    let pretrain = ["--threads", "1", "baseline", "soda", "pretrain", "--config", "micro", "--tokens", &format!("{o}/tokens")];
+    let (code, said, why) = vpdd(&[&pretrain[..], &["--vqvae", &vq, "--out", &soda, "--steps", "4"]].concat());
+    assert!(code == 0 && said.contains("SODA trained to step 4"), "{why}");
+    let train = ["--threads", "1", "baseline", "soda", "train", "--config", "micro", "--tokens", &format!("{o}/tokens")];
+    let (code, said, why) = vpdd(&[&train[..], &["--soda", &soda, "--out", &soda_head, "--steps", "4"]].concat());
+    assert!(code == 0 && said.contains("SODA's head trained to step 4"), "{why}");
+    let (code, _, why) = vpdd(&[&train[..], &["--soda", &format!("{o}/pretrain"), "--out", &format!("{o}/soda-bad")]].concat());
+    assert!(code != 0 && why.contains("not SODA's (soda-pretrain)") && !why.contains("panicked"), "{why}");
+    let eval = ["--threads", "1", "baseline", "soda", "eval", "--config", "micro", "--vqvae", &vq, "--soda", &soda, "--episodes", "1"];
+    let (code, table, why) = vpdd(&[&eval[..], &["--max-steps", "4", "--model", &soda_head, "--out", &format!("{o}/soda-eval")]].concat());
+    assert!(code == 0 && table.contains("soda: "), "{why}\n{table}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(format!("{o}/soda-eval/eval.json")).unwrap()).unwrap();
+    assert_eq!((report["actor"].as_str(), report["mean"]["episodes"].as_u64()), (Some("soda"), Some(2)), "{report}");
+    let (code, _, why) = vpdd(&[&eval[..], &["--model", &head, "--out", &format!("{o}/soda-bad")]].concat());
+    assert!(code != 0 && why.contains("not a SODA baseline's head") && !why.contains("panicked"), "{why}");
+
     // The trained policy served over HTTP: its health names the run's tasks,
     // an answer holds H actions, and a second server on the same address is refused.
     let policy_args = ["--vqvae", &format!("{o}/vqvae"), "--pretrained", &format!("{o}/pretrain"), "--finetuned", &format!("{o}/finetune")]

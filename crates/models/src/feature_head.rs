@@ -50,8 +50,14 @@ impl EncoderKind {
 
 /// p_θ2's config under `c` with z of one position per history frame.
 pub fn feature_head_config(c: &Config) -> ActionDenoiserConfig {
+    head_config_over(c, c.data.clip_frames as i64)
+}
+
+/// p_θ2's config under `c` with z of `positions` positions that have no
+/// place in the token grid, so carry no history code and no grid coordinates.
+pub fn head_config_over(c: &Config, positions: i64) -> ActionDenoiserConfig {
     let mut head = ActionDenoiserConfig::from(c);
-    head.video_tokens = c.data.clip_frames as i64;
+    head.video_tokens = positions;
     head.model.history_input = false;
     head.model.token_coordinates = false;
     head

@@ -7,6 +7,7 @@
 //! - [`frame`]: the current frame as keypoints, an input of p_θ2 beyond the paper;
 //! - [`i3d`]: the I3D video network and the Fréchet distance of its features (FVD);
 //! - [`mtdt`]: Video-MTDT, the paper's Decision Transformer baseline;
+//! - [`soda`]: the SODA baseline, a bottleneck diffusion encoder whose z feeds p_θ2;
 //! - [`r3m`], [`vc1`]: the frozen R3M ResNet and VC-1 ViT of the feature
 //!   baselines, read from their released weights ([`released`]), and the
 //!   action head those baselines put on them ([`feature_head`]);
@@ -26,6 +27,7 @@ pub mod perceiver;
 pub mod precision;
 pub mod r3m;
 pub mod released;
+pub mod soda;
 pub mod vc1;
 pub mod vqvae;
 

@@ -25,7 +25,7 @@ use serde_json::json;
 use std::path::Path;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
-use vpdd_config::{Config, ReadOut, VideoModelConfig};
+use vpdd_config::{Config, FeedForwardKind, ReadOut, VideoModelConfig};
 
 /// What p_θ1 is built from: `[video_model]` and the clip's token count, taken
 /// from a [`Config`] in one place (`From<&Config>`).
@@ -81,20 +81,7 @@ impl VideoDenoiser {
     /// p_θ1 of `config` (a [`Config`] converts), over the VQ-VAE codebook
     /// `codebook` `[J, d]` and sentence embeddings of `language_dim`.
     pub fn new(vs: &nn::Path, config: impl Into<VideoDenoiserConfig>, codebook: &Tensor, language_dim: i64) -> Self {
-        let config = config.into();
-        let m = &config.model;
-        let w = m.width as i64;
-        let heads = match m.head_dim {
-            Some(d) => Heads { count: m.heads as i64, dim: d as i64 },
-            None => Heads::splitting(w, m.heads as i64),
-        };
-        let ff = m.feed_forward;
-        let (j, d) = codebook.size2().expect("codebook [J, d]");
-        assert_eq!(j, config.codebook_size, "codebook rows vs vqvae.codebook_size");
-        let tokens = config.tokens;
-        let mut buffer = vs.zeros_no_train("codebook", &[j, d]);
-        tch::no_grad(|| buffer.copy_(codebook));
-        let init = nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        let PerceiverShape { model: m, w, heads, ff, j, d, buffer, tokens, init } = PerceiverShape::of(vs, config.into(), codebook);
         Self {
             codebook: buffer,
             time: TimeEmbedding::new(vs / "time", w),
@@ -122,15 +109,6 @@ impl VideoDenoiser {
         self.width
     }
 
-    /// Code vectors of ids `[B, L]`; ids ≥ J (action bins, [MASK]) give zeros.
-    fn code_vectors(&self, ids: &Tensor) -> Tensor {
-        let j = self.codebook.size()[0];
-        let is_code = ids.lt(j);
-        let safe = ids.where_self(&is_code, &ids.zeros_like());
-        let v = self.codebook.index_select(0, &safe.flatten(0, -1)).view([ids.size()[0], ids.size()[1], -1]);
-        v * is_code.unsqueeze(-1).to_kind(Kind::Float)
-    }
-
     /// The part of the input that every reverse step of one decision shares:
     /// the history clip's codes `[B, L]` and the instruction embeddings
     /// `[B, D_l]`, embedded once. The timestep multiplies every input before
@@ -138,7 +116,7 @@ impl VideoDenoiser {
     /// values included) is the same from one step to the next.
     pub fn context(&self, history: &Tensor, language: &Tensor) -> VideoContext {
         assert_eq!(history.size(), [history.size()[0], self.tokens], "history tokens [B, L]");
-        let history_codes = self.code_vectors(history);
+        let history_codes = code_vectors(&self.codebook, history);
         let skip = self.skip.as_ref().map(|skip| skip.forward(&history_codes));
         VideoContext {
             language: self.language.forward(language).unsqueeze(1),
@@ -162,7 +140,7 @@ impl VideoDenoiser {
         assert_eq!(x_k.size(), [b, self.tokens], "noisy future tokens [B, L]");
         assert_eq!(context.history.size()[0], b, "a context of as many sequences as x_k");
         let h_t = self.time.forward(k).unsqueeze(1);
-        let mut h_y = self.future.forward(&self.code_vectors(x_k));
+        let mut h_y = self.future.forward(&code_vectors(&self.codebook, x_k));
         if let Some(skip) = &context.skip {
             h_y = h_y + skip;
         }
@@ -198,6 +176,52 @@ impl VideoContext {
     }
 }
 
+/// What p_θ1 and the SODA baseline's encoder take alike from
+/// `[video_model]` and the VQ-VAE's codebook.
+pub(crate) struct PerceiverShape {
+    pub model: VideoModelConfig,
+    /// The model's width.
+    pub w: i64,
+    pub heads: Heads,
+    pub ff: FeedForwardKind,
+    /// J and d: the codebook's codes and their vectors' size.
+    pub j: i64,
+    pub d: i64,
+    /// `[J, d]`: the codebook's vectors as a buffer of `vs`, never trained.
+    pub buffer: Tensor,
+    /// Tokens of one clip.
+    pub tokens: i64,
+    /// Of the learned positions and latents.
+    pub init: nn::Init,
+}
+
+impl PerceiverShape {
+    pub fn of(vs: &nn::Path, config: VideoDenoiserConfig, codebook: &Tensor) -> Self {
+        let m = &config.model;
+        let w = m.width as i64;
+        let heads = match m.head_dim {
+            Some(d) => Heads { count: m.heads as i64, dim: d as i64 },
+            None => Heads::splitting(w, m.heads as i64),
+        };
+        let (j, d) = codebook.size2().expect("codebook [J, d]");
+        assert_eq!(j, config.codebook_size, "codebook rows vs vqvae.codebook_size");
+        let mut buffer = vs.zeros_no_train("codebook", &[j, d]);
+        tch::no_grad(|| buffer.copy_(codebook));
+        let init = nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        Self { w, heads, ff: m.feed_forward, j, d, buffer, tokens: config.tokens, init, model: config.model }
+    }
+}
+
+/// Code vectors `[B, L, d]` of ids `[B, L]` in `codebook` `[J, d]`; ids ≥ J
+/// (action bins, [MASK]) give zeros.
+pub(crate) fn code_vectors(codebook: &Tensor, ids: &Tensor) -> Tensor {
+    let j = codebook.size()[0];
+    let is_code = ids.lt(j);
+    let safe = ids.where_self(&is_code, &ids.zeros_like());
+    let v = codebook.index_select(0, &safe.flatten(0, -1)).view([ids.size()[0], ids.size()[1], -1]);
+    v * is_code.unsqueeze(-1).to_kind(Kind::Float)
+}
+
 /// p_θ1 as trained in `dir` (its EMA weights, or the raw ones with `ema = false`), frozen.
 pub fn load_video_model(
     dir: &Path,
@@ -205,18 +229,34 @@ pub fn load_video_model(
     device: Device,
     ema: bool,
 ) -> Result<(nn::VarStore, VideoDenoiser, serde_json::Value)> {
+    load_frozen_video_stage(dir, config, device, ema, ("pretrain", "p_θ1"), |vs, codebook, dim| {
+        VideoDenoiser::new(vs, config, codebook, dim)
+    })
+}
+
+/// A video model of `config`'s `[video_model]` that the stage `stage.0`
+/// (named `stage.1` in errors) trained in `dir`, built by `build` over a
+/// zero codebook that its weights file then fills in, and frozen.
+pub(crate) fn load_frozen_video_stage<M>(
+    dir: &Path,
+    config: &Config,
+    device: Device,
+    ema: bool,
+    (stage, name): (&str, &str),
+    build: impl FnOnce(&nn::Path, &Tensor, i64) -> M,
+) -> Result<(nn::VarStore, M, serde_json::Value)> {
     let state = read_state(dir)?;
-    if state.stage != "pretrain" {
-        bail!("{} holds a {} checkpoint, not p_θ1's (pretrain)", dir.display(), state.stage);
+    if state.stage != stage {
+        bail!("{} holds a {} checkpoint, not {name}'s ({stage})", dir.display(), state.stage);
     }
     if state.inputs["video_model"] != json!(config.video_model) || state.inputs["grid"] != json!(config.token_grid()) {
-        bail!("p_θ1 in {} was trained with another [video_model] or token grid than this config's", dir.display());
+        bail!("{name} in {} was trained with another [video_model] or token grid than this config's", dir.display());
     }
     let dim = state.inputs["language"]["dim"].as_i64().context("state.json: language.dim")?;
     let mut vs = nn::VarStore::new(device);
     let j = config.vqvae.codebook_size as i64;
     let zeros = Tensor::zeros([j, config.vqvae.code_dim as i64], (Kind::Float, device));
-    let model = VideoDenoiser::new(&vs.root(), config, &zeros, dim);
+    let model = build(&vs.root(), &zeros, dim);
     let file = stage_file(dir, &state, if ema { EMA_FILE } else { MODEL_FILE });
     crate::checkpoint::load(&mut vs, &file)?;
     vs.freeze();

@@ -54,7 +54,7 @@ impl Actor<'_> {
         match self {
             Actor::Policy(_) => "vpdd",
             Actor::Mtdt(_) => "video-mtdt",
-            Actor::Features(p) => p.kind.baseline(),
+            Actor::Features(p) => p.representation.baseline(),
             Actor::Expert(_) => "expert",
         }
     }

@@ -196,6 +196,21 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
+/// A baseline's decisions on two constant history clips: H planned actions
+/// each, inside the tokenizer's bounds, and no imagined future.
+fn plans_within_bounds_without_a_future(
+    c: &Config,
+    act: impl Fn(&[Vec<u8>], &[Vec<f32>], &[&str]) -> anyhow::Result<Vec<vpdd_policy::Decision>>,
+) {
+    let clip = c.data.clip_frames as usize * c.data.frame_bytes();
+    let instruction = vpdd_sim::tasks::instruction(TASK).unwrap();
+    let decisions = act(&[vec![90u8; clip], vec![10u8; clip]], &vec![vec![0.0, 0.6, 0.2, 1.0]; 2], &[instruction; 2]).unwrap();
+    for d in &decisions {
+        assert_eq!(d.plan.len(), c.actions.horizon as usize);
+        assert!(d.plan.iter().flatten().all(|x| (-1.0..=1.0).contains(x)) && d.imagined.is_empty(), "{d:?}");
+    }
+}
+
 /// Video-MTDT decides through the same evaluation loop as VPDD: H planned
 /// actions inside the tokenizer's bounds, no imagined future, and rollouts
 /// of the real frames alone.
@@ -205,11 +220,7 @@ fn video_mtdt_runs_through_the_same_evaluation_loop() {
     let c = &policy.config;
     let clip = c.data.clip_frames as usize * c.data.frame_bytes();
     let instruction = vpdd_sim::tasks::instruction(TASK).unwrap();
-    let decisions = policy.act(&[vec![90u8; clip], vec![10u8; clip]], &vec![vec![0.0, 0.6, 0.2, 1.0]; 2], &[instruction; 2]).unwrap();
-    for d in &decisions {
-        assert_eq!(d.plan.len(), c.actions.horizon as usize);
-        assert!(d.plan.iter().flatten().all(|x| (-1.0..=1.0).contains(x)) && d.imagined.is_empty(), "{d:?}");
-    }
+    plans_within_bounds_without_a_future(c, |h, s, i| policy.act(h, s, i));
     let e = policy.act(&[vec![0u8; clip]], &[], &[instruction]).unwrap_err().to_string();
     assert!(e.contains("proprioceptive"), "{e}");
     let out = std::env::temp_dir().join(format!("vpdd-eval-mtdt-{}", std::process::id()));
@@ -219,5 +230,21 @@ fn video_mtdt_runs_through_the_same_evaluation_loop() {
     let gif = image::open(out.join(&report.gifs[0])).unwrap();
     assert_eq!((gif.width(), gif.height()), (3 * 16, 3 * 16), "the real frames alone");
     assert!(vpdd_policy::eval::markdown(&report).contains("Video-MTDT"));
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+/// The SODA baseline decides through the same loop: H planned actions
+/// inside the tokenizer's bounds from the VQ-VAE's tokens of the history
+/// clip, no imagined future, and its reports name it.
+#[test]
+fn soda_runs_through_the_same_evaluation_loop() {
+    let policy = vpdd_policy::features::FeaturePolicy::random_soda_beside(random_policy());
+    let c = &policy.config;
+    plans_within_bounds_without_a_future(c, |h, s, i| policy.act(h, s, i));
+    let out = std::env::temp_dir().join(format!("vpdd-eval-soda-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let report = evaluate(&Actor::Features(&policy), &eval_options(&out, 1, 3)).unwrap();
+    assert_eq!((report.actor.as_str(), report.episodes.len(), report.sample_steps), ("soda", 1, Some(c.eval.sample_steps as usize)));
+    assert!(vpdd_policy::eval::markdown(&report).contains("soda: "));
     std::fs::remove_dir_all(out).unwrap();
 }

@@ -1,10 +1,14 @@
-//! `vpdd baseline features train`: the R3M-Diffusion and VC-1-Diffusion
-//! baselines (`vpdd_models::feature_head`), p_θ2's action denoiser trained
-//! on the same robot demos and the same `[finetune]` schedule, with z the
-//! frozen encoder's features of the history clip's frames instead of p_θ1's
-//! hidden states. The encoder is frozen, so every demo frame's feature is
-//! computed once before training. Features are of the demos' own frames:
-//! the shifted copies of random-shift augmentation reuse their source's.
+//! `vpdd baseline features train` and `vpdd baseline soda train`: p_θ2's
+//! action denoiser trained on the same robot demos and the same
+//! `[finetune]` schedule, with z a frozen representation instead of p_θ1's
+//! hidden states: a released encoder's features of the history clip's frames
+//! (R3M-Diffusion and VC-1-Diffusion, `vpdd_models::feature_head`), or the
+//! bottleneck of a pre-trained SODA over the history clip's tokens
+//! (`vpdd_models::soda`). A released encoder is frozen, so every demo
+//! frame's feature is computed once before training; features are of the
+//! demos' own frames (the shifted copies of random-shift augmentation reuse
+//! their source's). SODA's z is computed on each batch's own history tokens,
+//! so shifted copies get theirs.
 
 use crate::batches::{demo_batch, draw, open_tokens, Batch, DemoFrames, Item};
 use crate::finetune::{action_vlb, demo_steps, proprio_for, proprio_stats, DemoSteps};
@@ -21,17 +25,32 @@ use vpdd_data::tokens::TokenDataset;
 use vpdd_diffusion::{Diffusion, LossTerms};
 use vpdd_models::feature_head::{feature_head_config, EncoderKind, FEATURE_BATCH, STAGE};
 use vpdd_models::released::{features_of_frames, FrameFeatures};
+use vpdd_models::soda::{self, soda_head_config, Soda};
 use vpdd_models::ActionDenoiser;
 use vpdd_text::Instructions;
+
+/// What a head's z is.
+pub enum HeadInput<'a> {
+    /// A released encoder's features of the history clip's frames, one z position a frame.
+    Frames {
+        encoder: EncoderKind,
+        /// The converted weights `encoder` was loaded from (hashed into the stage's inputs).
+        weights: PathBuf,
+        features: &'a dyn FrameFeatures,
+    },
+    /// A pre-trained SODA's bottleneck, its N latents.
+    Soda {
+        model: &'a Soda,
+        /// The inputs SODA was pre-trained on (its `state.json`'s).
+        inputs: serde_json::Value,
+    },
+}
 
 pub struct FeatureOptions<'a> {
     /// Robot demo token datasets (with actions, stride 1); their frames are
     /// read from the episode datasets they were encoded from.
     pub tokens: Vec<PathBuf>,
-    pub encoder: EncoderKind,
-    /// The converted weights `encoder` was loaded from (hashed into the stage's inputs).
-    pub weights: PathBuf,
-    pub features: &'a dyn FrameFeatures,
+    pub input: HeadInput<'a>,
     pub out: PathBuf,
     pub config: Config,
     pub instructions: Instructions,
@@ -109,40 +128,89 @@ pub fn feature_action_loss(head: &ActionDenoiser, d: &Diffusion, batch: &Batch, 
     action_vlb(d, batch, &logits, &x_k, k)
 }
 
+/// The frozen z of a batch drawn as `drawn`.
+enum ZOf<'a> {
+    Frames(DemoFeatures),
+    Soda(&'a Soda),
+}
+
+impl ZOf<'_> {
+    fn of(&self, c: &Config, datasets: &[TokenDataset], drawn: &[Item], batch: &Batch, dev: Device) -> Result<Tensor> {
+        match self {
+            ZOf::Frames(features) => features.history(datasets, drawn, c.data.clip_frames as usize, dev),
+            ZOf::Soda(soda) => Ok(tch::no_grad(|| soda.represent(&batch.history, &batch.language))),
+        }
+    }
+}
+
 pub fn train_feature_head(opts: &FeatureOptions) -> Result<()> {
     let c = &opts.config;
     let dev = vpdd_models::vqvae::device(c);
     let datasets = open_tokens(&opts.tokens, None)?;
     let DemoSteps { tokenizer, items, pad, proprio_dims } = demo_steps(c, &opts.tokens, &datasets)?;
-    let frames = DemoFrames::load(&datasets)?;
-    let features = DemoFeatures::compute(opts.features, &frames, &datasets, &items, opts.progress)?;
+    // A released encoder reads the demos' frames; SODA's head reads them only for its keypoints.
+    let frames = match opts.input {
+        HeadInput::Frames { .. } => Some(DemoFrames::load(&datasets)?),
+        HeadInput::Soda { .. } => (c.action_model.frame_keypoints > 0).then(|| DemoFrames::load(&datasets)).transpose()?,
+    };
+    let (stage, head_config, z_dim, representation, z_of) = match &opts.input {
+        HeadInput::Frames { encoder, weights, features } => {
+            let bytes = std::fs::read(weights).with_context(|| format!("reading {}", weights.display()))?;
+            let representation = json!({
+                "baseline": encoder.baseline(),
+                "encoder": { "kind": encoder, "weights": vpdd_config::hash_bytes(&bytes), "dim": features.dim() },
+            });
+            let frames = frames.as_ref().expect("loaded for a released encoder");
+            let z = ZOf::Frames(DemoFeatures::compute(*features, frames, &datasets, &items, opts.progress)?);
+            (STAGE, feature_head_config(c), features.dim(), representation, z)
+        }
+        HeadInput::Soda { model, inputs } => {
+            if let Some(ds) = datasets.iter().find(|ds| inputs["vqvae"] != json!(ds.meta.vqvae_hash)) {
+                bail!(
+                    "SODA was pre-trained on the tokens of VQ-VAE {}; those in {} are of {}",
+                    inputs["vqvae"],
+                    ds.dir.display(),
+                    ds.meta.vqvae_hash
+                );
+            }
+            if inputs["language"]["encoder"] != json!(opts.instructions.encoder) {
+                bail!(
+                    "SODA was pre-trained on instructions embedded by {}, not by {}",
+                    inputs["language"]["encoder"],
+                    opts.instructions.encoder
+                );
+            }
+            let representation = json!({ "baseline": "soda", "soda_inputs": inputs });
+            (soda::HEAD_STAGE, soda_head_config(c), model.width(), representation, ZOf::Soda(model))
+        }
+    };
     tch::manual_seed(c.seed as i64);
     let mut vs = nn::VarStore::new(dev);
-    let head = ActionDenoiser::new(&vs.root(), feature_head_config(c), opts.features.dim(), opts.instructions.dim, proprio_dims as i64);
+    let head = ActionDenoiser::new(&vs.root(), head_config, z_dim, opts.instructions.dim, proprio_dims as i64);
     if proprio_dims > 0 {
         let (mean, std) = proprio_stats(&datasets, proprio_dims as usize, c.finetune.demos_per_task)?;
         head.set_proprio_stats(&mean.to_device(dev), &std.to_device(dev));
     }
-    let weights = std::fs::read(&opts.weights).with_context(|| format!("reading {}", opts.weights.display()))?;
-    let inputs = json!({
-        "baseline": opts.encoder.baseline(),
-        "encoder": { "kind": opts.encoder, "weights": vpdd_config::hash_bytes(&weights), "dim": opts.features.dim() },
+    let mut inputs = json!({
         "action_model": c.action_model, "actions": c.actions, "clip_frames": c.data.clip_frames,
         "tokens": token_hashes(&opts.tokens)?, "action_tokenizer": tokenizer,
         "language": { "encoder": opts.instructions.encoder, "dim": opts.instructions.dim },
         "proprio_dims": proprio_dims, "train": crate::stage::train_inputs(&c.finetune), "seed": c.seed,
     });
-    let mut t = StageTrainer::start(STAGE, &mut vs, &opts.out, &c.finetune, inputs, &c.diffusion, opts.resume, opts.progress)?;
+    for (key, value) in representation.as_object().expect("a JSON object") {
+        inputs[key] = value.clone();
+    }
+    let mut t = StageTrainer::start(stage, &mut vs, &opts.out, &c.finetune, inputs, &c.diffusion, opts.resume, opts.progress)?;
     tokenizer.save(&opts.out.join("actions.json"))?;
     let d = diffusion_of(c);
     let b = c.finetune.batch_size as usize;
-    let keypoint_frames = head.takes_frames().then_some(&frames);
+    let keypoint_frames = frames.as_ref().filter(|_| head.takes_frames());
     let _precision = vpdd_models::precision::products_in(c.precision);
     while !t.done() {
         t.seed_step(c.seed);
         let drawn = draw(&items, b);
         let batch = demo_batch(c, &datasets, &drawn, &opts.instructions, &pad, keypoint_frames, dev)?;
-        let z = features.history(&datasets, &drawn, c.data.clip_frames as usize, dev)?;
+        let z = z_of.of(c, &datasets, &drawn, &batch, dev)?;
         let (k, pk) = t.sample_k(b);
         let (terms, accuracy) = feature_action_loss(&head, &d, &batch, &z, &k);
         t.update_vlb(&terms, &k, &pk, accuracy)?;

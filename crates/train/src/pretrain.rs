@@ -3,7 +3,7 @@
 //! alike. Only video positions exist in this stage's sequences, which is the
 //! same as masking the action positions out of the loss.
 
-use crate::batches::{all_clips, draw, make_batch, open_tokens};
+use crate::batches::{all_clips, draw, make_batch, open_tokens, Batch};
 use crate::stage::StageTrainer;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
@@ -12,6 +12,7 @@ use tch::nn;
 use tch::Tensor;
 use vpdd_config::Config;
 use vpdd_diffusion::{Diffusion, LossTerms, SeqLayout};
+use vpdd_models::soda::Soda;
 use vpdd_models::vqvae::TrainedVqVae;
 use vpdd_models::VideoDenoiser;
 use vpdd_text::Instructions;
@@ -59,14 +60,27 @@ pub fn video_loss(
     language: &Tensor,
     k: &[usize],
 ) -> (LossTerms, f64) {
+    future_clip_loss(d, future, k, |x_k, kt| model.forward(history, x_k, kt, language).logits)
+}
+
+/// The loss of a video model whose x̃0 logits `[B, L, J]` for the noisy
+/// future clip x_k `[B, L]` at steps `[B]` are `logits_of(x_k, k)`, on the
+/// future clip `future` at steps `k`: (per-sequence loss terms `[B]`, x̃0
+/// argmax accuracy at masked positions).
+pub fn future_clip_loss(
+    d: &Diffusion,
+    future: &Tensor,
+    k: &[usize],
+    logits_of: impl FnOnce(&Tensor, &Tensor) -> Tensor,
+) -> (LossTerms, f64) {
     let layout = SeqLayout::new(future.size()[1] as usize, 0);
     let x_k = d.q_sample(future, k);
     let kt = vpdd_diffusion::steps_tensor(k, future.device());
-    let pred = model.forward(history, &x_k, &kt, language);
-    let log_x0 = d.log_x0_from_logits(&layout, Some(&pred.logits), None);
+    let logits = logits_of(&x_k, &kt);
+    let log_x0 = d.log_x0_from_logits(&layout, Some(&logits), None);
     let mask = layout.positions(true, false, future.device());
     let terms = d.loss_terms(&log_x0, future, &x_k, k, &mask);
-    let accuracy = crate::stage::masked_accuracy(&pred.logits, future, &x_k, d.vocab.mask() as i64);
+    let accuracy = crate::stage::masked_accuracy(&logits, future, &x_k, d.vocab.mask() as i64);
     (terms, accuracy)
 }
 
@@ -76,10 +90,40 @@ pub fn pretrain(opts: &PretrainOptions, vqvae: &TrainedVqVae) -> Result<()> {
     pretrain_on(opts, &codebook, &vqvae.hash, &vqvae.weights)
 }
 
+/// Pre-trains the SODA baseline (`vpdd_models::soda`): its encoder and
+/// denoiser end to end with the VLB, on p_θ1's clips, batches and `[pretrain]` schedule.
+pub fn pretrain_soda(opts: &PretrainOptions, vqvae: &TrainedVqVae) -> Result<()> {
+    let codebook = vqvae.model.codebook.embeddings.detach();
+    let build = |vs: &nn::Path| Soda::new(vs, &opts.config, &codebook, opts.instructions.dim);
+    let loss = |model: &Soda, d: &Diffusion, batch: &Batch, k: &[usize]| {
+        future_clip_loss(d, &batch.future, k, |x_k, kt| model.forward(&batch.history, x_k, kt, &batch.language))
+    };
+    train_video_stage(opts, vpdd_models::soda::PRETRAIN_STAGE, &codebook, (&vqvae.hash, &vqvae.weights), build, loss)
+}
+
 /// [`pretrain`] given the codebook `[J, d]` and the hash of the checkpoint it comes from.
 pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, vqvae_weights: &Path) -> Result<()> {
+    let build = |vs: &nn::Path| VideoDenoiser::new(vs, &opts.config, codebook, opts.instructions.dim);
+    let loss = |model: &VideoDenoiser, d: &Diffusion, batch: &Batch, k: &[usize]| {
+        video_loss(model, d, &batch.history, &batch.future, &batch.language, k)
+    };
+    train_video_stage(opts, "pretrain", codebook, (vqvae_hash, vqvae_weights), build, loss)
+}
+
+/// Trains the video model that `build` makes, by `loss`, as the stage
+/// `stage` on the clips of `opts.tokens` (made by the VQ-VAE `vqvae`, its
+/// hash and weights file) under `[pretrain]`: p_θ1, and the SODA baseline
+/// on the same videos.
+pub fn train_video_stage<M>(
+    opts: &PretrainOptions,
+    stage: &str,
+    codebook: &Tensor,
+    vqvae: (&str, &Path),
+    build: impl FnOnce(&nn::Path) -> M,
+    loss: impl Fn(&M, &Diffusion, &Batch, &[usize]) -> (LossTerms, f64),
+) -> Result<()> {
     let c = &opts.config;
-    let datasets = open_tokens(&opts.tokens, Some((vqvae_hash, vqvae_weights)))?;
+    let datasets = open_tokens(&opts.tokens, Some(vqvae))?;
     let grid = datasets[0].meta.grid;
     if grid != c.token_grid() || codebook.size()[0] != c.vqvae.codebook_size as i64 {
         bail!(
@@ -98,9 +142,9 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
     // and a resumed run continues the one it resumes.
     tch::manual_seed(c.seed as i64);
     let mut vs = nn::VarStore::new(dev);
-    let model = VideoDenoiser::new(&vs.root(), c, codebook, opts.instructions.dim);
-    let inputs = pretrain_inputs(c, vqvae_hash, &token_hashes(&opts.tokens)?, &opts.instructions);
-    let mut t = StageTrainer::start("pretrain", &mut vs, &opts.out, &c.pretrain, inputs, &c.diffusion, opts.resume, opts.progress)?;
+    let model = build(&vs.root());
+    let inputs = pretrain_inputs(c, vqvae.0, &token_hashes(&opts.tokens)?, &opts.instructions);
+    let mut t = StageTrainer::start(stage, &mut vs, &opts.out, &c.pretrain, inputs, &c.diffusion, opts.resume, opts.progress)?;
     let d = diffusion_of(c);
     let b = c.pretrain.batch_size as usize;
     // Matrix products in the config's precision; weights and optimizer stay f32.
@@ -109,7 +153,7 @@ pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, 
         t.seed_step(c.seed);
         let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, 0, &[], None, dev)?;
         let (k, pk) = t.sample_k(b);
-        let (terms, accuracy) = video_loss(&model, &d, &batch.history, &batch.future, &batch.language, &k);
+        let (terms, accuracy) = loss(&model, &d, &batch, &k);
         t.update_vlb(&terms, &k, &pk, accuracy)?;
     }
     t.finish()

@@ -688,3 +688,96 @@ fn the_auxiliary_cross_entropy_adds_to_the_vlb_and_is_a_stage_input() {
         std::fs::remove_dir_all(d).unwrap();
     }
 }
+
+/// SODA's denoiser sees the history only through the bottleneck z: two
+/// sequences of one instruction and one noisy future (all [MASK], k = K)
+/// whose histories differ, with different futures, are told apart once it
+/// has fitted them, and not when their histories are equal; its loss falls.
+#[test]
+fn soda_tells_futures_apart_through_its_bottleneck_alone() {
+    use vpdd_models::soda::Soda;
+    use vpdd_train::pretrain::future_clip_loss;
+    let c = small_diffusion_config();
+    let (l, j) = (c.tokens_per_clip() as i64, c.vqvae.codebook_size as i64);
+    let d = diffusion_of(&c);
+    tch::manual_seed(5);
+    let cb = codebook(&c);
+    let futures = Tensor::stack(&[Tensor::full([l], 1, (Kind::Int64, Device::Cpu)), Tensor::full([l], 6, (Kind::Int64, Device::Cpu))], 0);
+    let language = Tensor::randn([1, 8], (Kind::Float, Device::Cpu)).repeat([2, 1]);
+    let k = [100usize, 100];
+    let fit = |history: &Tensor| {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let soda = Soda::new(&vs.root(), &c, &cb, 8);
+        let loss = || future_clip_loss(&d, &futures, &k, |x_k, kt| soda.forward(history, x_k, kt, &language));
+        let (first, last) = overfit(&vs, 60, || loss().0.vlb);
+        tch::manual_seed(7);
+        (first, last, loss().1)
+    };
+    let distinct = Tensor::randint(j, [2, l], (Kind::Int64, Device::Cpu));
+    let (first, last, with) = fit(&distinct);
+    let (.., without) = fit(&distinct.get(0).unsqueeze(0).repeat([2, 1]));
+    eprintln!("SODA: loss {first:.3} → {last:.3}; accuracy with distinct histories {with:.2}, equal {without:.2}");
+    assert!(last < first / 4.0, "SODA's loss {first:.3} → {last:.3} did not fall");
+    assert!(with > 0.99, "distinct histories make the two futures learnable through z: accuracy {with:.2}");
+    assert!(without < 0.75, "equal histories leave them indistinguishable: accuracy {without:.2}");
+}
+
+/// SODA pre-trains as a stage of its own on p_θ1's clips (a folder that
+/// p_θ1's loader refuses, and SODA's loader p_θ1's), and p_θ2's head
+/// trains on its frozen z, recording which SODA; demos of another VQ-VAE
+/// than SODA's are refused.
+#[test]
+fn soda_pretrains_as_a_stage_and_a_head_trains_on_its_z() {
+    use vpdd_models::soda::{load_soda, HEAD_STAGE, PRETRAIN_STAGE};
+    use vpdd_train::features::{train_feature_head, FeatureOptions, HeadInput};
+    use vpdd_train::pretrain::pretrain_soda;
+    tch::manual_seed(2);
+    let mut c = small_diffusion_config();
+    c.pretrain.steps = 4;
+    c.finetune.steps = 4;
+    c.action_model.proprio = true;
+    let tokens = tmp("soda-tokens");
+    token_dataset(&tokens, &c, "vq1");
+    let vqvae = vpdd_models::testing::random_vqvae(&c, "vq1");
+    let (soda_dir, head_dir) = (tmp("soda"), tmp("soda-head"));
+    let opts = PretrainOptions {
+        tokens: vec![tokens.clone()],
+        out: soda_dir.clone(),
+        config: c.clone(),
+        instructions: instructions(8),
+        resume: false,
+        progress: false,
+    };
+    pretrain_soda(&opts, &vqvae).unwrap();
+    assert_eq!(vpdd_models::checkpoint::read_state(&soda_dir).unwrap().stage, PRETRAIN_STAGE);
+    let e = vpdd_models::perceiver::load_video_model(&soda_dir, &c, Device::Cpu, true).unwrap_err().to_string();
+    assert!(e.contains("not p_θ1's (pretrain)"), "{e}");
+    let pre = tmp("soda-p1");
+    pretrain_fresh(&tokens, &pre, &c);
+    let e = load_soda(&pre, &c, Device::Cpu, true).unwrap_err().to_string();
+    assert!(e.contains("not SODA's (soda-pretrain)"), "{e}");
+
+    let (_vs, soda, soda_inputs) = load_soda(&soda_dir, &c, Device::Cpu, true).unwrap();
+    let head = |tokens: &Path, out: &Path| FeatureOptions {
+        tokens: vec![tokens.to_path_buf()],
+        input: HeadInput::Soda { model: &soda, inputs: soda_inputs.clone() },
+        out: out.to_path_buf(),
+        config: c.clone(),
+        instructions: instructions(8),
+        resume: false,
+        progress: false,
+    };
+    train_feature_head(&head(&tokens, &head_dir)).unwrap();
+    let state = vpdd_models::checkpoint::read_state(&head_dir).unwrap();
+    assert_eq!((state.stage.as_str(), state.step), (HEAD_STAGE, 4));
+    assert_eq!((&state.inputs["soda_inputs"], state.inputs["baseline"].as_str()), (&soda_inputs, Some("soda")));
+    assert_eq!(steps_logged(&head_dir), vec![1, 2, 3, 4]);
+    let other = tmp("soda-tokens-vq2");
+    token_dataset(&other, &c, "vq2");
+    let e = train_feature_head(&head(&other, &tmp("soda-head-bad"))).unwrap_err().to_string();
+    assert!(e.contains("VQ-VAE \"vq1\"") && e.contains("are of vq2"), "{e}");
+    for d in [tokens, other, soda_dir, head_dir, pre] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}
