@@ -12,6 +12,12 @@
 //! VPDD's changes with x̃0 from step K down to 1 — the difference the paper
 //! credits its lead over SODA to.
 //!
+//! The official code's `diffuser/models/soda_model.py` (`pretrainModel`)
+//! wires its denoiser the other way round: z is the initial latent array of
+//! a Perceiver that reads x_k in, self-attends and is read out at x_k's
+//! positions. Both keep the history behind z; the paper's equations are
+//! the ones followed here.
+//!
 //! Unlike p_θ1, nothing of the history reaches the denoiser except through
 //! z (`video_model.history_skip` is not used), or z would not be a
 //! bottleneck. Sizes are `[video_model]`'s: latents, width, heads, feed-forward,
