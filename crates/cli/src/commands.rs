@@ -164,6 +164,8 @@ pub enum BenchCommand {
     Embed(crate::bench_text::EmbedBench),
     /// `vpdd serve`'s latency through a real socket: one client, then N at once, beside the policy alone.
     Serve(crate::serve::ServeBench),
+    /// Pre-training at scale on synthetic token datasets: resident memory, and the data path against a training step.
+    Tokens(crate::scale::TokensBench),
 }
 
 #[derive(Subcommand, Debug)]
@@ -227,6 +229,8 @@ pub enum DatasetCommand {
         #[command(subcommand)]
         what: crate::lerobot::ExportCommand,
     },
+    /// A synthetic token dataset of N clips of random codes, for measuring training at scale.
+    SynthTokens(crate::scale::SynthTokensArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -249,6 +253,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::Ingest(b) } => b.run(),
         Command::Bench { what: BenchCommand::Embed(b) } => b.run(threads),
         Command::Bench { what: BenchCommand::Serve(b) } => b.run(threads),
+        Command::Bench { what: BenchCommand::Tokens(b) } => b.run(threads),
         Command::Collect { what: CollectCommand::Metaworld(args) } => args.run(),
         Command::Plot { metrics, fields, log, out } => {
             let (fields, log): (Vec<&str>, Vec<&str>) =
@@ -262,6 +267,7 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Dataset { what: DatasetCommand::Show { dir, episode, out } } => show_episode(&dir, episode, out),
+        Command::Dataset { what: DatasetCommand::SynthTokens(args) } => args.run(),
         Command::Dataset { what: DatasetCommand::Import { what: crate::lerobot::ImportCommand::Lerobot(args) } } => args.run(),
         Command::Dataset { what: DatasetCommand::Export { what: crate::lerobot::ExportCommand::Lerobot(args) } } => args.run(),
         Command::Ingest { what } => what.run(),

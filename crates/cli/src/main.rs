@@ -11,6 +11,7 @@ mod embed;
 mod ingest;
 mod lerobot;
 mod placements;
+mod scale;
 mod serve;
 mod stages;
 mod vqvae;

@@ -605,3 +605,49 @@ fn demos_exported_to_lerobot_and_imported_back_train_the_pipeline() {
     assert!(err.trim().lines().count() == 1 && err.contains("no meta/info.json"), "{err}");
     std::fs::remove_dir_all(out).unwrap();
 }
+
+/// `bench tokens` pre-trains p_θ1 on a synthetic dataset of each size in a
+/// child process of its own and reports every clip of it; `dataset
+/// synth-tokens` writes the clips asked for in episodes of the asked length.
+#[test]
+fn synthetic_token_datasets_of_each_size_are_pretrained_on() {
+    let dir = std::env::temp_dir().join(format!("vpdd-cli-scale-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let json = dir.join("bench.json");
+    let args = ["--threads", "1", "bench", "tokens", "--config", "micro", "--clips", "300,900", "--clips-per-episode", "50"];
+    let rest = ["--steps", "2", "--batches", "2", "--dir", dir.to_str().unwrap(), "--json", json.to_str().unwrap()];
+    let (code, out, err) = vpdd(&[&args[..], &rest[..]].concat());
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("| 900 | 18 |"), "{out}");
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    let clips: Vec<u64> = rows.iter().map(|r| r["clips"].as_u64().unwrap()).collect();
+    assert_eq!(clips, vec![300, 900], "each child trained on another number of clips than it was given");
+    for r in rows {
+        let (rss, peak) = (r["rss_mib"].as_f64().unwrap(), r["peak_rss_mib"].as_f64().unwrap());
+        assert!(rss > 1.0 && peak >= rss, "{r}");
+        assert!(r["data_clips_per_s"].as_f64().unwrap() > 0.0 && r["step_s"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    assert!(!dir.join("tokens-300").exists(), "the bench left its dataset behind");
+
+    let data = dir.join("synth");
+    let (code, out, err) = vpdd(&[
+        "dataset",
+        "synth-tokens",
+        "--config",
+        "micro",
+        "--clips",
+        "130",
+        "--clips-per-episode",
+        "50",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("wrote 130 clips in 3 episodes"), "{out}");
+    assert!(data.join("tokens.json").is_file());
+    let (code, _, err) = vpdd(&["dataset", "synth-tokens", "--clips", "10", "--vqvae", "/no/such/vqvae", "--out", data.to_str().unwrap()]);
+    assert_ne!(code, 0);
+    assert!(err.contains("/no/such/vqvae") && !err.contains("panicked"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

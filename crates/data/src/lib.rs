@@ -4,7 +4,8 @@
 //!   interrupted writer never leaves a file that looks complete;
 //! - [`actions`]: the per-dimension action tokenizer (quantile or uniform
 //!   bins, or the RLBench layout);
-//! - [`episodes`]: frames + actions; [`tokens`]: the same as VQ-VAE codes and action bins.
+//! - [`episodes`]: frames + actions; [`tokens`]: the same as VQ-VAE codes and action bins;
+//! - [`synthetic`]: token datasets of random codes at any size, for measuring scale.
 
 pub mod actions;
 pub mod atomic;
@@ -13,6 +14,7 @@ pub mod damage;
 pub mod episodes;
 pub mod ingest;
 pub mod locate;
+pub mod synthetic;
 pub mod tokens;
 pub mod visual;
 

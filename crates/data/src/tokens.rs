@@ -20,10 +20,11 @@
 
 use crate::atomic;
 use crate::episodes::{invalid, io, DatasetError};
-use memmap2::Mmap;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, Metadata, TensorInfo, TensorView};
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::fs::File;
+use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 pub const TOKEN_SCHEMA: u32 = 1;
@@ -274,11 +275,15 @@ impl TokenWriter {
     }
 }
 
-/// A token dataset opened for reading; shards are memory-mapped.
+/// A token dataset opened for reading. Its shards are read by positional
+/// reads of the rows a batch needs, not mapped: the pages of a mapped shard
+/// that sampling has touched count in the process's resident memory, which
+/// then grows with the dataset (BENCHMARKS.md, "Scaling"); read rows leave
+/// only the kernel's page cache behind.
 pub struct TokenDataset {
     pub dir: PathBuf,
     pub meta: TokenMeta,
-    shards: Vec<Mmap>,
+    shards: Vec<Shard>,
 }
 
 /// One episode's tokens.
@@ -292,8 +297,84 @@ pub struct TokenEpisodeView<'a> {
     pub proprio: Vec<f32>,
 }
 
-fn read_u16(t: &TensorView, from: usize, to: usize) -> Vec<u16> {
-    t.data()[2 * from..2 * to].chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect()
+/// A shard file opened for positional reads, with its tensors' places.
+struct Shard {
+    path: PathBuf,
+    file: File,
+    tensors: HashMap<String, ShardTensor>,
+}
+
+/// Where a tensor's bytes lie in its shard file.
+struct ShardTensor {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    offset: u64,
+}
+
+/// The largest safetensors header read (the format's own limit).
+const MAX_HEADER: u64 = 100 << 20;
+
+impl Shard {
+    /// Reads the header alone and checks that it describes the file exactly
+    /// (contiguous tensors whose sizes match their shapes, ending at the
+    /// file's end), as safetensors' own deserializer does over a whole buffer.
+    fn open(path: &Path) -> Result<Self, DatasetError> {
+        let bad = |why: String| invalid(path, format!("not a readable token shard: {why}"));
+        let file = File::open(path).map_err(io(path))?;
+        let len = file.metadata().map_err(io(path))?.len();
+        let mut n = [0u8; 8];
+        if len < 8 {
+            return Err(bad(format!("{len} bytes, shorter than a safetensors header")));
+        }
+        file.read_exact_at(&mut n, 0).map_err(io(path))?;
+        let n = u64::from_le_bytes(n);
+        if n > MAX_HEADER || 8 + n > len {
+            return Err(bad(format!("a header of {n} bytes in a file of {len}")));
+        }
+        let mut header = vec![0u8; n as usize];
+        file.read_exact_at(&mut header, 8).map_err(io(path))?;
+        let meta: Metadata = serde_json::from_slice(&header).map_err(|e| bad(format!("its header: {e}")))?;
+        let mut infos: Vec<(String, &TensorInfo)> = meta.tensors().into_iter().collect();
+        infos.sort_by_key(|(_, info)| info.data_offsets);
+        let (mut end, mut tensors) = (0usize, HashMap::new());
+        for (name, info) in infos {
+            let (s, e) = info.data_offsets;
+            let bytes = info.shape.iter().try_fold(info.dtype.size(), |a, &d| a.checked_mul(d));
+            if s != end || e < s || bytes != Some(e - s) {
+                return Err(bad(format!("tensor `{name}`: offsets {s}..{e} do not follow on or do not fit its shape")));
+            }
+            end = e;
+            tensors.insert(name, ShardTensor { dtype: info.dtype, shape: info.shape.clone(), offset: 8 + n + s as u64 });
+        }
+        if 8 + n + end as u64 != len {
+            return Err(bad(format!("{len} bytes where its header describes {}: truncated or appended to", 8 + n + end as u64)));
+        }
+        Ok(Self { path: path.to_path_buf(), file, tensors })
+    }
+
+    /// Tensor `name`, checked to be of `dtype` with `rows`-long rows of `width`.
+    fn tensor(&self, name: &str, dtype: Dtype, width: usize, rows: usize) -> Result<&ShardTensor, DatasetError> {
+        let t = self.tensors.get(name).ok_or_else(|| invalid(&self.path, format!("lacks `{name}`")))?;
+        if t.dtype != dtype || t.shape.len() != 2 || t.shape[1] != width || t.shape[0] < rows {
+            return Err(invalid(
+                &self.path,
+                format!(
+                    "its `{name}` is {:?} {:?}, not {dtype:?} with at least {rows} rows of {width} as tokens.json says",
+                    t.dtype, t.shape
+                ),
+            ));
+        }
+        Ok(t)
+    }
+
+    /// The bytes of rows `from..to` of tensor `name` (`dtype`, rows of `width`).
+    fn rows(&self, name: &str, dtype: Dtype, width: usize, from: usize, to: usize) -> Result<Vec<u8>, DatasetError> {
+        let t = self.tensor(name, dtype, width, to)?;
+        let row = (width * dtype.size()) as u64;
+        let mut bytes = vec![0u8; (to - from) * width * dtype.size()];
+        self.file.read_exact_at(&mut bytes, t.offset + from as u64 * row).map_err(io(&self.path))?;
+        Ok(bytes)
+    }
 }
 
 impl TokenDataset {
@@ -313,20 +394,33 @@ impl TokenDataset {
         if meta.schema != TOKEN_SCHEMA {
             return Err(invalid(&path, format!("schema {} (this vpdd reads token schema {TOKEN_SCHEMA})", meta.schema)));
         }
-        let mut shards = Vec::new();
-        for s in 0..meta.shards {
-            let p = shard_path(dir, s);
-            let file = File::open(&p).map_err(io(&p))?;
-            // SAFETY: shards are written once (temp file + rename) and never modified in place.
-            let map = unsafe { Mmap::map(&file) }.map_err(io(&p))?;
-            SafeTensors::deserialize(&map).map_err(|e| invalid(&p, format!("not a readable token shard: {e:?}")))?;
-            shards.push(map);
-        }
+        let shards = (0..meta.shards).map(|s| Shard::open(&shard_path(dir, s))).collect::<Result<Vec<_>, _>>()?;
         let ds = Self { dir: dir.to_path_buf(), meta, shards };
-        for i in 0..ds.meta.episodes.len() {
-            ds.episode(i)?;
+        // Every record is checked against its shard's header, without reading
+        // the tokens: opening costs the same for a thousand clips or a million.
+        for record in &ds.meta.episodes {
+            ds.check_record(record)?;
         }
         Ok(ds)
+    }
+
+    /// That `record`'s rows lie within its shard's tensors.
+    fn check_record(&self, record: &TokenEpisode) -> Result<(), DatasetError> {
+        let shard = self.shard(record)?;
+        let clips = record.clip_offset + record.clips as u64;
+        shard.tensor("video", Dtype::U16, self.meta.tokens_per_clip(), clips as usize)?;
+        let steps = (record.step_offset + record.steps as u64) as usize;
+        if self.meta.action_dims > 0 {
+            shard.tensor("actions", Dtype::U16, self.meta.action_dims as usize, steps)?;
+        }
+        if self.meta.proprio_dims > 0 {
+            shard.tensor("proprio", Dtype::F32, self.meta.proprio_dims as usize, steps)?;
+        }
+        Ok(())
+    }
+
+    fn shard(&self, record: &TokenEpisode) -> Result<&Shard, DatasetError> {
+        self.shards.get(record.shard as usize).ok_or_else(|| invalid(&shard_path(&self.dir, record.shard), "missing shard"))
     }
 
     /// Refuses tokens made by another VQ-VAE checkpoint than `hash` (the one at `checkpoint`).
@@ -359,14 +453,8 @@ impl TokenDataset {
 
     /// Rows `from..to` of the u16 tensor `name` (rows of `width`) in `record`'s shard.
     fn u16_rows(&self, record: &TokenEpisode, name: &str, width: usize, from: usize, to: usize) -> Result<Vec<u16>, DatasetError> {
-        let path = shard_path(&self.dir, record.shard);
-        let map = self.shards.get(record.shard as usize).ok_or_else(|| invalid(&path, "missing shard"))?;
-        let st = SafeTensors::deserialize(map).map_err(|e| invalid(&path, format!("{e:?}")))?;
-        let t = st.tensor(name).map_err(|_| invalid(&path, format!("lacks `{name}`")))?;
-        if t.dtype() != Dtype::U16 || t.data().len() < 2 * to * width {
-            return Err(invalid(&path, format!("its `{name}` is not u16 or shorter than tokens.json says")));
-        }
-        Ok(read_u16(&t, from * width, to * width))
+        let bytes = self.shard(record)?.rows(name, Dtype::U16, width, from, to)?;
+        Ok(bytes.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect())
     }
 
     /// Codes of clips `first..first + count` of episode `index`, `count × t·h·w`.
@@ -397,12 +485,8 @@ impl TokenDataset {
         if p == 0 {
             return Ok(Vec::new());
         }
-        let path = shard_path(&self.dir, record.shard);
-        let map = self.shards.get(record.shard as usize).ok_or_else(|| invalid(&path, "missing shard"))?;
-        let st = SafeTensors::deserialize(map).map_err(|e| invalid(&path, format!("{e:?}")))?;
-        let t = st.tensor("proprio").ok().filter(|t| t.dtype() == Dtype::F32).ok_or_else(|| invalid(&path, "lacks f32 `proprio`"))?;
-        let (from, to) = (record.step_offset as usize * p, (record.step_offset + record.steps as u64) as usize * p);
-        let bytes = t.data().get(4 * from..4 * to).ok_or_else(|| invalid(&path, "its `proprio` is shorter than tokens.json says"))?;
+        let s0 = record.step_offset as usize;
+        let bytes = self.shard(record)?.rows("proprio", Dtype::F32, p, s0, s0 + record.steps as usize)?;
         Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
     }
 

@@ -1,6 +1,6 @@
 //! Training batches drawn from token datasets: (history clip, future clip,
 //! instruction, and for robot data the next H actions), read through the
-//! memory-mapped shards one episode at a time.
+//! shards row by row (only the clips and actions a batch needs are read).
 
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;

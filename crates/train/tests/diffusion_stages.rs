@@ -644,7 +644,7 @@ fn feature_head_tells_apart_by_the_frame_features_alone() {
 
 /// `finetune.aux_loss_weight`: the stage's loss is the VLB plus w times x̃0's
 /// cross-entropy (exactly, at step 1, where k is still drawn uniformly so
-/// every weight is 1), both terms are logged, and the weight is one of the
+/// every weight is 1) and the VLB alone without it, both terms are logged, and the weight is one of the
 /// stage's inputs, so a resume with another weight is refused.
 #[test]
 fn the_auxiliary_cross_entropy_adds_to_the_vlb_and_is_a_stage_input() {
@@ -668,9 +668,12 @@ fn the_auxiliary_cross_entropy_adds_to_the_vlb_and_is_a_stage_input() {
     finetune(&finetune_options(&tokens, &pre, &with, &ca)).unwrap();
     let (p, a) = (first_row(&plain), first_row(&with));
     let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{k} not logged"));
-    assert_eq!(f(&p, "vlb"), f(&a, "vlb"), "the same step 1: the same batch, k and weights");
+    // Each run is checked against its own logged terms: tests of this binary
+    // run on threads that share torch's generator, so two runs need not draw
+    // the same batch.
+    assert!((f(&p, "loss") - f(&p, "vlb")).abs() < 1e-5 * f(&p, "vlb"), "without the weight the loss is the VLB: {p}");
     assert!(f(&a, "x0_ce") > 0.0);
-    let want = f(&p, "loss") + w * f(&a, "x0_ce");
+    let want = f(&a, "vlb") + w * f(&a, "x0_ce");
     assert!((f(&a, "loss") - want).abs() < 1e-5 * want, "loss {} against VLB + w CE = {want}", f(&a, "loss"));
     // Training on the sum lowers x̃0's cross-entropy on the same data.
     let rows: Vec<serde_json::Value> =
