@@ -151,10 +151,9 @@ fn folder_bytes(dir: &Path) -> Result<u64> {
     Ok(total)
 }
 
-/// Random sentence embeddings for the instructions of `dir`'s episodes: the
+/// Random sentence embeddings for the instructions of `ds`'s episodes: the
 /// language encoder is not what is measured, so it is left out of the process.
-fn synthetic_instructions(dir: &Path) -> Result<Instructions> {
-    let ds = vpdd_data::tokens::TokenDataset::open(dir)?;
+fn synthetic_instructions(ds: &vpdd_data::tokens::TokenDataset) -> Result<Instructions> {
     let mut table = BTreeMap::new();
     tch::manual_seed(0);
     for e in &ds.meta.episodes {
@@ -262,7 +261,7 @@ impl TokensBench {
         let datasets = open_tokens(&[dir.to_path_buf()], None)?;
         let items = all_clips(&datasets, None)?;
         let open_s = start.elapsed().as_secs_f64();
-        let instructions = synthetic_instructions(dir)?;
+        let instructions = synthetic_instructions(&datasets[0])?;
         let b = config.pretrain.batch_size as usize;
         let gap = config.data.future_gap as usize;
         let mut times = Vec::new();
