@@ -3,8 +3,8 @@
 //! torch-sys links `libtorch_cuda` only "as needed", and since no Rust symbol
 //! references it the linker drops it: the binary then silently runs on the CPU
 //! even where a GPU exists (tch issue #980). We force it in, and add an rpath to
-//! the libtorch folder so that binaries and test executables start without
-//! `LD_LIBRARY_PATH`.
+//! the libtorch folder (and the wheel's NCCL folder) so that binaries and test
+//! executables start without `LD_LIBRARY_PATH`.
 use std::path::PathBuf;
 
 fn main() {
@@ -16,6 +16,12 @@ fn main() {
     let lib = PathBuf::from(lib);
     let lib = lib.canonicalize().unwrap_or(lib);
     println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.display());
+    // NCCL of the same wheel, opened at run time by data-parallel training
+    // (scripts/setup.sh names it libnccl.so there).
+    let nccl = lib.join("../../nvidia/nccl/lib");
+    if let Ok(nccl) = nccl.canonicalize() {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", nccl.display());
+    }
     if lib.join("libtorch_cuda.so").exists() {
         println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
         println!("cargo:rustc-link-arg=-L{}", lib.display());

@@ -188,7 +188,7 @@ impl BaselineCommand {
             BaselineCommand::Features { what: FeaturesCommand::Train(a) } => a.run(),
             BaselineCommand::Features { what: FeaturesCommand::Eval(a) } => a.run(),
             BaselineCommand::Soda { what: SodaCommand::Pretrain(a) } => {
-                let (opts, vqvae) = a.options()?;
+                let (opts, vqvae) = a.options(None)?;
                 timed("SODA", opts.config.pretrain.steps, &opts.out, || vpdd_train::pretrain::pretrain_soda(&opts, &vqvae))
             }
             BaselineCommand::Soda { what: SodaCommand::Train(a) } => a.run(),

@@ -82,16 +82,30 @@ pub struct PretrainArgs {
 }
 
 impl PretrainArgs {
+    /// Pre-trains p_θ1, alone or, launched by `torchrun` (or with its
+    /// variables set by hand), as one rank of a data-parallel world over NCCL.
     pub fn run(self) -> Result<()> {
-        let (opts, vqvae) = self.options()?;
-        timed("p_θ1", opts.config.pretrain.steps, &opts.out, || vpdd_train::pretrain::pretrain(&opts, &vqvae))
+        let Some(launch) = vpdd_dist::launch::Launch::from_env()? else {
+            let (opts, vqvae) = self.options(None)?;
+            return timed("p_θ1", opts.config.pretrain.steps, &opts.out, || vpdd_train::pretrain::pretrain(&opts, &vqvae));
+        };
+        let nccl = vpdd_dist::nccl::Nccl::connect(&launch)?;
+        let (opts, vqvae) = self.options(Some(nccl.device))?;
+        let train = || vpdd_train::pretrain::pretrain_in(&opts, &vqvae, &nccl);
+        match launch.rank {
+            0 => timed("p_θ1", opts.config.pretrain.steps, &opts.out, train),
+            _ => train(),
+        }
     }
 
     /// What a video model's pre-training on these datasets takes (p_θ1's, or
-    /// the SODA baseline's), and the VQ-VAE that made them.
-    pub(crate) fn options(self) -> Result<(vpdd_train::pretrain::PretrainOptions, vpdd_models::vqvae::TrainedVqVae)> {
+    /// the SODA baseline's), and the VQ-VAE that made them, on `device` or the config's.
+    pub(crate) fn options(
+        self,
+        device: Option<tch::Device>,
+    ) -> Result<(vpdd_train::pretrain::PretrainOptions, vpdd_models::vqvae::TrainedVqVae)> {
         let config = self.stage.config(|c| &mut c.pretrain)?;
-        let vqvae = load_vqvae(&self.vqvae, vpdd_models::vqvae::device(&config))?;
+        let vqvae = load_vqvae(&self.vqvae, device.unwrap_or_else(|| vpdd_models::vqvae::device(&config)))?;
         let mut tokens = self.tokens;
         if !self.no_actionless {
             tokens.extend(self.actionless);

@@ -76,23 +76,57 @@ impl Diffusion {
     /// Draws x_k ~ q(x_k | x_0) for token ids `x0` `[B, L]` directly: kept
     /// with ᾱ_k, [MASK] with γ̄_k, else uniform over the token's modality.
     pub fn q_sample(&self, x0: &Tensor, k: &[usize]) -> Tensor {
+        self.q_sample_with(x0, k, &self.forward_noise(&x0.size(), x0.device()))
+    }
+
+    /// The random draws of [`Self::q_sample`] for token ids of shape `size`,
+    /// in the order it has always drawn them, so that a batch drawn here and
+    /// cut into rows ([`ForwardNoise::rows`]) gives each data-parallel rank the
+    /// noise of its rows of the global batch.
+    pub fn forward_noise(&self, size: &[i64], device: tch::Device) -> ForwardNoise {
+        let (j, ja) = (self.vocab.video as i64, self.vocab.action as i64);
+        ForwardNoise {
+            u: Tensor::rand(size, (Kind::Double, device)),
+            video: Tensor::randint(j, size, (Kind::Int64, device)),
+            action: Tensor::randint(ja, size, (Kind::Int64, device)) + j,
+        }
+    }
+
+    /// [`Self::q_sample`] from given draws (of `x0`'s shape).
+    pub fn q_sample_with(&self, x0: &Tensor, k: &[usize], noise: &ForwardNoise) -> Tensor {
         let (j, ja) = (self.vocab.video as i64, self.vocab.action as i64);
         let device = x0.device();
+        assert_eq!(noise.u.size(), x0.size(), "forward noise of another shape than x0");
         let column = |f: &dyn Fn(Transition) -> f64| {
             let v: Vec<f64> = k.iter().map(|&k| f(self.schedule.cumulative(k))).collect();
             Tensor::from_slice(&v).to_device(device).view([-1, 1])
         };
         let (alpha, gamma) = (column(&|t| t.alpha), column(&|t| t.gamma));
-        let u = Tensor::rand(x0.size(), (Kind::Double, device));
         let is_video = x0.lt(j);
         let is_mask = x0.eq(j + ja);
-        let uniform_v = Tensor::randint(j, x0.size(), (Kind::Int64, device));
-        let uniform_a = Tensor::randint(ja, x0.size(), (Kind::Int64, device)) + j;
-        let replaced = uniform_v.where_self(&is_video, &uniform_a);
+        let replaced = noise.video.where_self(&is_video, &noise.action);
         let masked = x0.full_like(j + ja);
+        let u = &noise.u;
         let out = x0.where_self(&u.lt_tensor(&alpha), &masked.where_self(&u.lt_tensor(&(&alpha + &gamma)), &replaced));
         // [MASK] (an absent token) is absorbing.
         x0.where_self(&is_mask, &out)
+    }
+}
+
+/// The random draws of the forward process for a batch of token ids: a
+/// uniform number per token (kept, masked or replaced) and the replacement
+/// token of either modality.
+pub struct ForwardNoise {
+    u: Tensor,
+    video: Tensor,
+    action: Tensor,
+}
+
+impl ForwardNoise {
+    /// The draws of sequences `rows` of the batch.
+    pub fn rows(&self, rows: std::ops::Range<usize>) -> Self {
+        let cut = |t: &Tensor| t.narrow(0, rows.start as i64, rows.len() as i64);
+        Self { u: cut(&self.u), video: cut(&self.video), action: cut(&self.action) }
     }
 }
 

@@ -60,6 +60,12 @@ impl Adam {
         });
     }
 
+    /// The first and second moments, in a fixed order (what data-parallel
+    /// ranks take from rank 0 on resume).
+    pub fn moments_mut(&mut self) -> impl Iterator<Item = &mut Tensor> {
+        self.m.iter_mut().chain(self.v.iter_mut())
+    }
+
     /// What a checkpoint keeps: `m.NAME`, `v.NAME` and the update count `steps`.
     pub fn state(&self) -> Vec<(String, Tensor)> {
         let mut out = Vec::with_capacity(2 * self.params.len() + 1);

@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::Tensor;
 use vpdd_config::Config;
-use vpdd_diffusion::{Diffusion, LossTerms, SeqLayout};
+use vpdd_diffusion::{Diffusion, ForwardNoise, LossTerms, SeqLayout};
+use vpdd_dist::{rank_rows, Collective, Single};
 use vpdd_models::soda::Soda;
 use vpdd_models::vqvae::TrainedVqVae;
 use vpdd_models::VideoDenoiser;
@@ -73,8 +74,19 @@ pub fn future_clip_loss(
     k: &[usize],
     logits_of: impl FnOnce(&Tensor, &Tensor) -> Tensor,
 ) -> (LossTerms, f64) {
+    future_clip_loss_with(d, future, k, &d.forward_noise(&future.size(), future.device()), logits_of)
+}
+
+/// [`future_clip_loss`] with the forward process's draws given.
+pub fn future_clip_loss_with(
+    d: &Diffusion,
+    future: &Tensor,
+    k: &[usize],
+    noise: &ForwardNoise,
+    logits_of: impl FnOnce(&Tensor, &Tensor) -> Tensor,
+) -> (LossTerms, f64) {
     let layout = SeqLayout::new(future.size()[1] as usize, 0);
-    let x_k = d.q_sample(future, k);
+    let x_k = d.q_sample_with(future, k, noise);
     let kt = vpdd_diffusion::steps_tensor(k, future.device());
     let logits = logits_of(&x_k, &kt);
     let log_x0 = d.log_x0_from_logits(&layout, Some(&logits), None);
@@ -95,66 +107,100 @@ pub fn pretrain(opts: &PretrainOptions, vqvae: &TrainedVqVae) -> Result<()> {
 pub fn pretrain_soda(opts: &PretrainOptions, vqvae: &TrainedVqVae) -> Result<()> {
     let codebook = vqvae.model.codebook.embeddings.detach();
     let build = |vs: &nn::Path| Soda::new(vs, &opts.config, &codebook, opts.instructions.dim);
-    let loss = |model: &Soda, d: &Diffusion, batch: &Batch, k: &[usize]| {
-        future_clip_loss(d, &batch.future, k, |x_k, kt| model.forward(&batch.history, x_k, kt, &batch.language))
+    let loss = |model: &Soda, d: &Diffusion, batch: &Batch, k: &[usize], noise: &ForwardNoise| {
+        future_clip_loss_with(d, &batch.future, k, noise, |x_k, kt| model.forward(&batch.history, x_k, kt, &batch.language))
     };
-    train_video_stage(opts, vpdd_models::soda::PRETRAIN_STAGE, &codebook, (&vqvae.hash, &vqvae.weights), build, loss)
+    train_video_stage(opts, vpdd_models::soda::PRETRAIN_STAGE, &codebook, (&vqvae.hash, &vqvae.weights), build, loss, &Single)
 }
 
 /// [`pretrain`] given the codebook `[J, d]` and the hash of the checkpoint it comes from.
 pub fn pretrain_on(opts: &PretrainOptions, codebook: &Tensor, vqvae_hash: &str, vqvae_weights: &Path) -> Result<()> {
+    pretrain_on_ranks(opts, codebook, vqvae_hash, vqvae_weights, &Single)
+}
+
+/// [`pretrain`] as one rank of the data-parallel world `c`.
+pub fn pretrain_in(opts: &PretrainOptions, vqvae: &TrainedVqVae, c: &dyn Collective) -> Result<()> {
+    let codebook = vqvae.model.codebook.embeddings.detach();
+    pretrain_on_ranks(opts, &codebook, &vqvae.hash, &vqvae.weights, c)
+}
+
+/// [`pretrain_on`] as one rank of the data-parallel world `c`.
+pub fn pretrain_on_ranks(
+    opts: &PretrainOptions,
+    codebook: &Tensor,
+    vqvae_hash: &str,
+    vqvae_weights: &Path,
+    c: &dyn Collective,
+) -> Result<()> {
     let build = |vs: &nn::Path| VideoDenoiser::new(vs, &opts.config, codebook, opts.instructions.dim);
-    let loss = |model: &VideoDenoiser, d: &Diffusion, batch: &Batch, k: &[usize]| {
-        video_loss(model, d, &batch.history, &batch.future, &batch.language, k)
+    let loss = |model: &VideoDenoiser, d: &Diffusion, batch: &Batch, k: &[usize], noise: &ForwardNoise| {
+        future_clip_loss_with(d, &batch.future, k, noise, |x_k, kt| model.forward(&batch.history, x_k, kt, &batch.language).logits)
     };
-    train_video_stage(opts, "pretrain", codebook, (vqvae_hash, vqvae_weights), build, loss)
+    train_video_stage(opts, "pretrain", codebook, (vqvae_hash, vqvae_weights), build, loss, c)
 }
 
 /// Trains the video model that `build` makes, by `loss`, as the stage
 /// `stage` on the clips of `opts.tokens` (made by the VQ-VAE `vqvae`, its
 /// hash and weights file) under `[pretrain]`: p_θ1, and the SODA baseline
-/// on the same videos.
+/// on the same videos. As one rank of `c`, it trains on its rows of each
+/// global batch of `[pretrain] batch_size` sequences: every rank draws the
+/// whole batch (its clips, k and the forward noise) from (seed, step) and
+/// keeps its rows, so that any number of ranks takes the steps of one
+/// process, and a run resumes with another world size.
 pub fn train_video_stage<M>(
     opts: &PretrainOptions,
     stage: &str,
     codebook: &Tensor,
     vqvae: (&str, &Path),
     build: impl FnOnce(&nn::Path) -> M,
-    loss: impl Fn(&M, &Diffusion, &Batch, &[usize]) -> (LossTerms, f64),
+    loss: impl Fn(&M, &Diffusion, &Batch, &[usize], &ForwardNoise) -> (LossTerms, f64),
+    c: &dyn Collective,
 ) -> Result<()> {
-    let c = &opts.config;
+    let cfg = &opts.config;
     let datasets = open_tokens(&opts.tokens, Some(vqvae))?;
     let grid = datasets[0].meta.grid;
-    if grid != c.token_grid() || codebook.size()[0] != c.vqvae.codebook_size as i64 {
+    if grid != cfg.token_grid() || codebook.size()[0] != cfg.vqvae.codebook_size as i64 {
         bail!(
             "the tokens have a {grid:?} grid of {} codes; the config expects {:?} of {}",
             codebook.size()[0],
-            c.token_grid(),
-            c.vqvae.codebook_size
+            cfg.token_grid(),
+            cfg.vqvae.codebook_size
         );
     }
-    let items = all_clips(&datasets, c.pretrain.demos_per_task)?;
+    let items = all_clips(&datasets, cfg.pretrain.demos_per_task)?;
     if items.is_empty() {
         bail!("the token datasets hold no clip");
     }
+    let b = cfg.pretrain.batch_size as usize;
+    let rows = rank_rows(b, c.rank(), c.world()).context("[pretrain] batch_size over the data-parallel ranks")?;
     let dev = codebook.device();
     // The initial weights follow from the seed alone, so a run is reproducible
     // and a resumed run continues the one it resumes.
-    tch::manual_seed(c.seed as i64);
     let mut vs = nn::VarStore::new(dev);
-    let model = build(&vs.root());
-    let inputs = pretrain_inputs(c, vqvae.0, &token_hashes(&opts.tokens)?, &opts.instructions);
-    let mut t = StageTrainer::start(stage, &mut vs, &opts.out, &c.pretrain, inputs, &c.diffusion, opts.resume, opts.progress)?;
-    let d = diffusion_of(c);
-    let b = c.pretrain.batch_size as usize;
+    let model = crate::stage::with_generator(|| {
+        tch::manual_seed(cfg.seed as i64);
+        build(&vs.root())
+    });
+    let inputs = pretrain_inputs(cfg, vqvae.0, &token_hashes(&opts.tokens)?, &opts.instructions);
+    let progress = opts.progress && c.is_root();
+    let mut t = StageTrainer::start_in(c, &mut vs, stage, &cfg.pretrain, &cfg.diffusion, |vs| {
+        StageTrainer::start(stage, vs, &opts.out, &cfg.pretrain, inputs, &cfg.diffusion, opts.resume, progress)
+    })?;
+    let d = diffusion_of(cfg);
+    let future_len = cfg.tokens_per_clip() as i64;
     // Matrix products in the config's precision; weights and optimizer stay f32.
     let _precision = vpdd_models::precision::products_in(opts.config.precision);
     while !t.done() {
-        t.seed_step(c.seed);
-        let batch = make_batch(&datasets, &draw(&items, b), &opts.instructions, c.data.future_gap as usize, 0, &[], None, dev)?;
-        let (k, pk) = t.sample_k(b);
-        let (terms, accuracy) = loss(&model, &d, &batch, &k);
-        t.update_vlb(&terms, &k, &pk, accuracy)?;
+        let (batch, k, pk, noise) = crate::stage::with_generator(|| -> Result<_> {
+            t.seed_step(cfg.seed);
+            let drawn = draw(&items, b);
+            let (k, pk) = t.sample_k(b);
+            let batch = make_batch(&datasets, &drawn[rows.clone()], &opts.instructions, cfg.data.future_gap as usize, 0, &[], None, dev)?;
+            let noise = d.forward_noise(&[b as i64, future_len], dev).rows(rows.clone());
+            Ok((batch, k, pk, noise))
+        })?;
+        let (terms, accuracy) = loss(&model, &d, &batch, &k[rows.clone()], &noise);
+        t.update_vlb_in(&terms, &k, &pk, rows.clone(), accuracy, c)?;
     }
     t.finish()
 }

@@ -29,6 +29,8 @@ use tch::nn;
 use tch::Tensor;
 use vpdd_config::{DiffusionConfig, TrainConfig};
 use vpdd_diffusion::{LossTerms, TimestepSampler};
+use vpdd_dist::buckets::{Buckets, DEFAULT_BUCKET_BYTES};
+use vpdd_dist::{Collective, Single};
 use vpdd_models::checkpoint::{self, named_variables, read_state, StageState, EMA_FILE, MODEL_FILE, OPTIMIZER_FILE, STATE_FILE};
 
 /// Whether `dir` holds a checkpoint that a run from `inputs` could not
@@ -67,6 +69,15 @@ pub fn train_inputs(t: &TrainConfig) -> serde_json::Value {
 /// alone, so that a resumed run draws what a straight one would.
 pub fn seed_step(seed: u64, step: u64) {
     tch::manual_seed((seed.wrapping_mul(1_000_003) ^ step) as i64);
+}
+
+/// Runs `draws` alone on torch's generator, which is one per process: ranks
+/// that are threads of one process ([`vpdd_dist::threads`]) take their
+/// seeded draws in turn, so each gets what its seed alone gives.
+pub fn with_generator<T>(draws: impl FnOnce() -> T) -> T {
+    static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _alone = GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
+    draws()
 }
 
 /// Stops training when `what` (a loss, a gradient norm) of step `step` is
@@ -125,8 +136,11 @@ pub struct StageTrainer {
     ema: Option<Vec<(String, Tensor)>>,
     params: Vec<(String, Tensor)>,
     spec: LoopSpec,
-    log: std::fs::File,
+    /// Rank 0's metrics file; the other ranks write nothing.
+    log: Option<std::fs::File>,
     bar: ProgressBar,
+    /// The gradient buckets of data-parallel training (none alone).
+    buckets: Option<Buckets>,
 }
 
 impl StageTrainer {
@@ -144,6 +158,89 @@ impl StageTrainer {
         progress: bool,
     ) -> Result<Self> {
         Self::start_stage(name, vs, out, settings, inputs, Some(diffusion), resume, progress)
+    }
+
+    /// The stage for rank `c.rank()` of a data-parallel world: rank 0
+    /// starts or resumes it with `open` (a [`Self::start`] in its folder) as
+    /// one process would, then every rank takes its weights, optimiser
+    /// moments, step and k-sampler (broadcast), so that all ranks begin from
+    /// the same state; only rank 0 reads or writes the folder. A world of one
+    /// is `open` alone.
+    pub fn start_in(
+        c: &dyn Collective,
+        vs: &mut nn::VarStore,
+        name: &str,
+        settings: &TrainConfig,
+        diffusion: &DiffusionConfig,
+        open: impl FnOnce(&mut nn::VarStore) -> Result<Self>,
+    ) -> Result<Self> {
+        if c.world() == 1 {
+            return open(vs);
+        }
+        let device = vs.device();
+        let opened = if c.is_root() { open(vs).map(Some) } else { Ok(None) };
+        // Rank 0 says first whether it could open the stage, so that the
+        // others stop with it rather than wait for a broadcast that never comes.
+        let mut ok = Tensor::from_slice(&[f64::from(u8::from(opened.is_ok()))]).to_device(device);
+        c.broadcast(&mut ok, 0)?;
+        let mut t = match opened {
+            Err(e) => return Err(e),
+            Ok(Some(t)) => t,
+            Ok(None) if ok.double_value(&[0]) == 0.0 => {
+                bail!("rank 0 could not open the {name} stage (see its error)")
+            }
+            Ok(None) => Self::replica(Self::spec(name, settings, serde_json::Value::Null, Some(diffusion)), vs)?,
+        };
+        t.take_state_of_root(c, device)?;
+        t.buckets = Some(Buckets::of(&t.params.iter().map(|(_, p)| p.shallow_clone()).collect::<Vec<_>>(), DEFAULT_BUCKET_BYTES));
+        Ok(t)
+    }
+
+    /// A rank other than 0: the stage's loop without its folder (no
+    /// checkpoint, metrics or EMA), its state to come from rank 0.
+    fn replica(mut spec: LoopSpec, vs: &mut nn::VarStore) -> Result<Self> {
+        let params = named_variables(vs);
+        let opt = Adam::new(&params);
+        let total = spec.settings.steps;
+        let sampler = spec.sampler.take();
+        Ok(Self {
+            out: PathBuf::new(),
+            step: 0,
+            total,
+            sampler,
+            opt,
+            ema: None,
+            params,
+            spec,
+            log: None,
+            bar: ProgressBar::hidden(),
+            buckets: None,
+        })
+    }
+
+    /// Every rank takes rank 0's step, weights, Adam moments and k-sampler.
+    fn take_state_of_root(&mut self, c: &dyn Collective, device: tch::Device) -> Result<()> {
+        let mut head = Tensor::from_slice(&[self.step as f64, self.opt.steps as f64]).to_device(device);
+        c.broadcast(&mut head, 0)?;
+        let head = Vec::<f64>::try_from(&head.to_device(tch::Device::Cpu))?;
+        (self.step, self.opt.steps) = (head[0] as u64, head[1] as u64);
+        for (_, p) in &self.params {
+            let mut v = p.detach();
+            c.broadcast(&mut v, 0)?;
+        }
+        for m in self.opt.moments_mut() {
+            c.broadcast(m, 0)?;
+        }
+        if let Some(s) = self.sampler.as_mut() {
+            let mut loss_sq = Tensor::from_slice(&s.loss_sq).to_device(device);
+            let mut counts = Tensor::from_slice(&s.counts.iter().map(|&n| n as f64).collect::<Vec<_>>()).to_device(device);
+            c.broadcast(&mut loss_sq, 0)?;
+            c.broadcast(&mut counts, 0)?;
+            s.loss_sq = Vec::<f64>::try_from(&loss_sq.to_device(tch::Device::Cpu))?;
+            s.counts = Vec::<f64>::try_from(&counts.to_device(tch::Device::Cpu))?.into_iter().map(|n| n as u64).collect();
+        }
+        self.bar.set_position(self.step);
+        Ok(())
     }
 
     /// [`Self::start`] for a stage trained without diffusion (a baseline
@@ -191,12 +288,19 @@ impl StageTrainer {
             let sampler = (Some(state.sampler_counts.len()) == timesteps).then_some((state.sampler_loss_sq, state.sampler_counts));
             resume_at = Some(ResumePoint { step: state.step, sampler });
         }
+        let spec = Self::spec(name, settings, inputs, diffusion);
+        Self::open(spec, vs, out, resume_at, progress)
+    }
+
+    /// The loop's description of stage `name` with `inputs` (what its
+    /// checkpoints record), trained by diffusion or not.
+    fn spec(name: &str, settings: &TrainConfig, inputs: serde_json::Value, diffusion: Option<&DiffusionConfig>) -> LoopSpec {
         let (stage, total) = (name.to_string(), settings.steps);
         let curves = match diffusion {
             Some(_) => (name.into(), vec!["loss", "vlb", "masked_accuracy"], vec!["loss", "vlb"]),
             None => (name.into(), vec!["loss", "accuracy"], vec!["loss"]),
         };
-        let spec = LoopSpec {
+        LoopSpec {
             name: name.into(),
             settings: settings.clone(),
             model_file: MODEL_FILE,
@@ -217,8 +321,7 @@ impl StageTrainer {
                 }),
             },
             curves,
-        };
-        Self::open(spec, vs, out, resume_at, progress)
+        }
     }
 
     /// The training loop of `spec` over the model in `vs`, in `out`: from
@@ -269,7 +372,19 @@ impl StageTrainer {
                 .progress_chars("=> "),
         );
         bar.set_position(step);
-        Ok(Self { out: out.to_path_buf(), step, total, sampler: spec.sampler.take(), opt, ema, params, spec, log, bar })
+        Ok(Self {
+            out: out.to_path_buf(),
+            step,
+            total,
+            sampler: spec.sampler.take(),
+            opt,
+            ema,
+            params,
+            spec,
+            log: Some(log),
+            bar,
+            buckets: None,
+        })
     }
 
     pub fn done(&self) -> bool {
@@ -297,11 +412,21 @@ impl StageTrainer {
     /// The optimiser step alone (backward, clip, Adam, EMA), for a stage
     /// that measures something on the updated weights before [`Self::record`].
     pub fn apply(&mut self, loss: &Tensor) -> Result<Applied> {
-        let value = loss.double_value(&[]);
+        self.apply_in(loss, &Single)
+    }
+
+    /// [`Self::apply`] on one rank of `c`: the gradients are averaged over
+    /// the ranks before clipping, and the loss reported is the ranks' mean.
+    pub fn apply_in(&mut self, loss: &Tensor, c: &dyn Collective) -> Result<Applied> {
+        let value = mean_over_ranks(c, &[loss.double_value(&[])], loss.device())?[0];
         let name = &self.spec.name;
         ensure_finite(name, "loss", value, self.step + 1)?;
         self.opt.zero_grad();
         loss.backward();
+        if let Some(b) = &self.buckets {
+            let params: Vec<Tensor> = self.params.iter().map(|(_, p)| p.shallow_clone()).collect();
+            b.average_gradients(&params, c)?;
+        }
         let norm = self.clip_gradients();
         ensure_finite(name, "gradient norm", norm, self.step + 1)?;
         let lr = self.spec.settings.lr_at(self.step);
@@ -325,7 +450,10 @@ impl StageTrainer {
         metrics.insert("loss".into(), applied.loss.into());
         metrics.insert("grad_norm".into(), applied.grad_norm.into());
         metrics.insert("lr".into(), applied.lr.into());
-        writeln!(self.log, "{}", serde_json::Value::Object(metrics))?;
+        let Some(log) = self.log.as_mut() else {
+            return Ok(()); // a rank other than 0
+        };
+        writeln!(log, "{}", serde_json::Value::Object(metrics))?;
         self.bar.set_message(format!("loss {:.4}", applied.loss));
         self.bar.set_position(self.step);
         if self.step % self.spec.settings.checkpoint_every.max(1) == 0 || self.done() {
@@ -341,19 +469,42 @@ impl StageTrainer {
     /// ([`masked_accuracy`]). Only the VLB steers the sampler of k, as in the
     /// official code.
     pub fn update_vlb(&mut self, terms: &LossTerms, k: &[usize], pk: &[f64], accuracy: f64) -> Result<f64> {
+        self.update_vlb_in(terms, k, pk, 0..k.len(), accuracy, &Single)
+    }
+
+    /// [`Self::update_vlb`] on one rank of `c`, whose `terms` are of the
+    /// sequences `rows` of the global batch drawn at `k` (probabilities `pk`,
+    /// both of the global batch): the k-sampler of every rank records the
+    /// VLB of the whole global batch, as one process would, and the logged
+    /// terms and accuracy are the ranks' means.
+    pub fn update_vlb_in(
+        &mut self,
+        terms: &LossTerms,
+        k: &[usize],
+        pk: &[f64],
+        rows: std::ops::Range<usize>,
+        accuracy: f64,
+        c: &dyn Collective,
+    ) -> Result<f64> {
         let mean = |t: &Tensor| t.mean(tch::Kind::Float).double_value(&[]);
-        let (vlb, x0_ce) = (mean(&terms.vlb), mean(&terms.x0_ce));
+        let device = terms.vlb.device();
+        let means = mean_over_ranks(c, &[mean(&terms.vlb), mean(&terms.x0_ce), accuracy], device)?;
+        let global_vlb = global_rows(c, &terms.vlb, k.len(), rows.clone())?;
         let sampler = self.sampler.as_mut().expect("a diffusion stage samples k");
-        let mut loss = sampler.weighted_loss(&terms.vlb, k, pk);
+        sampler.update(k, &global_vlb);
+        let pk = &pk[rows];
+        let mut loss = sampler.weighted(&terms.vlb, pk);
         let aux = self.spec.settings.aux_loss_weight;
         if aux > 0.0 {
             loss = loss + sampler.weighted(&terms.x0_ce, pk) * aux;
         }
         let mut m = serde_json::Map::new();
-        m.insert("vlb".into(), vlb.into());
-        m.insert("x0_ce".into(), x0_ce.into());
-        m.insert("masked_accuracy".into(), accuracy.into());
-        self.update(&loss, m)
+        m.insert("vlb".into(), means[0].into());
+        m.insert("x0_ce".into(), means[1].into());
+        m.insert("masked_accuracy".into(), means[2].into());
+        let applied = self.apply_in(&loss, c)?;
+        self.record(applied, m)?;
+        Ok(applied.loss)
     }
 
     /// Scales the gradients to a total norm ≤ grad_clip (when it is > 0); returns the norm before.
@@ -387,7 +538,7 @@ impl StageTrainer {
     /// e.g. the randomly initialised p_θ1 of the "without pre-training" baseline.
     pub fn finish(self) -> Result<()> {
         self.bar.finish_and_clear();
-        if !self.out.join(self.spec.record.file).exists() {
+        if self.log.is_some() && !self.out.join(self.spec.record.file).exists() {
             self.checkpoint()?;
         }
         Ok(())
@@ -407,6 +558,30 @@ pub fn masked_accuracy(logits: &Tensor, target: &Tensor, x_k: &Tensor, mask_id: 
     } else {
         right.sum(tch::Kind::Float).double_value(&[]) / n
     }
+}
+
+/// The mean over the ranks of each of `values` (themselves alone when training alone).
+fn mean_over_ranks(c: &dyn Collective, values: &[f64], device: tch::Device) -> Result<Vec<f64>> {
+    if c.world() == 1 {
+        return Ok(values.to_vec());
+    }
+    let mut t = Tensor::from_slice(values).to_device(device);
+    c.all_reduce_sum(&mut t)?;
+    Ok(Vec::<f64>::try_from(&(t / c.world() as f64).to_device(tch::Device::Cpu))?)
+}
+
+/// The values of per-sequence `local` `[rows]` of every rank, as the global
+/// batch of `global` sequences in order: each rank fills its rows of zeros
+/// and the ranks sum them.
+fn global_rows(c: &dyn Collective, local: &Tensor, global: usize, rows: std::ops::Range<usize>) -> Result<Vec<f64>> {
+    let local = local.detach().to_kind(tch::Kind::Double);
+    if c.world() == 1 {
+        return Ok(Vec::<f64>::try_from(&local.to_device(tch::Device::Cpu))?);
+    }
+    let mut all = Tensor::zeros([global as i64], (tch::Kind::Double, local.device()));
+    all.narrow(0, rows.start as i64, rows.len() as i64).copy_(&local);
+    c.all_reduce_sum(&mut all)?;
+    Ok(Vec::<f64>::try_from(&all.to_device(tch::Device::Cpu))?)
 }
 
 #[cfg(test)]

@@ -14,7 +14,7 @@ use vpdd_models::{ActionDenoiser, VideoDenoiser};
 use vpdd_text::Instructions;
 use vpdd_train::batches::Batch;
 use vpdd_train::finetune::{action_loss, finetune, FinetuneOptions};
-use vpdd_train::pretrain::{diffusion_of, pretrain_on, video_loss, PretrainOptions};
+use vpdd_train::pretrain::{diffusion_of, pretrain_on, pretrain_on_ranks, video_loss, PretrainOptions};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("vpdd-stages-{name}-{}", std::process::id()));
@@ -407,6 +407,114 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     for d in [tokens, pre, fine, pre0] {
         std::fs::remove_dir_all(d).unwrap();
     }
+}
+
+/// The weights of a stage folder, by name.
+fn weights_of(dir: &Path) -> Vec<(String, Tensor)> {
+    let mut w = Tensor::read_safetensors(dir.join("model.safetensors")).unwrap();
+    w.sort_by(|a, b| a.0.cmp(&b.0));
+    w
+}
+
+/// The largest difference between two folders' weights of the same names.
+fn max_weight_difference(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> f64 {
+    assert_eq!(a.iter().map(|(n, _)| n).collect::<Vec<_>>(), b.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    a.iter().zip(b).map(|((_, x), (_, y))| (x - y).abs().max().double_value(&[])).fold(0.0, f64::max)
+}
+
+/// Data-parallel pre-training (issue 19): N ranks, as threads summing
+/// exactly, take the steps that one process takes on the same global batch,
+/// up to float summation order; each step is logged once (rank 0 alone
+/// writes); a run resumes with another world size; a batch that does not
+/// split over the ranks is refused by every rank. In a process of its own,
+/// as the other tests here draw from torch's one generator.
+#[test]
+fn data_parallel_ranks_take_the_steps_of_one_process() {
+    common::run_child("data_parallel_child", &[]);
+}
+
+#[test]
+#[ignore = "a child process of data_parallel_ranks_take_the_steps_of_one_process"]
+fn data_parallel_child() {
+    let mut c = small_diffusion_config();
+    c.pretrain.batch_size = 4;
+    c.pretrain.checkpoint_every = 2;
+    let tokens = tmp("dp-tokens");
+    token_dataset(&tokens, &c, "vq1");
+    tch::manual_seed(11);
+    let cb = codebook(&c);
+    let train = |out: &Path, world: usize, steps: u64, resume: bool| -> Vec<anyhow::Result<()>> {
+        let mut config = c.clone();
+        config.pretrain.steps = steps;
+        let opts = PretrainOptions {
+            tokens: vec![tokens.clone()],
+            out: out.into(),
+            config,
+            instructions: instructions(8),
+            resume,
+            progress: false,
+        };
+        if world == 1 {
+            return vec![pretrain_on(&opts, &cb, "vq1", Path::new("vq"))];
+        }
+        std::thread::scope(|s| {
+            let handles: Vec<_> = vpdd_dist::threads::thread_ranks(world)
+                .into_iter()
+                .map(|rank| {
+                    let (opts, cb) = (&opts, cb.copy());
+                    s.spawn(move || pretrain_on_ranks(opts, &cb, "vq1", Path::new("vq"), &rank))
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        })
+    };
+    let (one, two, four, resumed, init) = (tmp("dp-1"), tmp("dp-2"), tmp("dp-4"), tmp("dp-2then1"), tmp("dp-0"));
+    for (dir, world) in [(&one, 1), (&two, 2), (&four, 4)] {
+        assert!(train(dir, world, 4, false).iter().all(|r| r.is_ok()), "world {world}");
+        assert_eq!(steps_logged(dir), vec![1, 2, 3, 4], "world {world}: each step logged once");
+    }
+    // 2 ranks to step 2, then one process to step 4
+    assert!(train(&resumed, 2, 2, false).iter().all(|r| r.is_ok()));
+    assert!(train(&resumed, 1, 4, true).iter().all(|r| r.is_ok()));
+    assert!(train(&init, 1, 0, false)[0].is_ok());
+    let w1 = weights_of(&one);
+    let moved = w1.iter().zip(weights_of(&init)).map(|((_, a), (_, b))| (a - b).abs().sum(Kind::Double).double_value(&[])).sum::<f64>()
+        / w1.iter().map(|(_, a)| a.numel() as f64).sum::<f64>();
+    for (dir, what) in [(&two, "2 ranks"), (&four, "4 ranks"), (&resumed, "2 ranks, then resumed alone")] {
+        // Adam moves a weight whose gradient is float noise around zero (a
+        // key's bias: softmax ignores it) by up to lr a step whatever the
+        // noise's size, so a few such weights differ by a fraction of lr; the
+        // rest agree to float precision.
+        let (all, w) =
+            (|ws: &[(String, Tensor)]| Tensor::cat(&ws.iter().map(|(_, t)| t.reshape([-1])).collect::<Vec<_>>(), 0), weights_of(dir));
+        let diff = (all(&w1) - all(&w)).abs();
+        let (mean, worst) = (diff.mean(Kind::Float).double_value(&[]), max_weight_difference(&w1, &w));
+        let off = diff.gt(1e-6).sum(Kind::Int64).int64_value(&[]) as f64 / diff.numel() as f64;
+        assert!(
+            mean < moved * 1e-4 && off < 0.005 && worst < c.pretrain.lr / 4.0,
+            "{what}: weights {mean:e} on average from one process's, {off:.4} of them by over 1e-6, at most {worst:e}; training moved them {moved:e} on average"
+        );
+    }
+    // the same loss at every step (the ranks' mean is the global batch's mean)
+    let losses = |dir: &Path| -> Vec<f64> {
+        std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"].as_f64().unwrap())
+            .collect()
+    };
+    for (a, b) in losses(&one).iter().zip(losses(&four)) {
+        assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "loss {a} alone, {b} over 4 ranks");
+    }
+    let three = tmp("dp-3");
+    for r in train(&three, 3, 4, false) {
+        let e = format!("{:#}", r.unwrap_err());
+        assert!(e.contains("does not split evenly over 3 ranks"), "{e}");
+    }
+    for d in [tokens, one, two, four, resumed, init] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+    let _ = std::fs::remove_dir_all(three);
 }
 
 /// The stage run that [`a_killed_and_resumed_stage_equals_one_run_bit_for_bit`]
