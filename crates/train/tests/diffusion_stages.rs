@@ -80,9 +80,17 @@ fn overfit(vs: &nn::VarStore, steps: usize, mut loss: impl FnMut() -> Tensor) ->
 
 /// Both shapes of p_θ1: vpdd's (heads splitting the width, GELU MLPs, a
 /// read-out block) and the official code's (1 head narrower than the model, GEGLU, the
-/// read-out's attention alone).
+/// read-out's attention alone). In a process of its own: a fixed batch needs
+/// torch's global generator to itself (a run shared with this binary's other
+/// tests once fell 9.7× where 10× is asked).
 #[test]
 fn video_denoiser_overfits_one_batch() {
+    common::run_child("video_overfit_child", &[]);
+}
+
+#[test]
+#[ignore = "a child process of video_denoiser_overfits_one_batch"]
+fn video_overfit_child() {
     let mut official = small_diffusion_config();
     official.video_model.heads = 1;
     official.video_model.head_dim = Some(16);
@@ -173,8 +181,15 @@ fn bf16_comparison_child() {
     }
 }
 
+/// In a process of its own, as [`video_denoiser_overfits_one_batch`].
 #[test]
 fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
+    common::run_child("action_overfit_child", &[]);
+}
+
+#[test]
+#[ignore = "a child process of action_denoiser_overfits_one_batch_and_never_changes_the_video_model"]
+fn action_overfit_child() {
     for coordinates in [false, true] {
         tch::manual_seed(1);
         let mut c = small_diffusion_config();
