@@ -78,16 +78,6 @@ pub fn rank_rows(global: usize, rank: usize, world: usize) -> Result<Range<usize
     Ok(rank * per..(rank + 1) * per)
 }
 
-/// The collective this process was launched into: NCCL when the environment
-/// names a world of more than one rank (`torchrun`, or `WORLD_SIZE`, `RANK`,
-/// `LOCAL_RANK`, `MASTER_ADDR`, `MASTER_PORT` set by hand), else [`Single`].
-pub fn from_env() -> Result<Box<dyn Collective>> {
-    match launch::Launch::from_env()? {
-        None => Ok(Box::new(Single)),
-        Some(l) => Ok(Box::new(nccl::Nccl::connect(&l)?)),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
