@@ -129,13 +129,23 @@ pub struct FinetuneArgs {
 }
 
 impl FinetuneArgs {
+    /// Fine-tunes p_θ2, alone or, launched by `torchrun`, as one rank of a
+    /// data-parallel world over NCCL (as [`PretrainArgs::run`]).
     pub fn run(self) -> Result<()> {
         let config = self.stage.config(|c| &mut c.finetune)?;
         let instructions = instructions_of(&self.stage.encoder.load()?, &self.tokens, &[])?;
         let (out, resume, steps) = (self.stage.training.out, self.stage.training.resume, config.finetune.steps);
         let (tokens, video_model) = (self.tokens, self.pretrained);
         let opts = vpdd_train::finetune::FinetuneOptions { tokens, video_model, out, config, instructions, resume, progress: true };
-        timed("p_θ2", steps, &opts.out, || vpdd_train::finetune::finetune(&opts))
+        let Some(launch) = vpdd_dist::launch::Launch::from_env()? else {
+            return timed("p_θ2", steps, &opts.out, || vpdd_train::finetune::finetune(&opts));
+        };
+        let nccl = vpdd_dist::nccl::Nccl::connect(&launch)?;
+        let train = || vpdd_train::finetune::finetune_in(&opts, &nccl, nccl.device);
+        match launch.rank {
+            0 => timed("p_θ2", steps, &opts.out, train),
+            _ => train(),
+        }
     }
 }
 

@@ -7,7 +7,7 @@ use vpdd_models::vqvae::device;
 use vpdd_models::vqvae::load_vqvae;
 use vpdd_train::decode::{codes_of_episode, codes_of_token_episode, save_reconstruction};
 use vpdd_train::encode::{encode_dataset, EncodeOptions};
-use vpdd_train::vqvae::{train_vqvae, VqVaeTrain};
+use vpdd_train::vqvae::{train_vqvae, train_vqvae_in, VqVaeTrain};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -41,7 +41,19 @@ impl TrainArgs {
             progress: true,
         };
         let start = std::time::Instant::now();
-        let m = train_vqvae(&opts)?;
+        // Launched by torchrun (or with its variables set by hand): one rank of
+        // a data-parallel world over NCCL; rank 0 reports.
+        let m = match vpdd_dist::launch::Launch::from_env()? {
+            None => train_vqvae(&opts)?,
+            Some(launch) => {
+                let nccl = vpdd_dist::nccl::Nccl::connect(&launch)?;
+                let m = train_vqvae_in(&opts, &nccl, nccl.device)?;
+                if launch.rank != 0 {
+                    return Ok(());
+                }
+                m
+            }
+        };
         println!(
             "step {}: loss {:.4}, train PSNR {:.2} dB, held-out PSNR {}, held-out codes used {}, {:.0} s",
             m.step,

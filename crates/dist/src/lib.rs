@@ -78,6 +78,22 @@ pub fn rank_rows(global: usize, rank: usize, world: usize) -> Result<Range<usize
     Ok(rank * per..(rank + 1) * per)
 }
 
+/// The rows of `local` `[n, ...]` of every rank of `c` (each rank the same
+/// n), rank 0's first: `[world · n, ...]`, the same on every rank. Each rank
+/// writes its rows into zeros and the ranks sum them, so the result is exact.
+pub fn gather_rows(c: &dyn Collective, local: &Tensor) -> Result<Tensor> {
+    if c.world() == 1 {
+        return Ok(local.shallow_clone());
+    }
+    let n = local.size()[0];
+    let mut size = local.size();
+    size[0] = n * c.world() as i64;
+    let mut all = Tensor::zeros(size.as_slice(), (local.kind(), local.device()));
+    all.narrow(0, n * c.rank() as i64, n).copy_(local);
+    c.all_reduce_sum(&mut all)?;
+    Ok(all)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -99,5 +115,31 @@ mod tests {
         let e = rank_rows(10, 0, 4).unwrap_err().to_string();
         assert!(e.contains("does not split evenly over 4 ranks"), "{e}");
         assert!(rank_rows(8, 4, 4).is_err());
+    }
+
+    #[test]
+    fn gather_rows_puts_every_ranks_rows_in_rank_order_on_every_rank() {
+        let ranks = threads::thread_ranks(3);
+        let gathered: Vec<Vec<f32>> = std::thread::scope(|s| {
+            let handles: Vec<_> = ranks
+                .into_iter()
+                .map(|rank| {
+                    s.spawn(move || {
+                        let r = rank.rank() as f32;
+                        let local = Tensor::from_slice(&[r, r + 0.5, -r, 10.0 * r]).view([2, 2]);
+                        let all = gather_rows(&rank, &local).unwrap();
+                        assert_eq!(all.size(), [6, 2]);
+                        Vec::<f32>::try_from(all.flatten(0, -1)).unwrap()
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let want = [0.0, 0.5, -0.0, 0.0, 1.0, 1.5, -1.0, 10.0, 2.0, 2.5, -2.0, 20.0];
+        for g in gathered {
+            assert_eq!(g, want);
+        }
+        let alone = Tensor::from_slice(&[1.0f32, 2.0]).view([1, 2]);
+        assert_eq!(Vec::<f32>::try_from(gather_rows(&Single, &alone).unwrap().flatten(0, -1)).unwrap(), [1.0, 2.0]);
     }
 }

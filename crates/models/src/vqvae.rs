@@ -15,8 +15,9 @@ use thiserror::Error;
 use vpdd_config::{Config, DataConfig, VqVaeConfig};
 
 mod codebook;
-use codebook::random_rows;
-pub use codebook::Codebook;
+use codebook::{random_rows, random_rows_with};
+pub use codebook::{Codebook, PoolDraws};
+use vpdd_dist::{gather_rows, Collective, Single};
 
 #[derive(Debug, Error)]
 pub enum VqVaeError {
@@ -26,6 +27,8 @@ pub enum VqVaeError {
     Codes { got: Vec<i64>, t: i64, h: i64, w: i64, codes: i64 },
     #[error(transparent)]
     Checkpoint(#[from] crate::checkpoint::CheckpointError),
+    #[error("data-parallel ranks: {0:#}")]
+    Ranks(anyhow::Error),
 }
 
 /// VideoGPT scales the reconstruction MSE by the data variance of its clips.
@@ -274,13 +277,31 @@ impl VqVae {
     /// A training (or evaluation) pass: quantise with the straight-through
     /// estimator, update the codebook by EMA when `train`.
     pub fn forward(&mut self, x: &Tensor, train: bool) -> Result<VqOutput, VqVaeError> {
+        self.forward_in(x, train, &Single, None)
+    }
+
+    /// [`Self::forward`] on one rank of the data-parallel world `c`, whose
+    /// `x` is its rows of the global batch: the codebook learns from the
+    /// whole batch as one process's would (its EMA counts and sums summed
+    /// over the ranks; its initialisation and restart pool drawn by `draws`
+    /// from every rank's encoder outputs, the same on every rank). Batch
+    /// norm normalises by the rank's own rows, as PyTorch DDP does without
+    /// SyncBatchNorm. `draws` are [`PoolDraws`] of the global batch's
+    /// encoder outputs, needed when `train` with several ranks; without
+    /// them the pool is drawn here.
+    pub fn forward_in(&mut self, x: &Tensor, train: bool, c: &dyn Collective, draws: Option<&PoolDraws>) -> Result<VqOutput, VqVaeError> {
         let z = self.encode_continuous(x, train)?;
         let (b, d, t, h, w) = z.size5().expect("5-d");
         let flat = z.permute([0, 2, 3, 4, 1]).reshape([-1, d]);
         let j = self.codebook.size();
         // One draw of encoder outputs per step serves both the first-batch
         // initialisation and the dead-code restarts.
-        let pool = train.then(|| random_rows(&flat.detach(), j));
+        let pool = match (train, draws) {
+            (false, _) => None,
+            (true, Some(draws)) => Some(random_rows_with(&gather_rows(c, &flat.detach()).map_err(VqVaeError::Ranks)?, j, draws)),
+            (true, None) if c.world() == 1 => Some(random_rows(&flat.detach(), j)),
+            (true, None) => panic!("a data-parallel training pass is given the pool's draws of the global batch"),
+        };
         if let Some(pool) = &pool {
             if !self.codebook.is_initialised() {
                 self.codebook.initialise_from(pool);
@@ -290,7 +311,7 @@ impl VqVae {
         let e = self.codebook.embeddings.index_select(0, &codes).detach();
         let commitment = (&flat - &e).pow_tensor_scalar(2).mean(Kind::Float) * self.commitment;
         if let Some(pool) = &pool {
-            self.codebook.ema_update(&flat.detach(), &codes, pool);
+            self.codebook.ema_update_in(&flat.detach(), &codes, pool, c).map_err(VqVaeError::Ranks)?;
         }
         // Straight-through: the decoder sees the code, the encoder gets its gradient.
         let quantised = &flat + (&e - &flat).detach();

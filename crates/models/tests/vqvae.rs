@@ -107,6 +107,41 @@ fn ema_update_and_dead_code_restart_match_hand_computation() {
     assert!(close(&values(&cb.embeddings), &[2.5 / 2.0, 8.0]), "{:?}", values(&cb.embeddings));
 }
 
+/// Data-parallel training (issue 19): two ranks holding z's rows 0..2 and
+/// 2..3 take the EMA step that one process takes on all three (the numbers
+/// of the hand computation above), and end with the same codebook.
+#[test]
+fn ema_update_over_ranks_is_the_update_of_the_whole_batch() {
+    let codebooks: Vec<[Vec<f32>; 3]> = std::thread::scope(|s| {
+        let handles: Vec<_> = vpdd_dist::threads::thread_ranks(2)
+            .into_iter()
+            .map(|rank| {
+                s.spawn(move || {
+                    let vs = nn::VarStore::new(Device::Cpu);
+                    let mut cb = Codebook::new(&vs.root(), 2, 1, 0.5);
+                    set(&cb.embeddings, &[0.0, 10.0], &[2, 1]);
+                    set(&cb.ema_count, &[2.0, 1.5], &[2]);
+                    set(&cb.ema_sum, &[0.0, 15.0], &[2, 1]);
+                    let rows: &[f32] = if vpdd_dist::Collective::rank(&rank) == 0 { &[1.0, 3.0] } else { &[11.0] };
+                    let z = Tensor::from_slice(rows).view([rows.len() as i64, 1]);
+                    let pool = Tensor::from_slice(&[7.0f32, 8.0]).view([2, 1]);
+                    cb.ema_update_in(&z, &cb.nearest(&z), &pool, &rank).unwrap();
+                    [values(&cb.ema_count), values(&cb.ema_sum), values(&cb.embeddings)]
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+    for [count, sum, embeddings] in &codebooks {
+        assert!(
+            close(count, &[2.0, 1.25]) && close(sum, &[2.0, 13.0]) && close(embeddings, &[1.0, 10.4]),
+            "{count:?} {sum:?} {embeddings:?}"
+        );
+    }
+    assert_eq!(codebooks[0], codebooks[1], "both ranks hold the same codebook");
+}
+
 #[test]
 fn overfits_a_handful_of_clips() {
     let (vs, mut m, _) = small_model(2);

@@ -9,11 +9,12 @@ use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use tch::nn;
-use tch::Tensor;
+use tch::{Device, Tensor};
 use vpdd_config::Config;
 use vpdd_data::tokens::TokenDataset;
 use vpdd_data::ActionTokenizer;
-use vpdd_diffusion::{Diffusion, LossTerms, SeqLayout};
+use vpdd_diffusion::{Diffusion, ForwardNoise, LossTerms, SeqLayout};
+use vpdd_dist::{rank_rows, Collective, Single};
 use vpdd_models::perceiver::load_video_model;
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
 use vpdd_text::Instructions;
@@ -49,11 +50,31 @@ pub fn shared_action_tokenizer(dirs: &[PathBuf]) -> Result<ActionTokenizer> {
 /// One loss evaluation of p_θ2 on a robot batch: (per-sequence loss terms
 /// over the action positions `[B]`, bin accuracy at masked positions).
 pub fn action_loss(video: &VideoDenoiser, action: &ActionDenoiser, d: &Diffusion, batch: &Batch, k: &[usize]) -> (LossTerms, f64) {
+    let noise = d.forward_noise(&[batch.future.size()[0], sequence_length(batch)], batch.future.device());
+    action_loss_with(video, action, d, batch, k, &noise)
+}
+
+/// The tokens of one fine-tuning sequence of `batch`: the future clip's and the actions'.
+fn sequence_length(batch: &Batch) -> i64 {
+    batch.future.size()[1] + batch.actions.as_ref().expect("robot batches hold actions").size()[1]
+}
+
+/// [`action_loss`] given the forward process's draws `noise` (of the
+/// sequences `[B, L + A]`): a data-parallel rank passes its rows of the
+/// global batch's.
+pub fn action_loss_with(
+    video: &VideoDenoiser,
+    action: &ActionDenoiser,
+    d: &Diffusion,
+    batch: &Batch,
+    k: &[usize],
+    noise: &ForwardNoise,
+) -> (LossTerms, f64) {
     let Batch { history, future, language, .. } = batch;
     let bins = batch.actions.as_ref().expect("robot batches hold actions");
     let (l, a) = (future.size()[1], bins.size()[1]);
     let x0 = Tensor::cat(&[future.shallow_clone(), bins + d.vocab.video as i64], 1);
-    let x_k = d.q_sample(&x0, k);
+    let x_k = d.q_sample_with(&x0, k, noise);
     let kt = vpdd_diffusion::steps_tensor(k, future.device());
     let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language));
     let x_k_a = x_k.narrow(1, l, a);
@@ -166,9 +187,20 @@ pub fn demo_steps(c: &Config, dirs: &[PathBuf], datasets: &[TokenDataset]) -> Re
 }
 
 pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
-    let c = &opts.config;
-    let dev = vpdd_models::vqvae::device(c);
-    let (_video_vs, video, video_inputs) = load_video_model(&opts.video_model, c, dev, true)?;
+    finetune_in(opts, &Single, vpdd_models::vqvae::device(&opts.config))
+}
+
+/// [`finetune`] as one rank of the data-parallel world `c`, on `dev`, the
+/// way [`crate::pretrain::train_video_stage`] trains p_θ1: `[finetune]
+/// batch_size` is the global batch; every rank draws all of it (its demo
+/// steps, k and the forward noise) from (seed, step) and keeps its rows, so
+/// that any number of ranks takes the steps of one process and a run
+/// resumes with another world size. Rank 0 alone writes the folder.
+pub fn finetune_in(opts: &FinetuneOptions, c: &dyn Collective, dev: Device) -> Result<()> {
+    let cfg = &opts.config;
+    // Building p_θ1 before its weights load draws from torch's generator:
+    // alone, so that ranks that are threads do not shift each other's draws.
+    let (_video_vs, video, video_inputs) = crate::stage::with_generator(|| load_video_model(&opts.video_model, cfg, dev, true))?;
     let vqvae_hash = video_inputs["vqvae"].as_str().unwrap_or_default().to_string();
     let datasets = open_tokens(&opts.tokens, Some((&vqvae_hash, &opts.video_model.join("state.json"))))?;
     if video_inputs["language"]["encoder"] != json!(opts.instructions.encoder) {
@@ -179,31 +211,45 @@ pub fn finetune(opts: &FinetuneOptions) -> Result<()> {
             opts.instructions.encoder
         );
     }
-    let DemoSteps { tokenizer, items, pad, proprio_dims } = demo_steps(c, &opts.tokens, &datasets)?;
-    let frames = (c.action_model.frame_keypoints > 0).then(|| DemoFrames::load(&datasets)).transpose()?;
+    let DemoSteps { tokenizer, items, pad, proprio_dims } = demo_steps(cfg, &opts.tokens, &datasets)?;
+    let frames = (cfg.action_model.frame_keypoints > 0).then(|| DemoFrames::load(&datasets)).transpose()?;
+    let b = cfg.finetune.batch_size as usize;
+    let rows = rank_rows(b, c.rank(), c.world()).context("[finetune] batch_size over the data-parallel ranks")?;
     // The initial weights follow from the seed alone, so a run is reproducible
     // and a resumed run continues the one it resumes.
-    tch::manual_seed(c.seed as i64);
     let mut vs = nn::VarStore::new(dev);
-    let model = ActionDenoiser::new(&vs.root(), c, video.width(), opts.instructions.dim, proprio_dims as i64);
+    let model = crate::stage::with_generator(|| {
+        tch::manual_seed(cfg.seed as i64);
+        ActionDenoiser::new(&vs.root(), cfg, video.width(), opts.instructions.dim, proprio_dims as i64)
+    });
     if proprio_dims > 0 {
         // Before the trainer copies the weights into the EMA, which keeps these constants.
-        let (mean, std) = proprio_stats(&datasets, proprio_dims as usize, c.finetune.demos_per_task)?;
+        let (mean, std) = proprio_stats(&datasets, proprio_dims as usize, cfg.finetune.demos_per_task)?;
         model.set_proprio_stats(&mean.to_device(dev), &std.to_device(dev));
     }
-    let inputs = finetune_inputs(c, &video_inputs, &token_hashes(&opts.tokens)?, &tokenizer, proprio_dims);
-    let mut t = StageTrainer::start("finetune", &mut vs, &opts.out, &c.finetune, inputs, &c.diffusion, opts.resume, opts.progress)?;
-    tokenizer.save(&opts.out.join("actions.json"))?;
-    let d = diffusion_of(c);
-    let b = c.finetune.batch_size as usize;
+    let inputs = finetune_inputs(cfg, &video_inputs, &token_hashes(&opts.tokens)?, &tokenizer, proprio_dims);
+    let progress = opts.progress && c.is_root();
+    let mut t = StageTrainer::start_in(c, &mut vs, "finetune", &cfg.finetune, &cfg.diffusion, |vs| {
+        StageTrainer::start("finetune", vs, &opts.out, &cfg.finetune, inputs, &cfg.diffusion, opts.resume, progress)
+    })?;
+    if c.is_root() {
+        tokenizer.save(&opts.out.join("actions.json"))?;
+    }
+    let d = diffusion_of(cfg);
+    let length = (cfg.tokens_per_clip() + cfg.action_tokens()) as i64;
     // Matrix products in the config's precision; weights and optimizer stay f32.
-    let _precision = vpdd_models::precision::products_in(c.precision);
+    let _precision = vpdd_models::precision::products_in(cfg.precision);
     while !t.done() {
-        t.seed_step(c.seed);
-        let batch = demo_batch(c, &datasets, &draw(&items, b), &opts.instructions, &pad, frames.as_ref(), dev)?;
-        let (k, pk) = t.sample_k(b);
-        let (terms, accuracy) = action_loss(&video, &model, &d, &batch, &k);
-        t.update_vlb(&terms, &k, &pk, accuracy)?;
+        let (drawn, k, pk, noise) = crate::stage::with_generator(|| {
+            t.seed_step(cfg.seed);
+            let drawn = draw(&items, b);
+            let (k, pk) = t.sample_k(b);
+            let noise = d.forward_noise(&[b as i64, length], dev).rows(rows.clone());
+            (drawn, k, pk, noise)
+        });
+        let batch = demo_batch(cfg, &datasets, &drawn[rows.clone()], &opts.instructions, &pad, frames.as_ref(), dev)?;
+        let (terms, accuracy) = action_loss_with(&video, &model, &d, &batch, &k[rows.clone()], &noise);
+        t.update_vlb_in(&terms, &k, &pk, rows.clone(), accuracy, c)?;
     }
     t.finish()
 }

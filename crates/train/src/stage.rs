@@ -174,6 +174,19 @@ impl StageTrainer {
         diffusion: &DiffusionConfig,
         open: impl FnOnce(&mut nn::VarStore) -> Result<Self>,
     ) -> Result<Self> {
+        Self::join(c, vs, name, || Self::spec(name, settings, serde_json::Value::Null, Some(diffusion)), open)
+    }
+
+    /// [`Self::start_in`] for any stage loop: `open` starts or resumes it on
+    /// rank 0, and the other ranks run the loop `replica` describes (its
+    /// record is never written) from rank 0's state.
+    pub fn join(
+        c: &dyn Collective,
+        vs: &mut nn::VarStore,
+        name: &str,
+        replica: impl FnOnce() -> LoopSpec,
+        open: impl FnOnce(&mut nn::VarStore) -> Result<Self>,
+    ) -> Result<Self> {
         if c.world() == 1 {
             return open(vs);
         }
@@ -189,7 +202,7 @@ impl StageTrainer {
             Ok(None) if ok.double_value(&[0]) == 0.0 => {
                 bail!("rank 0 could not open the {name} stage (see its error)")
             }
-            Ok(None) => Self::replica(Self::spec(name, settings, serde_json::Value::Null, Some(diffusion)), vs)?,
+            Ok(None) => Self::replica(replica(), vs)?,
         };
         t.take_state_of_root(c, device)?;
         t.buckets = Some(Buckets::of(&t.params.iter().map(|(_, p)| p.shallow_clone()).collect::<Vec<_>>(), DEFAULT_BUCKET_BYTES));
@@ -489,7 +502,10 @@ impl StageTrainer {
         let mean = |t: &Tensor| t.mean(tch::Kind::Float).double_value(&[]);
         let device = terms.vlb.device();
         let means = mean_over_ranks(c, &[mean(&terms.vlb), mean(&terms.x0_ce), accuracy], device)?;
-        let global_vlb = global_rows(c, &terms.vlb, k.len(), rows.clone())?;
+        // The VLB of every sequence of the global batch, in its order (the ranks' rows are consecutive).
+        let global_vlb = vpdd_dist::gather_rows(c, &terms.vlb.detach().to_kind(tch::Kind::Double))?;
+        let global_vlb = Vec::<f64>::try_from(&global_vlb.to_device(tch::Device::Cpu))?;
+        anyhow::ensure!(global_vlb.len() == k.len(), "{} sequences over the ranks, {} drawn", global_vlb.len(), k.len());
         let sampler = self.sampler.as_mut().expect("a diffusion stage samples k");
         sampler.update(k, &global_vlb);
         let pk = &pk[rows];
@@ -561,27 +577,13 @@ pub fn masked_accuracy(logits: &Tensor, target: &Tensor, x_k: &Tensor, mask_id: 
 }
 
 /// The mean over the ranks of each of `values` (themselves alone when training alone).
-fn mean_over_ranks(c: &dyn Collective, values: &[f64], device: tch::Device) -> Result<Vec<f64>> {
+pub(crate) fn mean_over_ranks(c: &dyn Collective, values: &[f64], device: tch::Device) -> Result<Vec<f64>> {
     if c.world() == 1 {
         return Ok(values.to_vec());
     }
     let mut t = Tensor::from_slice(values).to_device(device);
     c.all_reduce_sum(&mut t)?;
     Ok(Vec::<f64>::try_from(&(t / c.world() as f64).to_device(tch::Device::Cpu))?)
-}
-
-/// The values of per-sequence `local` `[rows]` of every rank, as the global
-/// batch of `global` sequences in order: each rank fills its rows of zeros
-/// and the ranks sum them.
-fn global_rows(c: &dyn Collective, local: &Tensor, global: usize, rows: std::ops::Range<usize>) -> Result<Vec<f64>> {
-    let local = local.detach().to_kind(tch::Kind::Double);
-    if c.world() == 1 {
-        return Ok(Vec::<f64>::try_from(&local.to_device(tch::Device::Cpu))?);
-    }
-    let mut all = Tensor::zeros([global as i64], (tch::Kind::Double, local.device()));
-    all.narrow(0, rows.start as i64, rows.len() as i64).copy_(&local);
-    c.all_reduce_sum(&mut all)?;
-    Ok(Vec::<f64>::try_from(&all.to_device(tch::Device::Cpu))?)
 }
 
 #[cfg(test)]

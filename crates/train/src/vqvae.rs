@@ -9,7 +9,8 @@ use tch::{Kind, Tensor};
 use vpdd_config::{Config, TrainConfig, VqVaeConfig};
 use vpdd_data::clips::{load_clip, psnr_of_mse, split_clips, ClipRef};
 use vpdd_data::EpisodeDataset;
-use vpdd_models::vqvae::{device, meta_path, read_meta, VqVaeCheckpoint, META_FILE, WEIGHTS_FILE};
+use vpdd_dist::{rank_rows, Collective, Single};
+use vpdd_models::vqvae::{device, meta_path, read_meta, PoolDraws, VqVaeCheckpoint, META_FILE, WEIGHTS_FILE};
 use vpdd_models::VqVae;
 
 #[derive(Debug, Clone)]
@@ -169,55 +170,78 @@ fn loop_spec(c: &Config, checkpoint_every: u64, inputs: serde_json::Value) -> Lo
 }
 
 pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
-    let c = &opts.config;
+    train_vqvae_in(opts, &Single, device(&opts.config))
+}
+
+/// [`train_vqvae`] as one rank of the data-parallel world `c`, on `dev`:
+/// `[vqvae] batch_size` is the global batch; every rank draws all of it
+/// (its clips and the codebook's restart pool) from (seed, step) and keeps
+/// its rows; the gradients are averaged and the codebook learns from the
+/// whole batch ([`VqVae::forward_in`]); batch norm normalises by each rank's
+/// rows and its running statistics are averaged over the ranks after every
+/// step. Rank 0 alone evaluates the held-out clips and writes the folder;
+/// every rank returns its last metrics.
+pub fn train_vqvae_in(opts: &VqVaeTrain, c: &dyn Collective, dev: tch::Device) -> Result<Metrics> {
+    let cfg = &opts.config;
     // Matrix products in the config's precision; weights and optimizer stay f32.
-    let _precision = vpdd_models::precision::products_in(c.precision);
+    let _precision = vpdd_models::precision::products_in(cfg.precision);
     let datasets: Vec<EpisodeDataset> = opts.datasets.iter().map(|d| EpisodeDataset::open(d)).collect::<Result<_, _>>()?;
     if datasets.is_empty() {
         bail!("no clip dataset given");
     }
     for ds in &datasets {
-        ds.require_frames(&c.data)?;
+        ds.require_frames(&cfg.data)?;
     }
-    let frames = c.data.clip_frames as usize;
-    let shape = (c.data.frame_size as i64, c.data.views() as i64);
+    let frames = cfg.data.clip_frames as usize;
+    let shape = (cfg.data.frame_size as i64, cfg.data.views() as i64);
     let (train, held) = split_clips(&datasets, frames, 1, opts.held_out);
     if train.is_empty() {
         bail!("the datasets hold no clip of {frames} frames to train on");
     }
-
-    let dev = device(c);
+    let b = cfg.vqvae.batch_size as usize;
+    let rows = rank_rows(b, c.rank(), c.world()).context("[vqvae] batch_size over the data-parallel ranks")?;
     let mut vs = nn::VarStore::new(dev);
     // The initial weights follow from the seed alone (see `stage`).
-    tch::manual_seed(c.seed as i64);
-    let mut model = VqVae::new(&vs.root(), c);
-    let inputs = vqvae_inputs(c, &opts.datasets, opts.held_out)?;
-    let resume = resume_point(opts, &inputs)?;
-    let total = c.vqvae.steps;
-    let spec = loop_spec(c, opts.checkpoint_every, inputs);
-    let mut t = StageTrainer::open(spec, &mut vs, &opts.out, resume, opts.progress)?;
-    let b = c.vqvae.batch_size as i64;
+    let mut model = crate::stage::with_generator(|| {
+        tch::manual_seed(cfg.seed as i64);
+        VqVae::new(&vs.root(), cfg)
+    });
+    let inputs = vqvae_inputs(cfg, &opts.datasets, opts.held_out)?;
+    let total = cfg.vqvae.steps;
+    let replica = || loop_spec(cfg, opts.checkpoint_every, serde_json::Value::Null);
+    let mut t = StageTrainer::join(c, &mut vs, "vqvae", replica, |vs| {
+        let resume = resume_point(opts, &inputs)?;
+        StageTrainer::open(loop_spec(cfg, opts.checkpoint_every, inputs.clone()), vs, &opts.out, resume, opts.progress && c.is_root())
+    })?;
+    let batch_norm = batch_norm_statistics(&vs);
+    // The encoder outputs of one global batch: a code vector per token of each clip.
+    let pool_rows = (b * cfg.tokens_per_clip() as usize) as i64;
     let mut last = None;
     while !t.done() {
-        t.seed_step(c.seed);
-        let idx = Vec::<i64>::try_from(Tensor::randint(train.len() as i64, [b], (Kind::Int64, tch::Device::Cpu)))?;
-        let picked: Vec<ClipRef> = idx.iter().map(|&i| train[i as usize]).collect();
+        let (picked, draws) = crate::stage::with_generator(|| -> Result<_> {
+            t.seed_step(cfg.seed);
+            let idx = Vec::<i64>::try_from(Tensor::randint(train.len() as i64, [b as i64], (Kind::Int64, tch::Device::Cpu)))?;
+            let draws = PoolDraws::draw(pool_rows, cfg.vqvae.code_dim as i64, cfg.vqvae.codebook_size as i64, dev);
+            Ok((idx[rows.clone()].iter().map(|&i| train[i as usize]).collect::<Vec<ClipRef>>(), draws))
+        })?;
         let x = batch(&datasets, &picked, frames, shape)?.to_device(dev);
-        let out = model.forward(&x, true)?;
-        let applied = t.apply(&out.loss)?;
+        let out = model.forward_in(&x, true, c, Some(&draws))?;
+        let applied = t.apply_in(&out.loss, c)?;
+        average_over_ranks(&batch_norm, c)?;
         let step = t.step;
-        let mse = out.mse.double_value(&[]);
+        let mse = crate::stage::mean_over_ranks(c, &[out.mse.double_value(&[])], dev)?[0];
         let mut m = Metrics {
             step,
             loss: applied.loss,
             mse,
             psnr: psnr_of_mse(mse, 1.0),
+            // of this rank's rows (the logged ones, rank 0's)
             perplexity: out.perplexity,
             codes_used: out.used,
             held_out_psnr: None,
             held_out_codes_used: None,
         };
-        if !held.is_empty() && (step % opts.eval_every == 0 || step == total) {
+        if c.is_root() && !held.is_empty() && (step % opts.eval_every == 0 || step == total) {
             let (mse, used) = evaluate(&mut model, &datasets, &held, frames, shape, dev)?;
             m.held_out_psnr = Some(psnr_of_mse(mse, 1.0));
             m.held_out_codes_used = Some(used);
@@ -229,6 +253,29 @@ pub fn train_vqvae(opts: &VqVaeTrain) -> Result<Metrics> {
     let step = t.step;
     t.finish()?;
     last.ok_or_else(|| anyhow::anyhow!("the checkpoint in {} is already at step {step} of {total}", opts.out.display()))
+}
+
+/// Batch norm's running means and variances in `vs`.
+fn batch_norm_statistics(vs: &nn::VarStore) -> Vec<Tensor> {
+    let mut named: Vec<(String, Tensor)> =
+        vs.variables().into_iter().filter(|(n, _)| n.ends_with("running_mean") || n.ends_with("running_var")).collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named.into_iter().map(|(_, t)| t).collect()
+}
+
+/// Replaces each of `buffers` by its mean over the ranks of `c`.
+fn average_over_ranks(buffers: &[Tensor], c: &dyn Collective) -> Result<()> {
+    if c.world() == 1 {
+        return Ok(());
+    }
+    tch::no_grad(|| {
+        for b in buffers {
+            let mut v = b.detach();
+            c.all_reduce_sum(&mut v)?;
+            let _ = v.g_mul_scalar_(1.0 / c.world() as f64);
+        }
+        Ok(())
+    })
 }
 
 /// Whether `dir` holds a VQ-VAE trained to `config.vqvae.steps` from `inputs` ([`vqvae_inputs`]).

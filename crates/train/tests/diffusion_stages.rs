@@ -13,7 +13,7 @@ use vpdd_models::testing::small_diffusion_config;
 use vpdd_models::{ActionDenoiser, VideoDenoiser};
 use vpdd_text::Instructions;
 use vpdd_train::batches::Batch;
-use vpdd_train::finetune::{action_loss, finetune, FinetuneOptions};
+use vpdd_train::finetune::{action_loss, finetune, finetune_in, FinetuneOptions};
 use vpdd_train::pretrain::{diffusion_of, pretrain_on, pretrain_on_ranks, video_loss, PretrainOptions};
 
 fn tmp(name: &str) -> PathBuf {
@@ -345,14 +345,6 @@ fn token_dataset(dir: &Path, c: &Config, hash: &str) {
     w.finish(&[("actions.json", serde_json::to_vec(&tokenizer).unwrap())]).unwrap();
 }
 
-fn steps_logged(dir: &Path) -> Vec<u64> {
-    std::fs::read_to_string(dir.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap())
-        .collect()
-}
-
 #[test]
 fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     tch::manual_seed(2);
@@ -376,7 +368,7 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     opts.resume = true;
     opts.config.pretrain.steps = 6;
     pretrain_on(&opts, &cb, "vq1", Path::new("vq")).unwrap();
-    assert_eq!(steps_logged(&pre), (1..=6).collect::<Vec<_>>(), "the resumed run continues at step 4");
+    assert_eq!(common::steps_logged(&pre), (1..=6).collect::<Vec<_>>(), "the resumed run continues at step 4");
     for f in ["model.safetensors", "ema.safetensors", "state.json", "curves.png"] {
         assert!(pre.join(f).is_file(), "{f} missing");
     }
@@ -388,7 +380,7 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     c.finetune.steps = 4;
     let fopts = finetune_options(&tokens, &pre, &fine, &c);
     finetune(&fopts).unwrap();
-    assert_eq!(steps_logged(&fine), (1..=4).collect::<Vec<_>>());
+    assert_eq!(common::steps_logged(&fine), (1..=4).collect::<Vec<_>>());
     assert_eq!(std::fs::read(pre.join("ema.safetensors")).unwrap(), p1_bytes, "fine-tuning rewrote p_θ1");
     assert!(fine.join("actions.json").is_file());
     let mut other = FinetuneOptions { instructions: Instructions { encoder: "another".into(), ..instructions(8) }, ..fopts };
@@ -424,25 +416,10 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     }
 }
 
-/// The weights of a stage folder, by name.
-fn weights_of(dir: &Path) -> Vec<(String, Tensor)> {
-    let mut w = Tensor::read_safetensors(dir.join("model.safetensors")).unwrap();
-    w.sort_by(|a, b| a.0.cmp(&b.0));
-    w
-}
-
-/// The largest difference between two folders' weights of the same names.
-fn max_weight_difference(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> f64 {
-    assert_eq!(a.iter().map(|(n, _)| n).collect::<Vec<_>>(), b.iter().map(|(n, _)| n).collect::<Vec<_>>());
-    a.iter().zip(b).map(|((_, x), (_, y))| (x - y).abs().max().double_value(&[])).fold(0.0, f64::max)
-}
-
-/// Data-parallel pre-training (issue 19): N ranks, as threads summing
-/// exactly, take the steps that one process takes on the same global batch,
-/// up to float summation order; each step is logged once (rank 0 alone
-/// writes); a run resumes with another world size; a batch that does not
-/// split over the ranks is refused by every rank. In a process of its own,
-/// as the other tests here draw from torch's one generator.
+/// Data-parallel training (issue 19) of both diffusion stages: N ranks take
+/// the steps that one process takes on the same global batch
+/// ([`common::assert_ranks_take_the_steps_of_one_process`]). In a process of its
+/// own, as the other tests here draw from torch's one generator.
 #[test]
 fn data_parallel_ranks_take_the_steps_of_one_process() {
     common::run_child("data_parallel_child", &[]);
@@ -452,84 +429,55 @@ fn data_parallel_ranks_take_the_steps_of_one_process() {
 #[ignore = "a child process of data_parallel_ranks_take_the_steps_of_one_process"]
 fn data_parallel_child() {
     let mut c = small_diffusion_config();
-    c.pretrain.batch_size = 4;
-    c.pretrain.checkpoint_every = 2;
+    c.action_model.proprio = true;
+    for t in [&mut c.pretrain, &mut c.finetune] {
+        t.batch_size = 4;
+        t.checkpoint_every = 2;
+        // A constant rate: a schedule over the run's steps (tiny's cosine and
+        // warm-up) differs between a run of 2 steps resumed to 4 and a run of 4.
+        t.lr_schedule = vpdd_config::LrSchedule::Constant;
+        t.warmup_steps = 0;
+    }
     let tokens = tmp("dp-tokens");
     token_dataset(&tokens, &c, "vq1");
     tch::manual_seed(11);
     let cb = codebook(&c);
-    let train = |out: &Path, world: usize, steps: u64, resume: bool| -> Vec<anyhow::Result<()>> {
+    let pretrain_options = |out: &Path, steps: u64, resume: bool| {
         let mut config = c.clone();
         config.pretrain.steps = steps;
-        let opts = PretrainOptions {
-            tokens: vec![tokens.clone()],
-            out: out.into(),
-            config,
-            instructions: instructions(8),
-            resume,
-            progress: false,
-        };
-        if world == 1 {
-            return vec![pretrain_on(&opts, &cb, "vq1", Path::new("vq"))];
-        }
-        std::thread::scope(|s| {
-            let handles: Vec<_> = vpdd_dist::threads::thread_ranks(world)
-                .into_iter()
-                .map(|rank| {
-                    let (opts, cb) = (&opts, cb.copy());
-                    s.spawn(move || pretrain_on_ranks(opts, &cb, "vq1", Path::new("vq"), &rank))
-                })
-                .collect();
-            handles.into_iter().map(|h| h.join().unwrap()).collect()
-        })
+        PretrainOptions { tokens: vec![tokens.clone()], out: out.into(), config, instructions: instructions(8), resume, progress: false }
     };
-    let (one, two, four, resumed, init) = (tmp("dp-1"), tmp("dp-2"), tmp("dp-4"), tmp("dp-2then1"), tmp("dp-0"));
-    for (dir, world) in [(&one, 1), (&two, 2), (&four, 4)] {
-        assert!(train(dir, world, 4, false).iter().all(|r| r.is_ok()), "world {world}");
-        assert_eq!(steps_logged(dir), vec![1, 2, 3, 4], "world {world}: each step logged once");
-    }
-    // 2 ranks to step 2, then one process to step 4
-    assert!(train(&resumed, 2, 2, false).iter().all(|r| r.is_ok()));
-    assert!(train(&resumed, 1, 4, true).iter().all(|r| r.is_ok()));
-    assert!(train(&init, 1, 0, false)[0].is_ok());
-    let w1 = weights_of(&one);
-    let moved = w1.iter().zip(weights_of(&init)).map(|((_, a), (_, b))| (a - b).abs().sum(Kind::Double).double_value(&[])).sum::<f64>()
-        / w1.iter().map(|(_, a)| a.numel() as f64).sum::<f64>();
-    for (dir, what) in [(&two, "2 ranks"), (&four, "4 ranks"), (&resumed, "2 ranks, then resumed alone")] {
-        // Adam moves a weight whose gradient is float noise around zero (a
-        // key's bias: softmax ignores it) by up to lr a step whatever the
-        // noise's size, so a few such weights differ by a fraction of lr; the
-        // rest agree to float precision.
-        let (all, w) =
-            (|ws: &[(String, Tensor)]| Tensor::cat(&ws.iter().map(|(_, t)| t.reshape([-1])).collect::<Vec<_>>(), 0), weights_of(dir));
-        let diff = (all(&w1) - all(&w)).abs();
-        let (mean, worst) = (diff.mean(Kind::Float).double_value(&[]), max_weight_difference(&w1, &w));
-        let off = diff.gt(1e-6).sum(Kind::Int64).int64_value(&[]) as f64 / diff.numel() as f64;
-        assert!(
-            mean < moved * 1e-4 && off < 0.005 && worst < c.pretrain.lr / 4.0,
-            "{what}: weights {mean:e} on average from one process's, {off:.4} of them by over 1e-6, at most {worst:e}; training moved them {moved:e} on average"
-        );
-    }
-    // the same loss at every step (the ranks' mean is the global batch's mean)
-    let losses = |dir: &Path| -> Vec<f64> {
-        std::fs::read_to_string(dir.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"].as_f64().unwrap())
-            .collect()
-    };
-    for (a, b) in losses(&one).iter().zip(losses(&four)) {
-        assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "loss {a} alone, {b} over 4 ranks");
-    }
-    let three = tmp("dp-3");
-    for r in train(&three, 3, 4, false) {
-        let e = format!("{:#}", r.unwrap_err());
-        assert!(e.contains("does not split evenly over 3 ranks"), "{e}");
-    }
-    for d in [tokens, one, two, four, resumed, init] {
+    // A tensor is not shared between threads: each rank makes its own codebook from these values.
+    let (cb_values, cb_size) = (Vec::<f32>::try_from(cb.flatten(0, -1)).unwrap(), cb.size());
+    common::assert_ranks_take_the_steps_of_one_process(
+        &tmp("dp-pretrain"),
+        "model.safetensors",
+        c.pretrain.lr,
+        |out, world, steps, resume| {
+            let opts = pretrain_options(out, steps, resume);
+            common::on_ranks(world, |rank| {
+                let cb = Tensor::from_slice(&cb_values).view(cb_size.as_slice());
+                pretrain_on_ranks(&opts, &cb, "vq1", Path::new("vq"), rank)
+            })
+        },
+    );
+    // p_θ2 on a p_θ1 of 4 steps, with proprioception (its statistics are every rank's own)
+    let video_model = tmp("dp-video-model");
+    pretrain_on(&pretrain_options(&video_model, 4, false), &cb, "vq1", Path::new("vq")).unwrap();
+    common::assert_ranks_take_the_steps_of_one_process(
+        &tmp("dp-finetune"),
+        "model.safetensors",
+        c.finetune.lr,
+        |out, world, steps, resume| {
+            let mut config = c.clone();
+            config.finetune.steps = steps;
+            let opts = FinetuneOptions { resume, ..finetune_options(&tokens, &video_model, out, &config) };
+            common::on_ranks(world, |rank| finetune_in(&opts, rank, Device::Cpu))
+        },
+    );
+    for d in [tokens, video_model] {
         std::fs::remove_dir_all(d).unwrap();
     }
-    let _ = std::fs::remove_dir_all(three);
 }
 
 /// The stage run that [`a_killed_and_resumed_stage_equals_one_run_bit_for_bit`]
@@ -591,7 +539,7 @@ fn a_killed_and_resumed_stage_equals_one_run_bit_for_bit() {
         });
         common::run_child("killed_stage_child", &env("resumed"));
         common::assert_same_tensors(&straight, &killed, &["model.safetensors", "ema.safetensors", "optimizer.safetensors"], stage);
-        assert_eq!(steps_logged(&killed), (1..=RESUME_STEPS).collect::<Vec<_>>(), "{stage}: each step logged once");
+        assert_eq!(common::steps_logged(&killed), (1..=RESUME_STEPS).collect::<Vec<_>>(), "{stage}: each step logged once");
         common::assert_no_leftovers(&killed);
         eprintln!("{stage}: killed at step {at_kill} of {RESUME_STEPS}, resumed bit for bit");
     }
@@ -715,7 +663,7 @@ fn video_mtdt_learns_its_demos_and_resumes() {
     opts.resume = true;
     opts.config.finetune.steps = 90;
     train_mtdt(&opts).unwrap();
-    assert_eq!(steps_logged(&out), (1..=90).collect::<Vec<_>>(), "the resumed run continues at step 81");
+    assert_eq!(common::steps_logged(&out), (1..=90).collect::<Vec<_>>(), "the resumed run continues at step 81");
     let other = vpdd_models::testing::random_vqvae(&c, "vq2");
     let e = train_mtdt(&MtdtOptions { vqvae: &other, out: tmp("mtdt2"), resume: false, ..opts }).unwrap_err().to_string();
     assert!(e.contains("not by vq2"), "{e}");
@@ -898,7 +846,7 @@ fn soda_pretrains_as_a_stage_and_a_head_trains_on_its_z() {
     let state = vpdd_models::checkpoint::read_state(&head_dir).unwrap();
     assert_eq!((state.stage.as_str(), state.step), (HEAD_STAGE, 4));
     assert_eq!((&state.inputs["soda_inputs"], state.inputs["baseline"].as_str()), (&soda_inputs, Some("soda")));
-    assert_eq!(steps_logged(&head_dir), vec![1, 2, 3, 4]);
+    assert_eq!(common::steps_logged(&head_dir), vec![1, 2, 3, 4]);
     let other = tmp("soda-tokens-vq2");
     token_dataset(&other, &c, "vq2");
     let e = train_feature_head(&head(&other, &tmp("soda-head-bad"))).unwrap_err().to_string();

@@ -24,18 +24,22 @@ fn actionless_dataset(dir: &Path, episodes: u32) {
     square_episodes(dir, episodes, 0)
 }
 
-fn square_episodes(dir: &Path, episodes: u32, action_dims: u32) {
-    let spec = DatasetSpec {
+/// A test dataset of 16×16 frames of one task.
+fn spec_of(task: &str, action_dims: u32) -> DatasetSpec {
+    DatasetSpec {
         producer: "test".into(),
         frame_size: 16,
         camera: "none".into(),
         cameras: vec![],
-        tasks: vec!["square".into()],
+        tasks: vec![task.into()],
         action_dims,
         proprio_dims: 0,
         settings: serde_json::json!({}),
-    };
-    let mut w = EpisodeWriter::create_or_resume(dir, spec).unwrap();
+    }
+}
+
+fn square_episodes(dir: &Path, episodes: u32, action_dims: u32) {
+    let mut w = EpisodeWriter::create_or_resume(dir, spec_of("square", action_dims)).unwrap();
     for e in 0..episodes {
         let steps = 12;
         let mut frames = vec![30u8; (steps + 1) * 16 * 16 * 3];
@@ -360,16 +364,7 @@ fn every_damaged_vqvae_file_is_a_one_line_error_naming_it() {
 /// the other way, stacked below it; 7-dim RLBench actions (position, Euler
 /// angles in degrees, gripper) within `RLBENCH_BOUNDS`.
 fn two_view_dataset(dir: &Path, episodes: u32) {
-    let spec = DatasetSpec {
-        producer: "test".into(),
-        frame_size: 16,
-        camera: "front".into(),
-        cameras: vec!["front".into(), "side".into()],
-        tasks: vec!["square".into()],
-        action_dims: 7,
-        proprio_dims: 0,
-        settings: serde_json::json!({}),
-    };
+    let spec = DatasetSpec { camera: "front".into(), cameras: vec!["front".into(), "side".into()], ..spec_of("square", 7) };
     let mut w = EpisodeWriter::create_or_resume(dir, spec).unwrap();
     let view_bytes = 16 * 16 * 3;
     for e in 0..episodes as usize {
@@ -529,6 +524,74 @@ fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_r
         vpdd_models::gpt2::load_action_model(&fine, &c, c.video_model.width as i64, tch::Device::Cpu, true).unwrap();
     assert_eq!(saved.dims.len(), 7, "p_θ2 keeps the RLBench tokenizer");
     for d in [data, ckpt, tokenizer, tokens, pre, fine] {
+        std::fs::remove_dir_all(d).unwrap();
+    }
+}
+
+/// One episode whose frames are all one picture, so that every clip is
+/// alike; the picture is noise, so that no two places give the encoder the
+/// same input (codes tied between equal code vectors would flip on float
+/// rounding).
+fn still_dataset(dir: &Path) {
+    let mut w = EpisodeWriter::create_or_resume(dir, spec_of("still", 0)).unwrap();
+    let steps = 8;
+    let frame: Vec<u8> = (0..16 * 16 * 3u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8).collect();
+    w.push(Episode { task: "still".into(), frames: frame.repeat(steps + 1), ..Default::default() }).unwrap();
+    w.finish().unwrap();
+}
+
+/// Data-parallel VQ-VAE training (issue 19). Batch norm normalises by each
+/// rank's rows (PyTorch DDP's default), so on varied clips N ranks are not
+/// one process; on clips that are all alike every rank's rows are what one
+/// process's batch is, and then N ranks must take one process's steps: the
+/// gradients averaged, the codebook's EMA and restart pool taken over the
+/// whole batch, batch norm's running statistics averaged, rank 0 alone
+/// writing, a resume with another world size. On varied clips, 2 ranks
+/// train as one process does. In a process of its own (torch's generator).
+#[test]
+fn data_parallel_vqvae_ranks_take_the_steps_of_one_process() {
+    common::run_child("data_parallel_vqvae_child", &[]);
+}
+
+#[test]
+#[ignore = "a child process of data_parallel_vqvae_ranks_take_the_steps_of_one_process"]
+fn data_parallel_vqvae_child() {
+    use vpdd_train::vqvae::train_vqvae_in;
+    let options = |data: &Path, out: &Path, steps: u64, resume: bool, held_out: f64| VqVaeTrain {
+        datasets: vec![data.to_path_buf()],
+        out: out.to_path_buf(),
+        config: config(steps),
+        resume,
+        held_out,
+        eval_every: 20,
+        checkpoint_every: 2,
+        progress: false,
+    };
+    let still = tmp("dp-still");
+    still_dataset(&still);
+    let lr = config(1).vqvae.lr;
+    common::assert_ranks_take_the_steps_of_one_process(&tmp("dp-vqvae"), "vqvae.safetensors", lr, |out, world, steps, resume| {
+        let opts = options(&still, out, steps, resume, 0.0);
+        common::on_ranks(world, |rank| match train_vqvae_in(&opts, rank, tch::Device::Cpu) {
+            // 0 steps leaves the initial weights, and says that nothing was trained
+            Err(e) if steps == 0 && e.to_string().contains("already at step 0") => Ok(()),
+            r => r.map(|_| ()),
+        })
+    });
+    // varied clips: 2 ranks' loss falls as one process's does, and rank 0 alone evaluates
+    let data = tmp("dp-squares");
+    square_dataset(&data, 6);
+    let out = tmp("dp-squares-2");
+    let opts = options(&data, &out, 80, false, 0.2);
+    let ends = common::on_ranks(2, |rank| train_vqvae_in(&opts, rank, tch::Device::Cpu).unwrap());
+    assert!(ends[0].held_out_psnr.is_some() && ends[1].held_out_psnr.is_none(), "rank 0 alone evaluates");
+    assert_eq!(ends[0].loss, ends[1].loss, "the logged loss is the ranks' mean");
+    let m = read_metrics(&out);
+    assert_eq!(m.len(), 80, "each step logged once");
+    let mean = |r: std::ops::Range<usize>| r.clone().map(|i| m[i]["loss"].as_f64().unwrap()).sum::<f64>() / r.len() as f64;
+    let (early, late) = (mean(0..5), mean(75..80));
+    assert!(late < early / 3.0, "2 ranks: loss {early:.4} → {late:.4} did not fall enough");
+    for d in [still, data, out] {
         std::fs::remove_dir_all(d).unwrap();
     }
 }
