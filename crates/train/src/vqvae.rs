@@ -257,10 +257,11 @@ pub fn train_vqvae_in(opts: &VqVaeTrain, c: &dyn Collective, dev: tch::Device) -
 
 /// Batch norm's running means and variances in `vs`.
 fn batch_norm_statistics(vs: &nn::VarStore) -> Vec<Tensor> {
-    let mut named: Vec<(String, Tensor)> =
-        vs.variables().into_iter().filter(|(n, _)| n.ends_with("running_mean") || n.ends_with("running_var")).collect();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    named.into_iter().map(|(_, t)| t).collect()
+    vpdd_models::checkpoint::named_variables(vs)
+        .into_iter()
+        .filter(|(n, _)| n.ends_with("running_mean") || n.ends_with("running_var"))
+        .map(|(_, t)| t)
+        .collect()
 }
 
 /// Replaces each of `buffers` by its mean over the ranks of `c`.
