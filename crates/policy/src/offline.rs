@@ -40,6 +40,14 @@ pub struct OfflineTask {
     pub action_mae: Vec<f64>,
     /// The mean over the dimensions of `action_mae`.
     pub action_error: f64,
+    /// `action_error` over the probes in the first [`EARLY`] of their
+    /// episode (the reach from the start pose, which the scene alone
+    /// decides: the robot starts in the same pose in every episode) and over
+    /// the rest.
+    pub action_error_early: f64,
+    pub action_error_late: f64,
+    /// The probes in the first [`EARLY`] of their episode.
+    pub samples_early: usize,
     /// PSNR (dB) of the decoded predicted future clip against the real one.
     pub psnr_predicted: f64,
     /// PSNR of the history clip taken as the prediction.
@@ -58,6 +66,26 @@ pub struct OfflineTask {
     /// FVD of the history clips taken as the prediction.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fvd_copy_clip: Option<f64>,
+    /// Every probe's step and actions, for splitting the error by step or
+    /// by the scene (empty in the mean row).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub probes: Vec<ProbeAction>,
+}
+
+/// The part of an episode whose probes count as early.
+pub const EARLY: f64 = 0.15;
+
+/// One held-out step's executed action against the expert's.
+#[derive(Debug, Clone, Serialize)]
+pub struct ProbeAction {
+    /// The episode's index in the dataset and its seed (which fixes the scene).
+    pub episode: usize,
+    pub seed: u64,
+    pub step: usize,
+    /// `step` over the episode's length.
+    pub fraction: f64,
+    pub expert: Vec<f32>,
+    pub executed: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -142,6 +170,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
         let instruction = ds.meta.episodes[episodes[0]].instruction.clone();
         let probes = probes(ds, &episodes, samples);
         let mut acc = Sums::new(dims);
+        let mut probe_actions = Vec::new();
         let mut strip_rows = Vec::new();
         // every clip of the task, for FVD: real, predicted, copied history
         let mut clips: [Vec<u8>; 3] = Default::default();
@@ -174,7 +203,17 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
                 let last = h[(f - 1) * fb..].repeat(f);
                 let s = size as usize;
                 let scores = [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real), ssim(pred, real, s), ssim(h, real, s)];
-                acc.add(&d.action, &experts[i], scores);
+                let episode = chunk[i].episode;
+                let fraction = chunk[i].step as f64 / ds.meta.episodes[episode].length as f64;
+                acc.add(&d.action, &experts[i], fraction < EARLY, scores);
+                probe_actions.push(ProbeAction {
+                    episode,
+                    seed: ds.meta.episodes[episode].seed,
+                    step: chunk[i].step,
+                    fraction,
+                    expert: experts[i].clone(),
+                    executed: d.action.clone(),
+                });
                 if i3d.is_some() {
                     for (all, clip) in clips.iter_mut().zip([real, pred, h]) {
                         all.extend_from_slice(clip);
@@ -190,6 +229,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
         save_png(&upscale(&grid(&strip_rows, 4), 2), &out.join(&name))?;
         strips.push(name);
         let mut result = acc.result(task);
+        result.probes = probe_actions;
         if let Some(net) = &i3d {
             // each view of a multi-view frame is a video of its own
             let image = fb / views as usize;
@@ -228,18 +268,27 @@ const SCORES: usize = 6;
 struct Sums {
     n: usize,
     abs: Vec<f64>,
+    /// Probes early in their episode, and their error summed over the dimensions.
+    n_early: usize,
+    early: f64,
     scores: [f64; SCORES],
 }
 
 impl Sums {
     fn new(dims: usize) -> Self {
-        Self { n: 0, abs: vec![0.0; dims], scores: [0.0; SCORES] }
+        Self { n: 0, abs: vec![0.0; dims], n_early: 0, early: 0.0, scores: [0.0; SCORES] }
     }
 
-    fn add(&mut self, action: &[f32], expert: &[f32], scores: [f64; SCORES]) {
+    fn add(&mut self, action: &[f32], expert: &[f32], early: bool, scores: [f64; SCORES]) {
         self.n += 1;
+        let mut error = 0.0;
         for (s, (&a, &e)) in self.abs.iter_mut().zip(action.iter().zip(expert)) {
             *s += (a as f64 - e as f64).abs();
+            error += (a as f64 - e as f64).abs();
+        }
+        if early {
+            self.n_early += 1;
+            self.early += error;
         }
         for (s, p) in self.scores.iter_mut().zip(scores) {
             *s += p;
@@ -250,6 +299,8 @@ impl Sums {
     fn merge(&mut self, t: &OfflineTask) {
         let n = t.samples as f64;
         self.n += t.samples;
+        self.n_early += t.samples_early;
+        self.early += t.action_error_early * (t.samples_early * t.action_mae.len()) as f64;
         for (s, m) in self.abs.iter_mut().zip(&t.action_mae) {
             *s += m * n;
         }
@@ -262,10 +313,16 @@ impl Sums {
     fn result(&self, task: &str) -> OfflineTask {
         let n = self.n.max(1) as f64;
         let action_mae: Vec<f64> = self.abs.iter().map(|s| s / n).collect();
+        let dims = action_mae.len().max(1) as f64;
+        let total: f64 = self.abs.iter().sum();
+        let n_late = self.n - self.n_early;
         OfflineTask {
             task: task.to_string(),
             samples: self.n,
-            action_error: action_mae.iter().sum::<f64>() / action_mae.len().max(1) as f64,
+            action_error: action_mae.iter().sum::<f64>() / dims,
+            action_error_early: self.early / (self.n_early.max(1) as f64 * dims),
+            action_error_late: (total - self.early) / (n_late.max(1) as f64 * dims),
+            samples_early: self.n_early,
             action_mae,
             psnr_predicted: self.scores[0] / n,
             psnr_copy_clip: self.scores[1] / n,
@@ -275,6 +332,7 @@ impl Sums {
             ssim_copy_clip: self.scores[5] / n,
             fvd_predicted: None,
             fvd_copy_clip: None,
+            probes: Vec::new(),
         }
     }
 }
@@ -282,19 +340,21 @@ impl Sums {
 pub fn markdown(r: &OfflineReport) -> String {
     let fvd = r.mean.fvd_predicted.is_some();
     let mut s = String::from(
-        "| task | samples | action error (mean abs, x y z grip) | predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling | predicted SSIM | copy history SSIM |",
+        "| task | samples | action error (mean abs, x y z grip) | early / later in the episode | predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling | predicted SSIM | copy history SSIM |",
     );
     s += if fvd { " predicted FVD | copy history FVD |\n" } else { "\n" };
-    s += "|---|---:|---|---:|---:|---:|---:|---:|---:|";
+    s += "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|";
     s += if fvd { "---:|---:|\n" } else { "\n" };
     for t in r.tasks.iter().chain([&r.mean]) {
         let dims: Vec<String> = t.action_mae.iter().map(|v| format!("{v:.3}")).collect();
         s += &format!(
-            "| {} | {} | {:.3} ({}) | {:.2} dB | {:.2} dB | {:.2} dB | {:.2} dB | {:.3} | {:.3} |",
+            "| {} | {} | {:.3} ({}) | {:.3} / {:.3} | {:.2} dB | {:.2} dB | {:.2} dB | {:.2} dB | {:.3} | {:.3} |",
             t.task,
             t.samples,
             t.action_error,
             dims.join(" "),
+            t.action_error_early,
+            t.action_error_late,
             t.psnr_predicted,
             t.psnr_copy_clip,
             t.psnr_copy_last,
@@ -308,8 +368,10 @@ pub fn markdown(r: &OfflineReport) -> String {
         s += "\n";
     }
     s += &format!(
-        "\nFull reverse sampling from all-[MASK], {} steps. Strips (last frame of each clip): history | real future | predicted | VQ-VAE reconstruction.\n",
-        r.sample_steps
+        "\nFull reverse sampling from all-[MASK], {} steps. Early: the probes in the first {:.0} % of their episode, \
+         where the robot leaves the start pose that every episode shares, so that the scene alone decides the action. Strips (last frame of each clip): history | real future | predicted | VQ-VAE reconstruction.\n",
+        r.sample_steps,
+        EARLY * 100.0
     );
     if fvd {
         s += "FVD: Fréchet distance of I3D logits (eval.i3d), each task over its samples, the mean row over all of them; \
@@ -331,5 +393,34 @@ mod tests {
         let want: Vec<u8> = (0..2).flat_map(|c| (0..2).flat_map(move |v| (0..3).flat_map(move |t| tag(c, t, v)))).collect();
         assert_eq!(views_as_clips(&clips, 3, 2, 2), want);
         assert_eq!(views_as_clips(&clips, 6, 1, 2), clips, "one view: unchanged");
+    }
+
+    #[test]
+    fn early_and_late_errors_are_the_means_of_their_probes_in_a_task_and_over_tasks() {
+        let scores = [0.0; SCORES];
+        // task a: an early probe off by (0.4, 0.2), a late one by (0.1, 0.1)
+        let mut a = Sums::new(2);
+        a.add(&[0.4, -0.2], &[0.0, 0.0], true, scores);
+        a.add(&[1.0, 0.1], &[0.9, 0.0], false, scores);
+        let ra = a.result("a");
+        assert_eq!((ra.samples, ra.samples_early), (2, 1));
+        assert!((ra.action_error_early - 0.3).abs() < 1e-6, "{}", ra.action_error_early);
+        assert!((ra.action_error_late - 0.1).abs() < 1e-6, "{}", ra.action_error_late);
+        assert!((ra.action_error - 0.2).abs() < 1e-6, "the overall error is the mean of both");
+        // task b: two late probes off by 0.5 in every dimension
+        let mut b = Sums::new(2);
+        b.add(&[0.5, 0.5], &[0.0, 0.0], false, scores);
+        b.add(&[0.0, 0.0], &[0.5, -0.5], false, scores);
+        let rb = b.result("b");
+        assert_eq!(rb.samples_early, 0);
+        assert_eq!(rb.action_error_early, 0.0, "no early probe: 0, not NaN");
+        // the mean row over both tasks is the mean over all four probes
+        let mut all = Sums::new(2);
+        all.merge(&ra);
+        all.merge(&rb);
+        let m = all.result("mean");
+        assert_eq!((m.samples, m.samples_early), (4, 1));
+        assert!((m.action_error_early - 0.3).abs() < 1e-6, "{}", m.action_error_early);
+        assert!((m.action_error_late - (0.1 + 0.5 + 0.5) / 3.0).abs() < 1e-6, "{}", m.action_error_late);
     }
 }

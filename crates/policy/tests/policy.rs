@@ -174,6 +174,15 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
     let r = evaluate_offline(&policy, &ds, 3, 2, &dir.join("plain")).unwrap();
     let t = &r.tasks[0];
     assert_eq!(t.samples, 3);
+    // each probe's record: the demo's own expert action at its step, the seed that fixes its scene
+    let (ep, dims) = (ds.episode(0).unwrap(), ds.meta.spec.action_dims as usize);
+    assert_eq!(t.probes.len(), 3);
+    for p in &t.probes {
+        assert_eq!(p.expert, ep.actions[p.step * dims..(p.step + 1) * dims], "{p:?}");
+        assert_eq!((p.episode, p.seed, p.executed.len()), (0, ds.meta.episodes[0].seed, dims), "{p:?}");
+    }
+    assert_eq!(t.samples_early, t.probes.iter().filter(|p| p.fraction < vpdd_policy::offline::EARLY).count());
+    assert!(r.mean.probes.is_empty(), "the mean row holds no probes of its own");
     assert!(t.ssim_predicted > -1.0 && t.ssim_predicted < 1.0, "{t:?}");
     assert!(t.ssim_copy_clip > 0.0 && t.ssim_copy_clip <= 1.0, "consecutive frames of one scene are alike: {t:?}");
     assert!(t.fvd_predicted.is_none() && !markdown(&r).contains("FVD"));
