@@ -85,17 +85,16 @@ impl PretrainArgs {
     /// Pre-trains p_θ1, alone or, launched by `torchrun` (or with its
     /// variables set by hand), as one rank of a data-parallel world over NCCL.
     pub fn run(self) -> Result<()> {
-        let Some(launch) = vpdd_dist::launch::Launch::from_env()? else {
-            let (opts, vqvae) = self.options(None)?;
-            return timed("p_θ1", opts.config.pretrain.steps, &opts.out, || vpdd_train::pretrain::pretrain(&opts, &vqvae));
-        };
-        let nccl = vpdd_dist::nccl::Nccl::connect(&launch)?;
-        let (opts, vqvae) = self.options(Some(nccl.device))?;
-        let train = || vpdd_train::pretrain::pretrain_in(&opts, &vqvae, &nccl);
-        match launch.rank {
-            0 => timed("p_θ1", opts.config.pretrain.steps, &opts.out, train),
-            _ => train(),
-        }
+        let start = std::time::Instant::now();
+        let trained = alone_or_ranked(|nccl| {
+            let (opts, vqvae) = self.options(nccl.map(|n| n.device))?;
+            match nccl {
+                None => vpdd_train::pretrain::pretrain(&opts, &vqvae)?,
+                Some(c) => vpdd_train::pretrain::pretrain_in(&opts, &vqvae, c)?,
+            }
+            Ok((opts.config.pretrain.steps, opts.out))
+        })?;
+        report_trained("p_θ1", trained, start)
     }
 
     /// What a video model's pre-training on these datasets takes (p_θ1's, or
@@ -137,24 +136,47 @@ impl FinetuneArgs {
         let (out, resume, steps) = (self.stage.training.out, self.stage.training.resume, config.finetune.steps);
         let (tokens, video_model) = (self.tokens, self.pretrained);
         let opts = vpdd_train::finetune::FinetuneOptions { tokens, video_model, out, config, instructions, resume, progress: true };
-        let Some(launch) = vpdd_dist::launch::Launch::from_env()? else {
-            return timed("p_θ2", steps, &opts.out, || vpdd_train::finetune::finetune(&opts));
-        };
-        let nccl = vpdd_dist::nccl::Nccl::connect(&launch)?;
-        let train = || vpdd_train::finetune::finetune_in(&opts, &nccl, nccl.device);
-        match launch.rank {
-            0 => timed("p_θ2", steps, &opts.out, train),
-            _ => train(),
+        let start = std::time::Instant::now();
+        let trained = alone_or_ranked(|nccl| {
+            match nccl {
+                None => vpdd_train::finetune::finetune(&opts)?,
+                Some(c) => vpdd_train::finetune::finetune_in(&opts, c, c.device)?,
+            }
+            Ok((steps, opts.out.clone()))
+        })?;
+        report_trained("p_θ2", trained, start)
+    }
+}
+
+/// Runs a training stage alone or, launched by `torchrun` (or with its
+/// variables set by hand), as one rank of a data-parallel world over NCCL:
+/// `train` gets the world (None alone). What rank 0, or the lone process,
+/// returns comes back; the other ranks get None, as they report nothing.
+pub(crate) fn alone_or_ranked<T>(train: impl FnOnce(Option<&vpdd_dist::nccl::Nccl>) -> Result<T>) -> Result<Option<T>> {
+    match vpdd_dist::launch::Launch::from_env()? {
+        None => train(None).map(Some),
+        Some(launch) => {
+            let nccl = vpdd_dist::nccl::Nccl::connect(&launch)?;
+            let trained = train(Some(&nccl))?;
+            Ok((launch.rank == 0).then_some(trained))
         }
     }
+}
+
+/// Says how long a stage trained `network` (to the step and into the folder
+/// `trained` holds; nothing on a rank other than 0).
+fn report_trained(network: &str, trained: Option<(u64, PathBuf)>, start: std::time::Instant) -> Result<()> {
+    if let Some((steps, out)) = trained {
+        println!("{network} trained to step {steps} in {:.0} s → {}", start.elapsed().as_secs_f64(), out.display());
+    }
+    Ok(())
 }
 
 /// Runs a training stage and says how long it took and where its weights are.
 pub(crate) fn timed(network: &str, steps: u64, out: &Path, train: impl FnOnce() -> Result<()>) -> Result<()> {
     let start = std::time::Instant::now();
     train()?;
-    println!("{network} trained to step {steps} in {:.0} s → {}", start.elapsed().as_secs_f64(), out.display());
-    Ok(())
+    report_trained(network, Some((steps, out.to_path_buf())), start)
 }
 
 /// `--execute`: planned actions executed per decision, at most the horizon.

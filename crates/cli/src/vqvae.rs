@@ -41,19 +41,12 @@ impl TrainArgs {
             progress: true,
         };
         let start = std::time::Instant::now();
-        // Launched by torchrun (or with its variables set by hand): one rank of
-        // a data-parallel world over NCCL; rank 0 reports.
-        let m = match vpdd_dist::launch::Launch::from_env()? {
-            None => train_vqvae(&opts)?,
-            Some(launch) => {
-                let nccl = vpdd_dist::nccl::Nccl::connect(&launch)?;
-                let m = train_vqvae_in(&opts, &nccl, nccl.device)?;
-                if launch.rank != 0 {
-                    return Ok(());
-                }
-                m
-            }
-        };
+        let trained = crate::stages::alone_or_ranked(|nccl| match nccl {
+            None => train_vqvae(&opts),
+            Some(c) => train_vqvae_in(&opts, c, c.device),
+        })?;
+        // Rank 0 reports for a data-parallel world.
+        let Some(m) = trained else { return Ok(()) };
         println!(
             "step {}: loss {:.4}, train PSNR {:.2} dB, held-out PSNR {}, held-out codes used {}, {:.0} s",
             m.step,
