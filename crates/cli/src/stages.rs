@@ -403,6 +403,10 @@ pub struct OfflineEvalArgs {
     /// An episode dataset of held-out demos (e.g. `vpdd collect metaworld --seed 1000`).
     #[arg(long)]
     data: PathBuf,
+    /// The demos the policy was fine-tuned on: the scene-blind reference (at
+    /// each step the median of their actions) is scored beside the policy.
+    #[arg(long)]
+    demos: Option<PathBuf>,
     /// Held-out steps per task.
     #[arg(long, default_value_t = 32)]
     samples: usize,
@@ -420,7 +424,11 @@ impl OfflineEvalArgs {
         texts.sort();
         texts.dedup();
         let policy = self.policy.load(&texts)?;
-        let report = vpdd_policy::offline::evaluate_offline(&policy, &ds, self.samples, self.batch, &self.out)?;
+        let blind = match &self.demos {
+            Some(d) => Some(vpdd_policy::offline::SceneBlind::of_demos(&EpisodeDataset::open(d)?, policy.config.finetune.demos_per_task)?),
+            None => None,
+        };
+        let report = vpdd_policy::offline::evaluate_offline(&policy, &ds, self.samples, self.batch, blind.as_ref(), &self.out)?;
         print!("{}", vpdd_policy::offline::markdown(&report));
         println!("wrote {}/offline.json, offline.md and {} strips", self.out.display(), report.strips.len());
         Ok(())

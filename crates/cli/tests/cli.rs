@@ -129,6 +129,7 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("| button-press-v3 |") && report.contains("curves.png") && report.contains(".gif"), "{report}");
     assert!(report.contains("copy history clip") && report.contains("offline-button-press-v3.png"), "{report}");
+    assert!(report.contains("scene-blind reference, early / later"), "the offline diagnostic scores the scene-blind reference: {report}");
     // Every episode records where its object and goal started; `eval placements` reads them back
     // (no simulator needed) and names a file that is not an evaluation report.
     let eval: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("eval/eval.json")).unwrap()).unwrap();

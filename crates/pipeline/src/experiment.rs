@@ -277,6 +277,8 @@ struct CellShared<'a> {
     vqvae: &'a TrainedVqVae,
     vqvae_dir: &'a Path,
     heldout: &'a Path,
+    /// The labelled demos (each cell fine-tunes on the first n per task).
+    demos: &'a Path,
     instructions: &'a vpdd_text::Instructions,
     encoder: &'a TextEncoder,
 }
@@ -312,7 +314,7 @@ fn run_cell(
     let finetune = dir.join("finetune");
     let inputs = stages::finetune(&mut cs, "finetune", c, &pretrained, robot_tokens, shared.instructions, &finetune, progress)?;
     let w = Weights { vqvae: shared.vqvae_dir, pretrain: &pretrained, finetune: &finetune, inputs: &inputs };
-    stages::offline(&mut cs, c, &w, shared.heldout, shared.instructions, &dir.join("offline"))?;
+    stages::offline(&mut cs, c, &w, (shared.heldout, shared.demos), shared.instructions, &dir.join("offline"))?;
     let eval = stages::eval(&mut cs, "eval", c, &w, shared.instructions, shared.encoder, parallel, &dir.join("eval"), progress)?;
     let offline = crate::stages::read_json(&dir.join("offline").join("offline.json"));
     let mean = |k: &str| offline.as_ref().and_then(|o| o["mean"][k].as_f64());
@@ -463,7 +465,14 @@ pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, op
         shared_cpu_minutes: shared_cpu,
     };
     let parallel = opts.parallel.unwrap_or(base.eval.processes as usize);
-    let shared = CellShared { vqvae: &vqvae, vqvae_dir: &at.vqvae, heldout: &at.heldout, instructions: &instructions, encoder: &encoder };
+    let shared = CellShared {
+        vqvae: &vqvae,
+        vqvae_dir: &at.vqvae,
+        heldout: &at.heldout,
+        demos: &at.demos,
+        instructions: &instructions,
+        encoder: &encoder,
+    };
     for &n in &spec.demos {
         for &variant in &spec.variants {
             let c = cell_config(&base, spec, variant, n);

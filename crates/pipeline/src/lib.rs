@@ -125,7 +125,7 @@ pub fn run(opts: &RunOptions) -> Result<()> {
     let robot_tokens = [at.tokens.clone()];
     let fine_inputs = stages::finetune(&mut st, "finetune", c, &at.pretrain, &robot_tokens, &instructions, &at.finetune, opts.progress)?;
     let weights = Weights { vqvae: &at.vqvae, pretrain: &at.pretrain, finetune: &at.finetune, inputs: &fine_inputs };
-    stages::offline(&mut st, c, &weights, &at.heldout, &instructions, &at.offline)?;
+    stages::offline(&mut st, c, &weights, (&at.heldout, &at.demos), &instructions, &at.offline)?;
     let parallel = opts.parallel.unwrap_or(c.eval.processes as usize);
     stages::eval(&mut st, "eval", c, &weights, &instructions, &encoder, parallel, &at.eval, opts.progress)?;
 

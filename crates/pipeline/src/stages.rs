@@ -310,11 +310,21 @@ impl Weights<'_> {
     }
 }
 
-/// The offline diagnostic on the held-out demos in `heldout`, into `out`.
-pub(crate) fn offline(stages: &mut Stages, c: &Config, w: &Weights, heldout: &Path, instructions: &Instructions, out: &Path) -> Result<()> {
+/// The offline diagnostic on the held-out demos in `heldout`, into `out`,
+/// with the scene-blind reference of the training demos in `demos`.
+pub(crate) fn offline(
+    stages: &mut Stages,
+    c: &Config,
+    w: &Weights,
+    (heldout, demos): (&Path, &Path),
+    instructions: &Instructions,
+    out: &Path,
+) -> Result<()> {
     let heldout_demos = EpisodeDataset::open(heldout)?;
+    let training_demos = EpisodeDataset::open(demos)?;
     let mut inputs = w.identity(c);
     inputs["heldout"] = serde_json::to_value(&heldout_demos.meta)?;
+    inputs["blind_reference"] = serde_json::json!({ "demos": training_demos.meta, "per_task": c.finetune.demos_per_task });
     inputs["samples"] = OFFLINE_SAMPLES.into();
     // 2: SSIM beside PSNR; diagnostics recorded before it are made again.
     inputs["metrics"] = 2.into();
@@ -331,12 +341,17 @@ pub(crate) fn offline(stages: &mut Stages, c: &Config, w: &Weights, heldout: &Pa
         // after writing the new results never leaves them under the old inputs.
         let _ = std::fs::remove_file(&inputs_path);
         let policy = w.load(c, instructions.clone())?;
-        let r = vpdd_policy::offline::evaluate_offline(&policy, &heldout_demos, OFFLINE_SAMPLES, 16, out)?;
+        let blind = vpdd_policy::offline::SceneBlind::of_demos(&training_demos, c.finetune.demos_per_task)?;
+        let r = vpdd_policy::offline::evaluate_offline(&policy, &heldout_demos, OFFLINE_SAMPLES, 16, Some(&blind), out)?;
         vpdd_data::atomic::write(&inputs_path, serde_json::to_string_pretty(&inputs)?.as_bytes())?;
         print!("{}", vpdd_policy::offline::markdown(&r));
         Ok(format!(
-            "action error {:.3}; future PSNR {:.2} dB vs {:.2} dB copying the history",
-            r.mean.action_error, r.mean.psnr_predicted, r.mean.psnr_copy_clip
+            "action error {:.3} (early {:.3} vs {:.3} scene-blind); future PSNR {:.2} dB vs {:.2} dB copying the history",
+            r.mean.action_error,
+            r.mean.action_error_early,
+            r.mean.blind_error_early.unwrap_or(f64::NAN),
+            r.mean.psnr_predicted,
+            r.mean.psnr_copy_clip
         ))
     })
 }

@@ -15,8 +15,9 @@
 //! tokens are unmasked at small k); these can.
 
 use crate::policy::Policy;
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::path::Path;
 use tch::Tensor;
 use vpdd_data::clips::{psnr, ssim};
@@ -48,6 +49,12 @@ pub struct OfflineTask {
     pub action_error_late: f64,
     /// The probes in the first [`EARLY`] of their episode.
     pub samples_early: usize,
+    /// The [`SceneBlind`] reference's error on the same probes, early and
+    /// later (when the training demos were given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub blind_error_early: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub blind_error_late: Option<f64>,
     /// PSNR (dB) of the decoded predicted future clip against the real one.
     pub psnr_predicted: f64,
     /// PSNR of the history clip taken as the prediction.
@@ -74,6 +81,64 @@ pub struct OfflineTask {
 
 /// The part of an episode whose probes count as early.
 pub const EARLY: f64 = 0.15;
+
+/// The scene-blind reference of the action error: at each step, the median
+/// (per dimension) of the training demos' actions at that step of an episode
+/// of the same task. It knows how far into the episode a step is and never
+/// where the objects are, so a policy whose error is not below its error has
+/// not learnt to read the scene (the way copying the history clip is the
+/// reference of the imagined future).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneBlind {
+    /// Per task, per step, the median action.
+    per_task: BTreeMap<String, Vec<Vec<f32>>>,
+}
+
+impl SceneBlind {
+    /// From the demos of `ds`, the first `demos_per_task` of each task (all when None), as fine-tuning picks them.
+    pub fn of_demos(ds: &EpisodeDataset, demos_per_task: Option<u32>) -> Result<Self> {
+        let dims = ds.meta.spec.action_dims as usize;
+        ensure!(dims > 0, "{}: the scene-blind reference needs demos with actions", ds.dir.display());
+        let mut by_task: BTreeMap<String, Vec<Vec<f32>>> = BTreeMap::new();
+        for (i, e) in ds.meta.episodes.iter().enumerate() {
+            let demos = by_task.entry(e.task.clone()).or_default();
+            if demos_per_task.is_none_or(|n| demos.len() < n as usize) {
+                demos.push(ds.actions(i)?);
+            }
+        }
+        let per_task = by_task
+            .into_iter()
+            .map(|(task, demos)| {
+                let longest = demos.iter().map(|a| a.len() / dims).max().unwrap_or(0);
+                let steps = (0..longest)
+                    .map(|t| {
+                        (0..dims).map(|d| median(demos.iter().filter(|a| a.len() / dims > t).map(|a| a[t * dims + d]).collect())).collect()
+                    })
+                    .collect();
+                (task, steps)
+            })
+            .collect();
+        Ok(Self { per_task })
+    }
+
+    /// The reference's action at `step` of an episode of `task`: beyond the
+    /// longest demo, its last step's; None for a task without demos.
+    pub fn action(&self, task: &str, step: usize) -> Option<&[f32]> {
+        let steps = self.per_task.get(task)?;
+        steps.get(step.min(steps.len().checked_sub(1)?)).map(Vec::as_slice)
+    }
+}
+
+/// The median of `values` (the mean of the middle two for an even count).
+fn median(mut values: Vec<f32>) -> f32 {
+    values.sort_by(f32::total_cmp);
+    let n = values.len();
+    match n {
+        0 => 0.0,
+        _ if n % 2 == 1 => values[n / 2],
+        _ => 0.5 * (values[n / 2 - 1] + values[n / 2]),
+    }
+}
 
 /// One held-out step's executed action against the expert's.
 #[derive(Debug, Clone, Serialize)]
@@ -145,7 +210,16 @@ fn fvd_of(f: &TaskFeatures) -> Result<(f64, f64)> {
 /// the policy was not trained on), in batches of `batch`; writes a strip per
 /// task to `out` (4 rows: history's last frame | real future | predicted |
 /// reconstruction, the last frame of each clip).
-pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, batch: usize, out: &Path) -> Result<OfflineReport> {
+/// With `blind`, the [`SceneBlind`] reference of the policy's training demos
+/// is scored on the same probes.
+pub fn evaluate_offline(
+    policy: &Policy,
+    ds: &EpisodeDataset,
+    samples: usize,
+    batch: usize,
+    blind: Option<&SceneBlind>,
+    out: &Path,
+) -> Result<OfflineReport> {
     ensure!(samples >= 1 && batch >= 1, "samples and batch must be at least 1");
     let c = &policy.config;
     ds.require_frames(&c.data)?;
@@ -205,7 +279,13 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, samples: usize, ba
                 let scores = [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real), ssim(pred, real, s), ssim(h, real, s)];
                 let episode = chunk[i].episode;
                 let fraction = chunk[i].step as f64 / ds.meta.episodes[episode].length as f64;
-                acc.add(&d.action, &experts[i], fraction < EARLY, scores);
+                let reference = match blind {
+                    Some(b) => Some(b.action(task, chunk[i].step).with_context(|| {
+                        format!("the scene-blind reference has no demos of {task}; give the demos the policy was trained on")
+                    })?),
+                    None => None,
+                };
+                acc.add(&d.action, &experts[i], fraction < EARLY, reference, scores);
                 probe_actions.push(ProbeAction {
                     episode,
                     seed: ds.meta.episodes[episode].seed,
@@ -271,15 +351,18 @@ struct Sums {
     /// Probes early in their episode, and their error summed over the dimensions.
     n_early: usize,
     early: f64,
+    /// The scene-blind reference's error summed over the dimensions, early
+    /// and later, when it is scored.
+    blind: Option<[f64; 2]>,
     scores: [f64; SCORES],
 }
 
 impl Sums {
     fn new(dims: usize) -> Self {
-        Self { n: 0, abs: vec![0.0; dims], n_early: 0, early: 0.0, scores: [0.0; SCORES] }
+        Self { n: 0, abs: vec![0.0; dims], n_early: 0, early: 0.0, blind: None, scores: [0.0; SCORES] }
     }
 
-    fn add(&mut self, action: &[f32], expert: &[f32], early: bool, scores: [f64; SCORES]) {
+    fn add(&mut self, action: &[f32], expert: &[f32], early: bool, blind: Option<&[f32]>, scores: [f64; SCORES]) {
         self.n += 1;
         let mut error = 0.0;
         for (s, (&a, &e)) in self.abs.iter_mut().zip(action.iter().zip(expert)) {
@@ -289,6 +372,10 @@ impl Sums {
         if early {
             self.n_early += 1;
             self.early += error;
+        }
+        if let Some(b) = blind {
+            let sums = self.blind.get_or_insert([0.0; 2]);
+            sums[usize::from(!early)] += b.iter().zip(expert).map(|(&b, &e)| (b as f64 - e as f64).abs()).sum::<f64>();
         }
         for (s, p) in self.scores.iter_mut().zip(scores) {
             *s += p;
@@ -300,7 +387,13 @@ impl Sums {
         let n = t.samples as f64;
         self.n += t.samples;
         self.n_early += t.samples_early;
-        self.early += t.action_error_early * (t.samples_early * t.action_mae.len()) as f64;
+        let dims = t.action_mae.len() as f64;
+        self.early += t.action_error_early * t.samples_early as f64 * dims;
+        if let (Some(e), Some(l)) = (t.blind_error_early, t.blind_error_late) {
+            let sums = self.blind.get_or_insert([0.0; 2]);
+            sums[0] += e * t.samples_early as f64 * dims;
+            sums[1] += l * (t.samples - t.samples_early) as f64 * dims;
+        }
         for (s, m) in self.abs.iter_mut().zip(&t.action_mae) {
             *s += m * n;
         }
@@ -323,6 +416,8 @@ impl Sums {
             action_error_early: self.early / (self.n_early.max(1) as f64 * dims),
             action_error_late: (total - self.early) / (n_late.max(1) as f64 * dims),
             samples_early: self.n_early,
+            blind_error_early: self.blind.map(|b| b[0] / (self.n_early.max(1) as f64 * dims)),
+            blind_error_late: self.blind.map(|b| b[1] / (n_late.max(1) as f64 * dims)),
             action_mae,
             psnr_predicted: self.scores[0] / n,
             psnr_copy_clip: self.scores[1] / n,
@@ -339,28 +434,32 @@ impl Sums {
 
 pub fn markdown(r: &OfflineReport) -> String {
     let fvd = r.mean.fvd_predicted.is_some();
-    let mut s = String::from(
-        "| task | samples | action error (mean abs, x y z grip) | early / later in the episode | predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling | predicted SSIM | copy history SSIM |",
-    );
+    let blind = r.mean.blind_error_early.is_some();
+    let mut s = String::from("| task | samples | action error (mean abs, x y z grip) | early / later in the episode |");
+    s += if blind { " scene-blind reference, early / later |" } else { "" };
+    s += " predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling | predicted SSIM | copy history SSIM |";
     s += if fvd { " predicted FVD | copy history FVD |\n" } else { "\n" };
-    s += "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|";
+    s += "|---|---:|---|---:|";
+    s += if blind { "---:|" } else { "" };
+    s += "---:|---:|---:|---:|---:|---:|";
     s += if fvd { "---:|---:|\n" } else { "\n" };
     for t in r.tasks.iter().chain([&r.mean]) {
         let dims: Vec<String> = t.action_mae.iter().map(|v| format!("{v:.3}")).collect();
         s += &format!(
-            "| {} | {} | {:.3} ({}) | {:.3} / {:.3} | {:.2} dB | {:.2} dB | {:.2} dB | {:.2} dB | {:.3} | {:.3} |",
+            "| {} | {} | {:.3} ({}) | {:.3} / {:.3} |",
             t.task,
             t.samples,
             t.action_error,
             dims.join(" "),
             t.action_error_early,
-            t.action_error_late,
-            t.psnr_predicted,
-            t.psnr_copy_clip,
-            t.psnr_copy_last,
-            t.psnr_reconstruction,
-            t.ssim_predicted,
-            t.ssim_copy_clip
+            t.action_error_late
+        );
+        if let (Some(e), Some(l)) = (t.blind_error_early, t.blind_error_late) {
+            s += &format!(" {e:.3} / {l:.3} |");
+        }
+        s += &format!(
+            " {:.2} dB | {:.2} dB | {:.2} dB | {:.2} dB | {:.3} | {:.3} |",
+            t.psnr_predicted, t.psnr_copy_clip, t.psnr_copy_last, t.psnr_reconstruction, t.ssim_predicted, t.ssim_copy_clip
         );
         if let (Some(p), Some(h)) = (t.fvd_predicted, t.fvd_copy_clip) {
             s += &format!(" {p:.1} | {h:.1} |");
@@ -373,6 +472,10 @@ pub fn markdown(r: &OfflineReport) -> String {
         r.sample_steps,
         EARLY * 100.0
     );
+    if blind {
+        s += "The scene-blind reference acts, at each step, the median of the training demos' actions at that step of their \
+              episodes: it never sees the scene, so a policy not below it does not read where the objects are.\n";
+    }
     if fvd {
         s += "FVD: Fréchet distance of I3D logits (eval.i3d), each task over its samples, the mean row over all of them; \
               with fewer samples than the logits' 400 dimensions the covariances are rank-deficient, so compare rows of one \
@@ -400,8 +503,8 @@ mod tests {
         let scores = [0.0; SCORES];
         // task a: an early probe off by (0.4, 0.2), a late one by (0.1, 0.1)
         let mut a = Sums::new(2);
-        a.add(&[0.4, -0.2], &[0.0, 0.0], true, scores);
-        a.add(&[1.0, 0.1], &[0.9, 0.0], false, scores);
+        a.add(&[0.4, -0.2], &[0.0, 0.0], true, None, scores);
+        a.add(&[1.0, 0.1], &[0.9, 0.0], false, None, scores);
         let ra = a.result("a");
         assert_eq!((ra.samples, ra.samples_early), (2, 1));
         assert!((ra.action_error_early - 0.3).abs() < 1e-6, "{}", ra.action_error_early);
@@ -409,8 +512,8 @@ mod tests {
         assert!((ra.action_error - 0.2).abs() < 1e-6, "the overall error is the mean of both");
         // task b: two late probes off by 0.5 in every dimension
         let mut b = Sums::new(2);
-        b.add(&[0.5, 0.5], &[0.0, 0.0], false, scores);
-        b.add(&[0.0, 0.0], &[0.5, -0.5], false, scores);
+        b.add(&[0.5, 0.5], &[0.0, 0.0], false, None, scores);
+        b.add(&[0.0, 0.0], &[0.5, -0.5], false, None, scores);
         let rb = b.result("b");
         assert_eq!(rb.samples_early, 0);
         assert_eq!(rb.action_error_early, 0.0, "no early probe: 0, not NaN");
@@ -422,5 +525,92 @@ mod tests {
         assert_eq!((m.samples, m.samples_early), (4, 1));
         assert!((m.action_error_early - 0.3).abs() < 1e-6, "{}", m.action_error_early);
         assert!((m.action_error_late - (0.1 + 0.5 + 0.5) / 3.0).abs() < 1e-6, "{}", m.action_error_late);
+        assert!(m.blind_error_early.is_none() && !markdown_has_blind(&m));
+    }
+
+    fn markdown_has_blind(t: &OfflineTask) -> bool {
+        let r = OfflineReport { tasks: vec![t.clone()], mean: t.clone(), sample_steps: 1, strips: vec![] };
+        markdown(&r).contains("scene-blind")
+    }
+
+    #[test]
+    fn the_scene_blind_reference_is_scored_beside_the_policy_and_merged_over_tasks() {
+        let scores = [0.0; SCORES];
+        let mut a = Sums::new(2);
+        // early: the reference off by (0.5, 0.5); later by (0.2, 0.0), twice
+        a.add(&[0.0, 0.0], &[0.0, 0.0], true, Some(&[0.5, -0.5]), scores);
+        a.add(&[0.0, 0.0], &[0.0, 0.0], false, Some(&[0.2, 0.0]), scores);
+        a.add(&[0.0, 0.0], &[1.0, 1.0], false, Some(&[0.8, 1.0]), scores);
+        let ra = a.result("a");
+        assert!((ra.blind_error_early.unwrap() - 0.5).abs() < 1e-6, "{ra:?}");
+        assert!((ra.blind_error_late.unwrap() - 0.1).abs() < 1e-6, "{ra:?}");
+        assert!(markdown_has_blind(&ra));
+        let mut b = Sums::new(2);
+        b.add(&[0.0, 0.0], &[0.0, 0.0], false, Some(&[0.4, 0.4]), scores);
+        let mut all = Sums::new(2);
+        all.merge(&ra);
+        all.merge(&b.result("b"));
+        let m = all.result("mean");
+        assert!((m.blind_error_early.unwrap() - 0.5).abs() < 1e-6, "{m:?}");
+        assert!((m.blind_error_late.unwrap() - (0.1 + 0.1 + 0.4) / 3.0).abs() < 1e-6, "{m:?}");
+    }
+
+    /// A dataset of 1-dimensional demos: (task, actions) each, 2×2-px frames.
+    fn demos(dir: &Path, episodes: &[(&str, &[f32])]) -> EpisodeDataset {
+        use vpdd_data::episodes::{DatasetSpec, Episode, EpisodeWriter};
+        let spec = DatasetSpec {
+            producer: "test".into(),
+            frame_size: 2,
+            camera: "corner2".into(),
+            cameras: vec![],
+            tasks: vec!["a".into(), "b".into()],
+            action_dims: 1,
+            proprio_dims: 0,
+            settings: serde_json::json!({}),
+        };
+        let mut w = EpisodeWriter::create_or_resume(dir, spec).unwrap();
+        for (slot, (task, actions)) in episodes.iter().enumerate() {
+            let frames = vec![0u8; (actions.len() + 1) * 2 * 2 * 3];
+            let e = Episode {
+                task: task.to_string(),
+                slot: slot as u32,
+                success: true,
+                frames,
+                actions: actions.to_vec(),
+                ..Default::default()
+            };
+            w.push(e).unwrap();
+        }
+        w.finish().unwrap();
+        EpisodeDataset::open(dir).unwrap()
+    }
+
+    #[test]
+    fn the_scene_blind_reference_is_each_steps_median_over_the_demos_that_reach_it() {
+        let dir = std::env::temp_dir().join(format!("vpdd-blind-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let ds = demos(&dir, &[("a", &[1.0, 1.0, 0.5]), ("a", &[-1.0, 0.0]), ("b", &[0.25]), ("a", &[0.0, 0.6, -0.5, 0.2])]);
+        let all = SceneBlind::of_demos(&ds, None).unwrap();
+        // step 0: median of 1, -1, 0; step 1 of 1, 0, 0.6; step 2 of the two demos that reach it; step 3 of one
+        assert_eq!(all.action("a", 0), Some(&[0.0][..]));
+        assert_eq!(all.action("a", 1), Some(&[0.6][..]));
+        assert_eq!(all.action("a", 2), Some(&[0.0][..]));
+        assert_eq!(all.action("a", 3), Some(&[0.2][..]));
+        assert_eq!(all.action("a", 99), Some(&[0.2][..]), "beyond the longest demo: its last step");
+        assert_eq!(all.action("b", 5), Some(&[0.25][..]));
+        assert_eq!(all.action("c", 0), None);
+        // the first 2 demos of each task, as fine-tuning picks them
+        let two = SceneBlind::of_demos(&ds, Some(2)).unwrap();
+        assert_eq!(two.action("a", 0), Some(&[0.0][..]), "median of 1 and -1");
+        assert_eq!(two.action("a", 1), Some(&[0.5][..]));
+        assert_eq!(two.action("a", 7), Some(&[0.5][..]), "the longer of the two has 3 steps");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn median_takes_the_middle_value_or_the_mean_of_the_middle_two() {
+        assert_eq!(median(vec![3.0, -1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![1.0, 0.0, -1.0, 1.0]), 0.5);
+        assert_eq!(median(vec![-1.0]), -1.0);
     }
 }

@@ -125,8 +125,15 @@ pub fn run_unseen_tasks(spec: &UnseenTasksSpec, base: &Config, opts: &Experiment
     let human = if spec.human { vec![p("human-tokens")] } else { vec![] };
     let without = [vec![p("actionless-seen-tokens")], human.clone()].concat();
     let with_all = [vec![p("actionless-seen-tokens"), p("actionless-unseen-tokens")], human].concat();
-    let shared =
-        CellShared { vqvae: &vqvae, vqvae_dir: &p("vqvae"), heldout: &p("heldout"), instructions: &instructions, encoder: &encoder };
+    let (vqvae_dir, heldout, demos) = (p("vqvae"), p("heldout"), p("demos"));
+    let shared = CellShared {
+        vqvae: &vqvae,
+        vqvae_dir: &vqvae_dir,
+        heldout: &heldout,
+        demos: &demos,
+        instructions: &instructions,
+        encoder: &encoder,
+    };
     let parallel = opts.parallel.unwrap_or(base.eval.processes as usize);
     let mut r = UnseenResults {
         spec: spec.clone(),
