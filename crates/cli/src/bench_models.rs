@@ -148,6 +148,7 @@ fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64,
             let s = config.data.frame_size as i64;
             Tensor::rand([batch, 3, config.data.views() as i64 * s, s], (Kind::Float, dev))
         }),
+        proprio_kept: None,
     };
     let k: Vec<usize> = (0..batch as usize).map(|i| 1 + (i * 37) % d.timesteps()).collect();
     let timed = |vs: &nn::VarStore, loss: &dyn Fn() -> Tensor| -> Result<f64> {

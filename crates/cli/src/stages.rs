@@ -413,6 +413,10 @@ pub struct OfflineEvalArgs {
     /// Steps decided in one batch.
     #[arg(long, default_value_t = 16)]
     batch: usize,
+    /// Give the policy each probe's last frame repeated as its history clip:
+    /// the scene without the motion so far (how much the actions copy it).
+    #[arg(long)]
+    still_history: bool,
     #[arg(long)]
     out: PathBuf,
 }
@@ -428,7 +432,12 @@ impl OfflineEvalArgs {
             Some(d) => Some(vpdd_policy::offline::SceneBlind::of_demos(&EpisodeDataset::open(d)?, policy.config.finetune.demos_per_task)?),
             None => None,
         };
-        let report = vpdd_policy::offline::evaluate_offline(&policy, &ds, self.samples, self.batch, blind.as_ref(), &self.out)?;
+        let opts = vpdd_policy::offline::OfflineOptions {
+            blind: blind.as_ref(),
+            still_history: self.still_history,
+            ..vpdd_policy::offline::OfflineOptions::new(self.samples, self.batch)
+        };
+        let report = vpdd_policy::offline::evaluate_offline(&policy, &ds, &opts, &self.out)?;
         print!("{}", vpdd_policy::offline::markdown(&report));
         println!("wrote {}/offline.json, offline.md and {} strips", self.out.display(), report.strips.len());
         Ok(())

@@ -325,6 +325,13 @@ pub struct ActionModelConfig {
     /// Needs demos collected with proprioception.
     #[serde(default, skip_serializing_if = "is_false")]
     pub proprio: bool,
+    /// Beyond the paper: during fine-tuning, each sequence's proprioception
+    /// is left out of p_θ2's condition with this probability (0: never), so
+    /// that the hand's place, and the objects', must also be read from the
+    /// scene: with it always given, p_θ2 acts no better than the scene-blind
+    /// reference of the offline diagnostic. Evaluation always gives it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub proprio_dropout: f64,
     /// Beyond the paper: p_θ2 also sees the decision's current frame at full
     /// resolution, through a small CNN whose spatial softmax gives this many
     /// keypoints (0: off). The video tokens place a goal only to their 4×4-px

@@ -101,6 +101,13 @@ fn view_crop_and_action_execution_are_checked() {
     assert!(e.contains("data.view_crop") && e.contains("[0.05, 1]"), "{e}");
     let e = err_of(&tiny_with("execute = 2", "execute = 5"));
     assert!(e.contains("eval.execute") && e.contains("actions.horizon = 4"), "{e}");
+    let e = err_of(&tiny_with("proprio = true", "proprio = true\nproprio_dropout = 1.0"));
+    assert!(e.contains("action_model.proprio_dropout") && e.contains("[0, 1)"), "{e}");
+    let e = err_of(&tiny_with("proprio = true", "proprio = false\nproprio_dropout = 0.5"));
+    assert!(e.contains("action_model.proprio_dropout") && e.contains("action_model.proprio = true"), "{e}");
+    let c = Config::from_toml_str(&tiny_with("proprio = true", "proprio = true\nproprio_dropout = 0.5"), "x").unwrap();
+    assert_eq!(c.action_model.proprio_dropout, 0.5);
+    assert!(!c.to_toml().contains("proprio_dropout = 0.0"));
     let e = err_of(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"greedy\""));
     assert!(e.contains("action_decoding") && e.contains("greedy"), "{e}");
     let c = Config::from_toml_str(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"argmax\""), "x").unwrap();

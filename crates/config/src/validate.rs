@@ -189,6 +189,12 @@ impl Config {
         if am.frame_keypoints > 256 {
             return fail("action_model.frame_keypoints", format!("is {}, must be at most 256 (0: off)", am.frame_keypoints));
         }
+        if !(0.0..1.0).contains(&am.proprio_dropout) {
+            return fail("action_model.proprio_dropout", format!("is {}, must be in [0, 1)", am.proprio_dropout));
+        }
+        if am.proprio_dropout > 0.0 && !am.proprio {
+            return fail("action_model.proprio_dropout", "needs action_model.proprio = true (there is nothing to leave out)");
+        }
         Ok(())
     }
 

@@ -191,19 +191,22 @@ impl ActionDenoiser {
         proprio: Option<&Tensor>,
         frame: Option<&Tensor>,
     ) -> Tensor {
-        self.forward_in(&self.context(history_codes, language, proprio, frame), z, x_k, k)
+        self.forward_in(&self.context(history_codes, language, proprio, frame, None), z, x_k, k)
     }
 
     /// The inputs that every reverse step of one decision shares, embedded
     /// once: the condition token (instruction, proprioception, the current
     /// frame's keypoints) and what is added at each z position beside z
-    /// (history codes, grid coordinates). Arguments as [`Self::forward`]'s.
+    /// (history codes, grid coordinates). Arguments as [`Self::forward`]'s;
+    /// `proprio_kept` `[B]` (1 keeps, 0 leaves out each sequence's
+    /// proprioception) is fine-tuning's `action_model.proprio_dropout`.
     pub fn context(
         &self,
         history_codes: Option<&Tensor>,
         language: &Tensor,
         proprio: Option<&Tensor>,
         frame: Option<&Tensor>,
+        proprio_kept: Option<&Tensor>,
     ) -> ActionContext {
         let mut beside_z = match (&self.history, history_codes) {
             (Some(history), Some(codes)) => Some(history.forward(&codes.detach())),
@@ -219,7 +222,14 @@ impl ActionDenoiser {
         }
         let mut condition = self.language.forward(language);
         match (&self.proprio, proprio) {
-            (Some(embed), Some(p)) => condition = condition + embed.forward(p),
+            (Some(embed), Some(p)) => {
+                let embedded = embed.forward(p);
+                condition = condition
+                    + match proprio_kept {
+                        Some(kept) => embedded * kept.to_kind(language.kind()).unsqueeze(-1),
+                        None => embedded,
+                    };
+            }
             (None, None) => {}
             (Some(_), None) => panic!("p_θ2 was built with proprioception and is called without it"),
             (None, Some(_)) => panic!("p_θ2 was built without proprioception and is called with it"),
@@ -268,6 +278,13 @@ pub struct ActionContext {
     condition: Tensor,
     /// `[B or 1, L, W]`: added at each z position beside z's projection.
     beside_z: Option<Tensor>,
+}
+
+impl ActionContext {
+    /// `[B, 1, W]`: the condition token (instruction, proprioception, keypoints).
+    pub fn condition(&self) -> &Tensor {
+        &self.condition
+    }
 }
 
 /// p_θ2 as trained in `dir`, frozen, with the action tokenizer it was trained with.

@@ -342,7 +342,9 @@ pub(crate) fn offline(
         let _ = std::fs::remove_file(&inputs_path);
         let policy = w.load(c, instructions.clone())?;
         let blind = vpdd_policy::offline::SceneBlind::of_demos(&training_demos, c.finetune.demos_per_task)?;
-        let r = vpdd_policy::offline::evaluate_offline(&policy, &heldout_demos, OFFLINE_SAMPLES, 16, Some(&blind), out)?;
+        let opts =
+            vpdd_policy::offline::OfflineOptions { blind: Some(&blind), ..vpdd_policy::offline::OfflineOptions::new(OFFLINE_SAMPLES, 16) };
+        let r = vpdd_policy::offline::evaluate_offline(&policy, &heldout_demos, &opts, out)?;
         vpdd_data::atomic::write(&inputs_path, serde_json::to_string_pretty(&inputs)?.as_bytes())?;
         print!("{}", vpdd_policy::offline::markdown(&r));
         Ok(format!(

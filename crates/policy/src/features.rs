@@ -199,7 +199,7 @@ impl FeaturePolicy {
         let layout = SeqLayout::new(0, self.config.action_tokens() as usize);
         let d = &self.diffusion;
         let mut last_action_logits: Option<Tensor> = None;
-        let context = self.head.context(None, &language, proprio.as_ref(), frame.as_ref());
+        let context = self.head.context(None, &language, proprio.as_ref(), frame.as_ref(), None);
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
             let kt = vpdd_diffusion::steps_tensor(k, dev);
             let logits = self.head.forward_in(&context, &z, x_k, &kt);

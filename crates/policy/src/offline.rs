@@ -140,6 +140,26 @@ fn median(mut values: Vec<f32>) -> f32 {
     }
 }
 
+/// What [`evaluate_offline`] measures beyond its defaults.
+#[derive(Debug, Clone, Copy)]
+pub struct OfflineOptions<'a> {
+    /// Held-out steps per task, and how many are decided in one batch.
+    pub samples: usize,
+    pub batch: usize,
+    /// The scene-blind reference of the policy's training demos, scored on the same probes.
+    pub blind: Option<&'a SceneBlind>,
+    /// Each probe's history clip replaced by its last frame repeated: the
+    /// scene as it is, without the motion the clip shows, to measure how
+    /// much the actions copy the motion so far rather than read the scene.
+    pub still_history: bool,
+}
+
+impl OfflineOptions<'_> {
+    pub fn new(samples: usize, batch: usize) -> Self {
+        Self { samples, batch, blind: None, still_history: false }
+    }
+}
+
 /// One held-out step's executed action against the expert's.
 #[derive(Debug, Clone, Serialize)]
 pub struct ProbeAction {
@@ -210,16 +230,8 @@ fn fvd_of(f: &TaskFeatures) -> Result<(f64, f64)> {
 /// the policy was not trained on), in batches of `batch`; writes a strip per
 /// task to `out` (4 rows: history's last frame | real future | predicted |
 /// reconstruction, the last frame of each clip).
-/// With `blind`, the [`SceneBlind`] reference of the policy's training demos
-/// is scored on the same probes.
-pub fn evaluate_offline(
-    policy: &Policy,
-    ds: &EpisodeDataset,
-    samples: usize,
-    batch: usize,
-    blind: Option<&SceneBlind>,
-    out: &Path,
-) -> Result<OfflineReport> {
+pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOptions, out: &Path) -> Result<OfflineReport> {
+    let OfflineOptions { samples, batch, blind, still_history } = *opts;
     ensure!(samples >= 1 && batch >= 1, "samples and batch must be at least 1");
     let c = &policy.config;
     ds.require_frames(&c.data)?;
@@ -253,7 +265,8 @@ pub fn evaluate_offline(
             for p in chunk {
                 let ep = ds.episode(p.episode)?;
                 let n = ep.frames.len() / fb;
-                histories.push(clip_ending_at(&ep.frames, fb, p.step, f));
+                let history = clip_ending_at(&ep.frames, fb, p.step, f);
+                histories.push(if still_history { history[(f - 1) * fb..].repeat(f) } else { history });
                 futures.push(clip_ending_at(&ep.frames, fb, (p.step + gap).min(n - 1), f));
                 experts.push(ep.actions[p.step * dims..(p.step + 1) * dims].to_vec());
                 if p_dims > 0 {

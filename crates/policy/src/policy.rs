@@ -133,7 +133,7 @@ impl Policy {
         let mut last_action_logits: Option<Tensor> = None;
         // What the reverse steps share is embedded once per decision.
         let video_context = self.video.context(&history, &language);
-        let action_context = self.action.context(Some(video_context.history_codes()), &language, proprio.as_ref(), frame.as_ref());
+        let action_context = self.action.context(Some(video_context.history_codes()), &language, proprio.as_ref(), frame.as_ref(), None);
         times.shared_ms = ms_since(shared);
         let sampling = Instant::now();
         let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {

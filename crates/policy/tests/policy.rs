@@ -4,7 +4,7 @@
 //! same loop.
 
 use vpdd_config::Config;
-use vpdd_policy::offline::{evaluate_offline, markdown};
+use vpdd_policy::offline::{evaluate_offline, markdown, OfflineOptions};
 use vpdd_policy::{evaluate, Actor, EvalOptions, Policy};
 
 const TASK: &str = "reach-v3";
@@ -171,7 +171,7 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
     vpdd_sim::collect_demos(&opts).unwrap();
     let ds = vpdd_data::EpisodeDataset::open(&dir.join("heldout")).unwrap();
 
-    let r = evaluate_offline(&policy, &ds, 3, 2, None, &dir.join("plain")).unwrap();
+    let r = evaluate_offline(&policy, &ds, &OfflineOptions::new(3, 2), &dir.join("plain")).unwrap();
     let t = &r.tasks[0];
     assert_eq!(t.samples, 3);
     // each probe's record: the demo's own expert action at its step, the seed that fixes its scene
@@ -186,7 +186,8 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
     assert!(t.blind_error_early.is_none() && !markdown(&r).contains("scene-blind"));
     // the scene-blind reference of the held-out demo itself: its median is that demo's own action
     let blind = vpdd_policy::offline::SceneBlind::of_demos(&ds, None).unwrap();
-    let r = evaluate_offline(&policy, &ds, 3, 2, Some(&blind), &dir.join("blind")).unwrap();
+    let r =
+        evaluate_offline(&policy, &ds, &OfflineOptions { blind: Some(&blind), ..OfflineOptions::new(3, 2) }, &dir.join("blind")).unwrap();
     let t = &r.tasks[0];
     assert_eq!((t.blind_error_early, t.blind_error_late), (Some(0.0), Some(0.0)), "{t:?}");
     assert!(markdown(&r).contains("scene-blind reference, early / later"), "{}", markdown(&r));
@@ -197,7 +198,7 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
     let weights = dir.join("i3d.safetensors");
     vpdd_models::testing::save_random_i3d(&weights, 1);
     policy.config.eval.i3d = Some(weights);
-    let r = evaluate_offline(&policy, &ds, 3, 2, None, &dir.join("fvd")).unwrap();
+    let r = evaluate_offline(&policy, &ds, &OfflineOptions::new(3, 2), &dir.join("fvd")).unwrap();
     for t in r.tasks.iter().chain([&r.mean]) {
         let (p, h) = (t.fvd_predicted.unwrap(), t.fvd_copy_clip.unwrap());
         assert!(p.is_finite() && h.is_finite() && p > -1e-6 && h > -1e-6, "{t:?}");
@@ -207,7 +208,7 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
     let json = std::fs::read_to_string(dir.join("fvd/offline.json")).unwrap();
     assert!(json.contains("fvd_predicted"), "{json}");
     policy.config.eval.i3d = Some(dir.join("absent.safetensors"));
-    let e = format!("{:#}", evaluate_offline(&policy, &ds, 3, 2, None, &dir.join("x")).err().unwrap());
+    let e = format!("{:#}", evaluate_offline(&policy, &ds, &OfflineOptions::new(3, 2), &dir.join("x")).err().unwrap());
     assert!(e.contains("absent.safetensors"), "{e}");
     std::fs::remove_dir_all(dir).unwrap();
 }

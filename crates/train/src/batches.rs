@@ -28,6 +28,9 @@ pub struct Batch {
     pub actions: Option<Tensor>,
     pub proprio: Option<Tensor>,
     pub frame: Option<Tensor>,
+    /// `[B]`: 1 where p_θ2 gets the sequence's proprioception, 0 where
+    /// fine-tuning leaves it out (`action_model.proprio_dropout`); None: all kept.
+    pub proprio_kept: Option<Tensor>,
 }
 
 /// The frames of the demos that token datasets were encoded from, for a p_θ2
@@ -229,6 +232,7 @@ pub fn make_batch(
         actions: (horizon > 0).then(|| Tensor::from_slice(&actions).view([b, -1]).to_device(device)),
         proprio: with_proprio.then(|| Tensor::from_slice(&proprio).view([b, proprio_dims as i64]).to_device(device)),
         frame: frames.map(|f| vpdd_models::frame::frames_to_tensor(&frame, f.size, f.views, device)),
+        proprio_kept: None,
     })
 }
 

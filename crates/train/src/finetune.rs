@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use tch::nn;
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 use vpdd_config::Config;
 use vpdd_data::tokens::TokenDataset;
 use vpdd_data::ActionTokenizer;
@@ -78,7 +78,8 @@ pub fn action_loss_with(
     let kt = vpdd_diffusion::steps_tensor(k, future.device());
     let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language));
     let x_k_a = x_k.narrow(1, l, a);
-    let logits = action.forward(&z.hidden, Some(&z.history), &x_k_a, &kt, language, proprio_for(action, batch), batch.frame.as_ref());
+    let context = action.context(Some(&z.history), language, proprio_for(action, batch), batch.frame.as_ref(), batch.proprio_kept.as_ref());
+    let logits = action.forward_in(&context, &z.hidden, &x_k_a, &kt);
     action_vlb(d, batch, &logits, &x_k_a, k)
 }
 
@@ -240,14 +241,18 @@ pub fn finetune_in(opts: &FinetuneOptions, c: &dyn Collective, dev: Device) -> R
     // Matrix products in the config's precision; weights and optimizer stay f32.
     let _precision = vpdd_models::precision::products_in(cfg.precision);
     while !t.done() {
-        let (drawn, k, pk, noise) = crate::stage::with_generator(|| {
+        let dropout = cfg.action_model.proprio_dropout;
+        let (drawn, k, pk, noise, kept) = crate::stage::with_generator(|| {
             t.seed_step(cfg.seed);
             let drawn = draw(&items, b);
             let (k, pk) = t.sample_k(b);
             let noise = d.forward_noise(&[b as i64, length], dev).rows(rows.clone());
-            (drawn, k, pk, noise)
+            // Drawn only when on, so that runs without it take the draws they always took.
+            let kept = (dropout > 0.0).then(|| Tensor::rand([b as i64], (Kind::Float, Device::Cpu)).ge(dropout).to_kind(Kind::Float));
+            (drawn, k, pk, noise, kept)
         });
-        let batch = demo_batch(cfg, &datasets, &drawn[rows.clone()], &opts.instructions, &pad, frames.as_ref(), dev)?;
+        let mut batch = demo_batch(cfg, &datasets, &drawn[rows.clone()], &opts.instructions, &pad, frames.as_ref(), dev)?;
+        batch.proprio_kept = kept.map(|k| k.narrow(0, rows.start as i64, rows.len() as i64).to_device(dev));
         let (terms, accuracy) = action_loss_with(&video, &model, &d, &batch, &k[rows.clone()], &noise);
         t.update_vlb_in(&terms, &k, &pk, rows.clone(), accuracy, c)?;
     }

@@ -150,6 +150,7 @@ fn bf16_comparison_child() {
         actions: Some(Tensor::randint(c.actions.bins as i64, [8, a], (Kind::Int64, Device::Cpu))),
         proprio: None,
         frame: None,
+        proprio_kept: None,
     };
     let k = [1usize, 10, 25, 40, 55, 70, 85, 100];
     let step = |precision: Precision| {
@@ -215,7 +216,7 @@ fn overfits_one_batch_and_never_changes_the_video_model(c: &Config) {
     let bins = Tensor::randint(c.actions.bins as i64, [4, a], (Kind::Int64, Device::Cpu));
     let lang = Tensor::randn([4, 8], (Kind::Float, Device::Cpu));
     let k = [1usize, 25, 60, 100];
-    let batch = Batch { history, future, language: lang, actions: Some(bins), proprio: None, frame: None };
+    let batch = Batch { history, future, language: lang, actions: Some(bins), proprio: None, frame: None, proprio_kept: None };
     // p_θ2 receives gradient; p_θ1 receives none.
     let probe = action_loss(&video, &action, &d, &batch, &k).0.vlb.mean(Kind::Float);
     probe.backward();
@@ -265,6 +266,7 @@ fn accuracy_on_two_told_apart_by(c: &Config, states: Option<&Tensor>, frames: Op
         actions: Some(targets.shallow_clone()),
         proprio: states.map(Tensor::shallow_clone),
         frame: frames.filter(|_| action.takes_frames()).map(Tensor::shallow_clone),
+        proprio_kept: None,
     };
     let _ = overfit(&vs, 60, || action_loss(&video, &action, &d, &batch, &k).0.vlb);
     tch::manual_seed(7);
@@ -281,6 +283,30 @@ fn action_denoiser_tells_apart_by_proprioception_alone() {
     eprintln!("masked accuracy with proprioception {with:.2}, without {without:.2}");
     assert!(with > 0.99, "with proprioception the two targets are learnable: accuracy {with:.2}");
     assert!(without < 0.75, "without it they are indistinguishable: accuracy {without:.2}");
+}
+
+/// Fine-tuning's proprioception dropout: a sequence whose `proprio_kept` is 0
+/// gets the same condition whatever its state, one whose is 1 does not.
+#[test]
+fn proprioception_left_out_makes_no_difference_to_the_condition() {
+    let mut c = small_diffusion_config();
+    c.action_model.history_input = false;
+    tch::manual_seed(5);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let action = ActionDenoiser::new(&vs.root(), &c, 16, 8, 4);
+    let language = Tensor::randn([2, 8], (Kind::Float, Device::Cpu));
+    let state = |x: f32| Tensor::from_slice(&[x, 0.5, 0.2, 1.0, x, 0.7, 0.05, 0.0]).view([2, 4]);
+    let kept = Tensor::from_slice(&[1.0f32, 0.0]);
+    let (a, b) = (state(0.1), state(0.9));
+    let with_kept = |s: &Tensor| action.context(None, &language, Some(s), None, Some(&kept)).condition().shallow_clone();
+    let (ca, cb) = (with_kept(&a), with_kept(&b));
+    let diff = |x: &Tensor, y: &Tensor| f64::try_from((x - y).abs().max()).unwrap();
+    assert!(diff(&ca.get(0), &cb.get(0)) > 1e-3, "kept: the state changes the condition");
+    assert_eq!(diff(&ca.get(1), &cb.get(1)), 0.0, "left out: the state changes nothing");
+    // kept everywhere is the context without a mask
+    let all =
+        action.context(None, &language, Some(&a), None, Some(&Tensor::ones([2], (Kind::Float, Device::Cpu)))).condition().shallow_clone();
+    assert_eq!(diff(&all, action.context(None, &language, Some(&a), None, None).condition()), 0.0);
 }
 
 /// The same with frames that differ only by where one bright pixel is, two
@@ -697,6 +723,7 @@ fn feature_head_tells_apart_by_the_frame_features_alone() {
             actions: Some(targets.shallow_clone()),
             proprio: None,
             frame: None,
+            proprio_kept: None,
         };
         let k = [100usize, 100];
         let (first, last) = overfit(&vs, 60, || feature_action_loss(&head, &d, &batch, z, &k).0.vlb);
