@@ -196,6 +196,13 @@ fn probes(ds: &EpisodeDataset, episodes: &[usize], n: usize) -> Vec<Probe> {
         .collect()
 }
 
+/// A clip of `frames` frames of `frame_bytes` each, made of `clip`'s last
+/// frame repeated: the trivial predictor of the future, and the still
+/// history of `--still-history`.
+fn last_frame_repeated(clip: &[u8], frame_bytes: usize, frames: usize) -> Vec<u8> {
+    clip[(frames - 1) * frame_bytes..].repeat(frames)
+}
+
 /// I3D features of the real, predicted and copied future clips of one task.
 struct TaskFeatures {
     real: Tensor,
@@ -266,7 +273,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
                 let ep = ds.episode(p.episode)?;
                 let n = ep.frames.len() / fb;
                 let history = clip_ending_at(&ep.frames, fb, p.step, f);
-                histories.push(if still_history { history[(f - 1) * fb..].repeat(f) } else { history });
+                histories.push(if still_history { last_frame_repeated(&history, fb, f) } else { history });
                 futures.push(clip_ending_at(&ep.frames, fb, (p.step + gap).min(n - 1), f));
                 experts.push(ep.actions[p.step * dims..(p.step + 1) * dims].to_vec());
                 if p_dims > 0 {
@@ -287,7 +294,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
             for (i, d) in decisions.iter().enumerate() {
                 let (h, real) = (&histories[i], &futures[i]);
                 let (pred, rec) = (&predicted[i * clip..(i + 1) * clip], &reconstructed[i * clip..(i + 1) * clip]);
-                let last = h[(f - 1) * fb..].repeat(f);
+                let last = last_frame_repeated(h, fb, f);
                 let s = size as usize;
                 let scores = [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real), ssim(pred, real, s), ssim(h, real, s)];
                 let episode = chunk[i].episode;
@@ -379,8 +386,9 @@ impl Sums {
         self.n += 1;
         let mut error = 0.0;
         for (s, (&a, &e)) in self.abs.iter_mut().zip(action.iter().zip(expert)) {
-            *s += (a as f64 - e as f64).abs();
-            error += (a as f64 - e as f64).abs();
+            let off = (a as f64 - e as f64).abs();
+            *s += off;
+            error += off;
         }
         if early {
             self.n_early += 1;
