@@ -344,6 +344,17 @@ pub struct ActionModelConfig {
     /// in maps to an untrained vector; coordinates make place a smooth input.
     #[serde(default, skip_serializing_if = "is_false")]
     pub token_coordinates: bool,
+    /// Beyond the paper: a linear read-out of the whole history clip into
+    /// p_θ2's condition token, of this rank per token place (0: off; needs
+    /// `history_input`). Each code vector is cut to this many values by one
+    /// map shared by every place, and all of them together by one linear map
+    /// (starting at zero) to p_θ2's width. On `tiny`'s demos a ridge map of
+    /// exactly these inputs, fitted on 19 demos of a task, predicts a left-out
+    /// demo's first actions (button-press x: correlation 0.97), which p_θ2's
+    /// attention over the same codes does not learn: it acts no better than
+    /// the scene-blind reference at an episode's start.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub history_readout: u32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -108,6 +108,13 @@ fn view_crop_and_action_execution_are_checked() {
     let c = Config::from_toml_str(&tiny_with("proprio = true", "proprio = true\nproprio_dropout = 0.5"), "x").unwrap();
     assert_eq!(c.action_model.proprio_dropout, 0.5);
     assert!(!c.to_toml().contains("proprio_dropout = 0.0"));
+    let e = err_of(&tiny_with("history_input = true", "history_input = false\nhistory_readout = 8"));
+    assert!(e.contains("action_model.history_readout") && e.contains("history_input = true"), "{e}");
+    let e = err_of(&tiny_with("history_input = true", "history_input = true\nhistory_readout = 65"));
+    assert!(e.contains("action_model.history_readout") && e.contains("vqvae.code_dim = 64"), "{e}");
+    let c = Config::from_toml_str(&tiny_with("history_input = true", "history_input = true\nhistory_readout = 8"), "x").unwrap();
+    assert_eq!(c.action_model.history_readout, 8);
+    assert!(!Config::from_toml_str(&tiny_with("", ""), "x").unwrap().to_toml().contains("history_readout"), "off: not serialised");
     let e = err_of(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"greedy\""));
     assert!(e.contains("action_decoding") && e.contains("greedy"), "{e}");
     let c = Config::from_toml_str(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"argmax\""), "x").unwrap();

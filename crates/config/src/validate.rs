@@ -192,6 +192,18 @@ impl Config {
         if !(0.0..1.0).contains(&am.proprio_dropout) {
             return fail("action_model.proprio_dropout", format!("is {}, must be in [0, 1)", am.proprio_dropout));
         }
+        if am.history_readout > 0 && !am.history_input {
+            return fail(
+                "action_model.history_readout",
+                "needs action_model.history_input = true (the read-out is of the history's code vectors)",
+            );
+        }
+        if am.history_readout > self.vqvae.code_dim {
+            return fail(
+                "action_model.history_readout",
+                format!("is {}, must be at most vqvae.code_dim = {} (0: off)", am.history_readout, self.vqvae.code_dim),
+            );
+        }
         if am.proprio_dropout > 0.0 && !am.proprio {
             return fail("action_model.proprio_dropout", "needs action_model.proprio = true (there is nothing to leave out)");
         }

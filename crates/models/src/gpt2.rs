@@ -8,11 +8,13 @@
 //! and added to the language token; with `frame_keypoints` (beyond the paper)
 //! so are the current frame's keypoints ([`crate::frame`]). With
 //! `token_coordinates` (beyond the paper) each z position also gets its place
-//! in the token grid as Fourier features ([`grid_coordinate_features`]).
+//! in the token grid as Fourier features ([`grid_coordinate_features`]). With
+//! `history_readout` (beyond the paper) a linear read-out of the whole history
+//! clip is added to the language token ([`HistoryReadout`]).
 
 use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
 use crate::frame::FrameEncoder;
-use crate::layers::{grid_coordinate_features, linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
+use crate::layers::{grid_coordinate_features, linear, zero_linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::Path;
@@ -93,6 +95,28 @@ impl ProprioEmbedding {
     }
 }
 
+/// The history's code vectors `[B, L, d]` → `[B, W]`: each cut to `rank`
+/// values by one map shared by every place, then all L·rank values mapped
+/// together by one linear map. That second map is a separate weight for
+/// every place, which is what a linear probe of the scene needs (where the
+/// object is, not only what is there); it starts at zero, so that a fresh
+/// model acts as one without the read-out.
+#[derive(Debug)]
+pub struct HistoryReadout {
+    reduce: Linear,
+    readout: Linear,
+}
+
+impl HistoryReadout {
+    fn new(vs: nn::Path, code_dim: i64, places: i64, rank: i64, width: i64) -> Self {
+        Self { reduce: linear(&vs / "reduce", code_dim, rank), readout: zero_linear(&vs / "readout", places * rank, width) }
+    }
+
+    fn forward(&self, codes: &Tensor) -> Tensor {
+        self.readout.forward(&self.reduce.forward(codes).flatten(1, 2))
+    }
+}
+
 #[derive(Debug)]
 pub struct ActionDenoiser {
     time: TimeEmbedding,
@@ -104,6 +128,8 @@ pub struct ActionDenoiser {
     proprio: Option<ProprioEmbedding>,
     /// With `frame_keypoints`: the current frame's encoder, added to the language token.
     frame: Option<FrameEncoder>,
+    /// With `history_readout`: the history clip's read-out, added to the language token.
+    readout: Option<HistoryReadout>,
     /// With `token_coordinates`: the grid's features `[L, F]` (a constant) and
     /// their projection, added at each z position.
     coordinates: Option<(Tensor, Linear)>,
@@ -135,6 +161,8 @@ impl ActionDenoiser {
             history: m.history_input.then(|| linear(vs / "history", code_dim, w)),
             proprio: (proprio_dims > 0).then(|| ProprioEmbedding::new(vs / "proprio", proprio_dims, w)),
             frame: (m.frame_keypoints > 0).then(|| FrameEncoder::new(vs / "frame", m.frame_keypoints as i64, w)),
+            readout: (m.history_readout > 0)
+                .then(|| HistoryReadout::new(vs / "readout", code_dim, video_tokens, m.history_readout as i64, w)),
             coordinates: m.token_coordinates.then(|| {
                 let features = grid_coordinate_features(config.grid, vs.device());
                 let projection = linear(vs / "coordinates", features.size()[1], w);
@@ -221,6 +249,10 @@ impl ActionDenoiser {
             });
         }
         let mut condition = self.language.forward(language);
+        if let Some(readout) = &self.readout {
+            let codes = history_codes.expect("p_θ2 with history_readout is called with the history's code vectors");
+            condition = condition + readout.forward(&codes.detach());
+        }
         match (&self.proprio, proprio) {
             (Some(embed), Some(p)) => {
                 let embedded = embed.forward(p);

@@ -15,6 +15,13 @@ pub fn linear<'a>(vs: impl std::borrow::Borrow<nn::Path<'a>>, input: i64, output
     Linear(nn::linear(vs, input, output, Default::default()))
 }
 
+/// [`linear`] whose weight and bias start at zero: a path added to a model
+/// that changes nothing until training moves it.
+pub fn zero_linear<'a>(vs: impl std::borrow::Borrow<nn::Path<'a>>, input: i64, output: i64) -> Linear {
+    let zero = nn::LinearConfig { ws_init: nn::Init::Const(0.0), bs_init: Some(nn::Init::Const(0.0)), bias: true };
+    Linear(nn::linear(vs, input, output, zero))
+}
+
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Tensor {
         product(x, &self.0.ws, self.0.bs.as_ref())

@@ -309,6 +309,51 @@ fn proprioception_left_out_makes_no_difference_to_the_condition() {
     assert_eq!(diff(&all, action.context(None, &language, Some(&a), None, None).condition()), 0.0);
 }
 
+/// `action_model.history_readout`: a fresh read-out changes nothing (it
+/// starts at zero), and once moved, it adds to the condition token exactly
+/// W₂·flatten(codes·W₁ᵀ + b₁) + b₂, computed here place by place.
+#[test]
+fn the_history_readout_starts_at_zero_and_is_one_linear_map_of_every_place() {
+    let mut c = small_diffusion_config();
+    c.action_model.history_input = true;
+    let (l, d, rank) = (c.tokens_per_clip() as i64, c.vqvae.code_dim as i64, 3i64);
+    tch::manual_seed(5);
+    let mut without_vs = nn::VarStore::new(Device::Cpu);
+    let without = ActionDenoiser::new(&without_vs.root(), &c, 16, 8, 0);
+    c.action_model.history_readout = rank as u32;
+    let with_vs = nn::VarStore::new(Device::Cpu);
+    let with = ActionDenoiser::new(&with_vs.root(), &c, 16, 8, 0);
+    without_vs.copy(&with_vs).unwrap();
+    let f = || Tensor::randn([2, l, d], (Kind::Float, Device::Cpu));
+    let (codes, z) = (f(), Tensor::randn([2, l, 16], (Kind::Float, Device::Cpu)));
+    let language = Tensor::randn([2, 8], (Kind::Float, Device::Cpu));
+    let a = (c.actions.horizon * c.actions.dims) as i64;
+    let x_k = Tensor::full([2, a], c.vocab().mask() as i64, (Kind::Int64, Device::Cpu));
+    let k = Tensor::from_slice(&[100i64, 40]);
+    let out = |m: &ActionDenoiser| m.forward(&z, Some(&codes), &x_k, &k, &language, None, None);
+    assert!(out(&with).equal(&out(&without)), "a fresh read-out changes p_θ2's output");
+    let vars = with_vs.variables();
+    tch::no_grad(|| {
+        for name in ["readout.readout.weight", "readout.readout.bias"] {
+            let _ = vars[name].shallow_clone().copy_(&Tensor::randn(vars[name].size(), (Kind::Float, Device::Cpu)));
+        }
+    });
+    let condition = |m: &ActionDenoiser| m.context(Some(&codes), &language, None, None, None).condition().squeeze_dim(1);
+    let added = condition(&with) - condition(&without);
+    let (w1, b1, w2, b2) =
+        (&vars["readout.reduce.weight"], &vars["readout.reduce.bias"], &vars["readout.readout.weight"], &vars["readout.readout.bias"]);
+    for b in 0..2 {
+        let mut expected = b2.copy();
+        for p in 0..l {
+            let reduced = w1.matmul(&codes.get(b).get(p)) + b1;
+            expected = expected + w2.narrow(1, p * rank, rank).matmul(&reduced);
+        }
+        let err = f64::try_from((added.get(b) - &expected).abs().max()).unwrap();
+        assert!(err < 1e-4, "sequence {b}: the read-out's term is off by {err}");
+    }
+    assert!(f64::try_from(added.abs().max()).unwrap() > 1e-2, "a moved read-out changes the condition");
+}
+
 /// The same with frames that differ only by where one bright pixel is, two
 /// pixels apart: a p_θ2 with frame keypoints tells them apart, one without
 /// (which sees the same clip codes for both) cannot.
