@@ -54,12 +54,14 @@ pub fn feature_head_config(c: &Config) -> ActionDenoiserConfig {
 }
 
 /// p_θ2's config under `c` with z of `positions` positions that have no
-/// place in the token grid, so carry no history code and no grid coordinates.
+/// place in the token grid, so carry no history code, no grid coordinates
+/// and no read-out of the history's codes.
 pub fn head_config_over(c: &Config, positions: i64) -> ActionDenoiserConfig {
     let mut head = ActionDenoiserConfig::from(c);
     head.video_tokens = positions;
     head.model.history_input = false;
     head.model.token_coordinates = false;
+    head.model.history_readout = 0;
     head
 }
 
