@@ -78,7 +78,8 @@ pub struct EncodeArgs {
     /// Frames between clips: 1 gives a history clip at every step (robot demos).
     #[arg(long, default_value_t = 1)]
     stride: u32,
-    /// Start clips at the episode's first full clip instead of zero-filling the history before it.
+    /// Start clips at the episode's first full clip instead of filling the history before it (with the config's
+    /// data.history_fill).
     #[arg(long)]
     no_pad_start: bool,
     /// Clips per encoder call.
@@ -102,6 +103,7 @@ impl EncodeArgs {
             out: self.out,
             stride: self.stride,
             pad_start: !self.no_pad_start,
+            fill: config.data.history_fill,
             batch: self.batch,
             actions: config.actions.clone(),
             action_tokenizer: self.action_tokenizer,

@@ -104,6 +104,13 @@ pub struct DataConfig {
     pub demo_goals: DemoGoals,
     /// The paper's h: the target clip starts this many steps after the history clip.
     pub future_gap: u32,
+    /// What stands before an episode's first frame in the history clips of
+    /// its first steps: `zeros` (black frames) or, beyond the paper,
+    /// `first_frame` (the first frame repeated, so that the first clips show
+    /// the scene as a still clip does, in the codes p_θ2 reads at every
+    /// other step, instead of a vocabulary of their own).
+    #[serde(default, skip_serializing_if = "HistoryFill::is_zeros")]
+    pub history_fill: HistoryFill,
     /// Beyond the paper: random-shift augmentation of the demos, made when
     /// they are encoded (the tokens are fixed afterwards, so a shift cannot
     /// be drawn per batch). Off when absent.
@@ -142,6 +149,29 @@ pub enum DemoGoals {
 impl DemoGoals {
     fn is_random(&self) -> bool {
         *self == DemoGoals::Random
+    }
+}
+
+/// `data.history_fill`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HistoryFill {
+    #[default]
+    Zeros,
+    FirstFrame,
+}
+
+impl HistoryFill {
+    pub fn is_zeros(&self) -> bool {
+        *self == HistoryFill::Zeros
+    }
+
+    /// The name a config gives it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            HistoryFill::Zeros => "zeros",
+            HistoryFill::FirstFrame => "first_frame",
+        }
     }
 }
 

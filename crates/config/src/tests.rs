@@ -115,6 +115,13 @@ fn view_crop_and_action_execution_are_checked() {
     let c = Config::from_toml_str(&tiny_with("history_input = true", "history_input = true\nhistory_readout = 8"), "x").unwrap();
     assert_eq!(c.action_model.history_readout, 8);
     assert!(!Config::from_toml_str(&tiny_with("", ""), "x").unwrap().to_toml().contains("history_readout"), "off: not serialised");
+    let c = Config::from_toml_str(&tiny_with("future_gap = 20", "future_gap = 20\nhistory_fill = \"first_frame\""), "x").unwrap();
+    assert_eq!(c.data.history_fill, HistoryFill::FirstFrame);
+    assert!(c.to_toml().contains("history_fill = \"first_frame\""));
+    assert_eq!(Config::preset("tiny").unwrap().data.history_fill, HistoryFill::Zeros);
+    assert!(!Config::preset("tiny").unwrap().to_toml().contains("history_fill"), "zeros: not serialised");
+    let e = err_of(&tiny_with("future_gap = 20", "future_gap = 20\nhistory_fill = \"first\""));
+    assert!(e.contains("history_fill") && e.contains("first_frame"), "{e}");
     let e = err_of(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"greedy\""));
     assert!(e.contains("action_decoding") && e.contains("greedy"), "{e}");
     let c = Config::from_toml_str(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"argmax\""), "x").unwrap();

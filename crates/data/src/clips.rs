@@ -3,6 +3,8 @@
 //! frame was seen in training).
 
 use crate::episodes::{DatasetError, EpisodeDataset};
+use crate::tokens::fill_front;
+use vpdd_config::HistoryFill;
 
 /// One clip: `frames` consecutive frames of an episode from `start`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -10,7 +12,7 @@ pub struct ClipRef {
     pub dataset: usize,
     pub episode: usize,
     pub start: usize,
-    /// Zero-filled frames before the episode's first one (then `start` is 0):
+    /// Filled frames before the episode's first one (then `start` is 0):
     /// the policy's history at an episode's first steps.
     pub padded: usize,
 }
@@ -18,7 +20,7 @@ pub struct ClipRef {
 /// Every clip start of every episode, split by episode: an episode is
 /// held out when a hash of (dataset, episode) falls below `held_out`; at least
 /// one episode is held out whenever there are two or more. With stride 1,
-/// robot episodes (datasets with actions) also give their zero-filled first
+/// robot episodes (datasets with actions) also give their filled first
 /// clips, which the VQ-VAE must encode for the policy.
 pub fn split_clips(datasets: &[EpisodeDataset], frames: usize, stride: usize, held_out: f64) -> (Vec<ClipRef>, Vec<ClipRef>) {
     let mut episodes: Vec<(usize, usize, usize, f64)> = Vec::new();
@@ -51,15 +53,14 @@ pub fn split_clips(datasets: &[EpisodeDataset], frames: usize, stride: usize, he
     (train, test)
 }
 
-/// The frames of a clip, `frames × (views · size) × size × 3` u8.
-pub fn load_clip(datasets: &[EpisodeDataset], clip: ClipRef, frames: usize) -> Result<Vec<u8>, DatasetError> {
+/// The frames of a clip, `frames × (views · size) × size × 3` u8, its
+/// padded frames made by `fill`.
+pub fn load_clip(datasets: &[EpisodeDataset], clip: ClipRef, frames: usize, fill: HistoryFill) -> Result<Vec<u8>, DatasetError> {
     let ds = &datasets[clip.dataset];
     if clip.padded == 0 {
         return ds.frames(clip.episode, clip.start, frames);
     }
-    let mut out = vec![0u8; clip.padded * ds.meta.spec.frame_bytes()];
-    out.extend(ds.frames(clip.episode, 0, frames - clip.padded)?);
-    Ok(out)
+    Ok(fill_front(&ds.frames(clip.episode, 0, frames - clip.padded)?, ds.meta.spec.frame_bytes(), clip.padded, fill))
 }
 
 /// PSNR of two u8 clips of equal length (255 peak); 99 dB when equal.
@@ -248,11 +249,15 @@ mod tests {
             assert!(train.iter().all(|c| c.episode != t.episode), "episode {} is in both parts", t.episode);
         }
         let padded = *train.iter().find(|c| c.padded == 3).unwrap();
-        let clip = load_clip(&ds, padded, 4).unwrap();
+        let clip = load_clip(&ds, padded, 4, HistoryFill::Zeros).unwrap();
         assert!(clip[..3 * 12].iter().all(|&b| b == 0), "three zero frames first");
         assert_eq!(clip[3 * 12] as usize, 10 * padded.episode, "then the episode's first frame");
+        let clip = load_clip(&ds, padded, 4, HistoryFill::FirstFrame).unwrap();
+        assert!(clip.chunks(12).all(|f| f == &clip[3 * 12..]), "the first frame four times");
+        assert_eq!(clip[0] as usize, 10 * padded.episode);
         let c = train[1];
-        let clip = load_clip(&ds, c, 4).unwrap();
+        assert_eq!(load_clip(&ds, c, 4, HistoryFill::FirstFrame).unwrap(), load_clip(&ds, c, 4, HistoryFill::Zeros).unwrap());
+        let clip = load_clip(&ds, c, 4, HistoryFill::Zeros).unwrap();
         assert_eq!(clip.len(), 4 * 12);
         assert_eq!(clip[0] as usize, 10 * c.episode + c.start);
         assert_eq!(clip[3 * 12] as usize, 10 * c.episode + c.start + 3);

@@ -50,7 +50,7 @@ pub fn write_synthetic_tokens(dir: &Path, spec: &SyntheticTokens) -> Result<Toke
         source_hash: String::new(),
         grid: spec.grid,
         codebook_size: spec.codebook_size,
-        layout: ClipLayout { clip_frames: spec.clip_frames, stride: 1, pad_start: false },
+        layout: ClipLayout { clip_frames: spec.clip_frames, stride: 1, pad_start: false, fill: vpdd_config::HistoryFill::Zeros },
         frame_size: spec.frame_size,
         action_dims: 0,
         action_bins: 0,

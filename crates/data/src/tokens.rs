@@ -14,8 +14,8 @@
 //!
 //! Clip c of an episode holds the `clip_frames` frames that end at frame
 //! `first_end + c·stride`; with `pad_start` the first clips reach before the
-//! episode's start and are zero-filled there, as the policy's history is at
-//! the start of an episode. The writer works in a `.partial` folder and
+//! episode's start and are filled there (black frames, or the first frame
+//! repeated: `fill`), as the policy's history is at the start of an episode. The writer works in a `.partial` folder and
 //! renames it into place when done, so a dataset that opens is complete.
 
 use crate::atomic;
@@ -26,6 +26,7 @@ use std::collections::HashMap;
 use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
+use vpdd_config::HistoryFill;
 
 pub const TOKEN_SCHEMA: u32 = 1;
 
@@ -34,9 +35,13 @@ pub const TOKEN_SCHEMA: u32 = 1;
 pub struct ClipLayout {
     pub clip_frames: u32,
     pub stride: u32,
-    /// Clips end at every `stride`-th frame from frame 0 (zero-filled before
+    /// Clips end at every `stride`-th frame from frame 0 (filled before
     /// the start) instead of from frame `clip_frames - 1`.
     pub pad_start: bool,
+    /// What fills the frames before the start (absent in token datasets
+    /// made before it existed: zeros).
+    #[serde(default, skip_serializing_if = "HistoryFill::is_zeros")]
+    pub fill: HistoryFill,
 }
 
 impl ClipLayout {
@@ -61,14 +66,24 @@ impl ClipLayout {
 }
 
 /// The `clip_frames` frames ending at frame `end` (`frames` is the episode's
-/// `n × frame_bytes` bytes), zero-filled before the episode's first frame.
-pub fn clip_ending_at(frames: &[u8], frame_bytes: usize, end: usize, clip_frames: usize) -> Vec<u8> {
-    let mut clip = vec![0u8; clip_frames * frame_bytes];
-    for i in 0..clip_frames {
-        if let Some(f) = (end + i + 1).checked_sub(clip_frames) {
-            clip[i * frame_bytes..(i + 1) * frame_bytes].copy_from_slice(&frames[f * frame_bytes..(f + 1) * frame_bytes]);
-        }
+/// `n × frame_bytes` bytes), filled by `fill` before the episode's first frame.
+pub fn clip_ending_at(frames: &[u8], frame_bytes: usize, end: usize, clip_frames: usize, fill: HistoryFill) -> Vec<u8> {
+    let first = (end + 1).saturating_sub(clip_frames);
+    fill_front(&frames[first * frame_bytes..(end + 1) * frame_bytes], frame_bytes, clip_frames - (end + 1 - first), fill)
+}
+
+/// A clip of `frames` (whole frames of `frame_bytes`, oldest first, at least
+/// one) preceded by `missing` frames of `fill`: black, or `frames`' first
+/// frame repeated. The one place a history reaching before an episode's start
+/// is made, for training and acting alike.
+pub fn fill_front(frames: &[u8], frame_bytes: usize, missing: usize, fill: HistoryFill) -> Vec<u8> {
+    debug_assert!(frames.len() >= frame_bytes && frames.len() % frame_bytes == 0, "whole frames, at least one");
+    let mut clip = Vec::with_capacity(frames.len() + missing * frame_bytes);
+    match fill {
+        HistoryFill::Zeros => clip.resize(missing * frame_bytes, 0),
+        HistoryFill::FirstFrame => (0..missing).for_each(|_| clip.extend_from_slice(&frames[..frame_bytes])),
     }
+    clip.extend_from_slice(frames);
     clip
 }
 
@@ -513,7 +528,7 @@ mod tests {
             source_hash: "s".into(),
             grid: [1, 2, 2],
             codebook_size: 8,
-            layout: ClipLayout { clip_frames: 4, stride: 1, pad_start: true },
+            layout: ClipLayout { clip_frames: 4, stride: 1, pad_start: true, fill: HistoryFill::Zeros },
             frame_size: 8,
             action_dims: dims,
             action_bins: if dims == 0 { 0 } else { 5 },
@@ -624,14 +639,29 @@ mod tests {
     }
 
     #[test]
-    fn clips_end_at_each_stride_and_are_zero_filled_before_the_start() {
+    fn clips_end_at_each_stride_and_are_filled_before_the_start() {
         let frames: Vec<u8> = (1..=6).collect(); // 6 frames of 1 byte
-        assert_eq!(clip_ending_at(&frames, 1, 0, 4), vec![0, 0, 0, 1]);
-        assert_eq!(clip_ending_at(&frames, 1, 2, 4), vec![0, 1, 2, 3]);
-        assert_eq!(clip_ending_at(&frames, 1, 5, 4), vec![3, 4, 5, 6]);
-        let padded = ClipLayout { clip_frames: 4, stride: 1, pad_start: true };
+        let zeros = HistoryFill::Zeros;
+        assert_eq!(clip_ending_at(&frames, 1, 0, 4, zeros), vec![0, 0, 0, 1]);
+        assert_eq!(clip_ending_at(&frames, 1, 2, 4, zeros), vec![0, 1, 2, 3]);
+        assert_eq!(clip_ending_at(&frames, 1, 5, 4, zeros), vec![3, 4, 5, 6]);
+        let first = HistoryFill::FirstFrame;
+        assert_eq!(clip_ending_at(&frames, 1, 0, 4, first), vec![1, 1, 1, 1]);
+        assert_eq!(clip_ending_at(&frames, 1, 1, 4, first), vec![1, 1, 1, 2]);
+        assert_eq!(clip_ending_at(&frames, 1, 5, 4, first), vec![3, 4, 5, 6], "a clip inside the episode has no fill");
+        // frames of 2 bytes: the fill repeats whole frames
+        let wide: Vec<u8> = (1..=4).collect();
+        assert_eq!(clip_ending_at(&wide, 2, 1, 3, first), vec![1, 2, 1, 2, 3, 4]);
+        assert_eq!(clip_ending_at(&wide, 2, 1, 3, zeros), vec![0, 0, 1, 2, 3, 4]);
+        let padded = ClipLayout { clip_frames: 4, stride: 1, pad_start: true, fill: zeros };
+        // a layout written before `fill` existed reads as zeros, and zeros are not written
+        let old: ClipLayout = serde_json::from_str(r#"{"clip_frames":4,"stride":1,"pad_start":true}"#).unwrap();
+        assert_eq!(old, padded);
+        assert!(!serde_json::to_string(&padded).unwrap().contains("fill"));
+        let filled = ClipLayout { fill: first, ..padded };
+        assert_eq!(serde_json::from_str::<ClipLayout>(&serde_json::to_string(&filled).unwrap()).unwrap(), filled);
         assert_eq!(padded.clip_ends(6).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4, 5]);
-        let strided = ClipLayout { clip_frames: 4, stride: 8, pad_start: false };
+        let strided = ClipLayout { clip_frames: 4, stride: 8, pad_start: false, fill: zeros };
         assert_eq!(strided.clip_ends(20).collect::<Vec<_>>(), vec![3, 11, 19]);
         assert_eq!(padded.clip_after(1, 20, 6), 5);
         assert_eq!(padded.clip_after(1, 3, 6), 4);

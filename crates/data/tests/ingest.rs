@@ -98,7 +98,7 @@ fn a_known_video_keeps_frame_order_and_the_clip_stride_and_loses_its_static_clip
     let (clips, _) = split_clips(&datasets, 4, 8, 0.0);
     let starts: Vec<(usize, usize)> = clips.iter().map(|c| (c.episode, c.start)).collect();
     assert_eq!(starts, vec![(0, 0), (0, 8), (1, 0), (1, 8), (1, 16)], "the loader gives back exactly the kept clips");
-    assert_eq!(load_clip(&datasets, clips[3], 4).unwrap()[0], level(32));
+    assert_eq!(load_clip(&datasets, clips[3], 4, vpdd_config::HistoryFill::Zeros).unwrap()[0], level(32));
     std::fs::remove_dir_all(dir).unwrap();
 }
 

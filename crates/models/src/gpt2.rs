@@ -20,7 +20,7 @@ use serde_json::json;
 use std::path::Path;
 use tch::nn::{self, Module};
 use tch::{Device, Tensor};
-use vpdd_config::{ActionModelConfig, Config};
+use vpdd_config::{ActionModelConfig, Config, HistoryFill};
 use vpdd_data::ActionTokenizer;
 
 /// What p_θ2 is built from: `[action_model]` and the shapes it meets, taken
@@ -319,6 +319,34 @@ impl ActionContext {
     }
 }
 
+/// What an action model's checkpoint records, beside its own sections, of the
+/// config it must act under: how the history is filled before an episode's
+/// start (named only when not zeros, so that older checkpoints still match).
+pub fn record_acting_config(inputs: &mut serde_json::Value, config: &Config) {
+    if !config.data.history_fill.is_zeros() {
+        inputs["history_fill"] = json!(config.data.history_fill);
+    }
+}
+
+/// That the action model `name` in `dir`, trained from `inputs`, can act
+/// under `config`: the same [action_model] and [actions], and histories
+/// filled the same way ([`record_acting_config`]).
+pub fn require_acting_config(name: &str, dir: &Path, inputs: &serde_json::Value, config: &Config) -> Result<()> {
+    if inputs["action_model"] != json!(config.action_model) || inputs["actions"] != json!(config.actions) {
+        bail!("{name} in {} was trained with another [action_model] or [actions] than this config's", dir.display());
+    }
+    let trained = inputs.get("history_fill").map_or(Ok(HistoryFill::Zeros), |f| serde_json::from_value(f.clone()))?;
+    if trained != config.data.history_fill {
+        bail!(
+            "{name} in {} was trained on histories filled with data.history_fill = \"{}\"; this config has \"{}\"",
+            dir.display(),
+            trained.name(),
+            config.data.history_fill.name()
+        );
+    }
+    Ok(())
+}
+
 /// p_θ2 as trained in `dir`, frozen, with the action tokenizer it was trained with.
 pub fn load_action_model(
     dir: &Path,
@@ -331,9 +359,7 @@ pub fn load_action_model(
     if state.stage != "finetune" {
         bail!("{} holds a {} checkpoint, not p_θ2's (finetune)", dir.display(), state.stage);
     }
-    if state.inputs["action_model"] != json!(config.action_model) || state.inputs["actions"] != json!(config.actions) {
-        bail!("p_θ2 in {} was trained with another [action_model] or [actions] than this config's", dir.display());
-    }
+    require_acting_config("p_θ2", dir, &state.inputs, config)?;
     let dim = state.inputs["video_model_inputs"]["language"]["dim"].as_i64().context("state.json: language dim")?;
     let proprio_dims = state.inputs["proprio_dims"].as_i64().unwrap_or(0);
     let mut vs = nn::VarStore::new(device);

@@ -163,7 +163,7 @@ pub(crate) fn vqvae(stages: &mut Stages, c: &Config, clip_sets: &[PathBuf], out:
 #[derive(Debug, Clone, Copy)]
 pub(crate) enum Clips {
     /// Robot demos and actionless robot video: a clip at every step, the
-    /// first ones zero-filled, as the policy sees them (with the config's
+    /// first ones filled before the start (data.history_fill), as the policy sees them (with the config's
     /// shifted copies for demos).
     EveryStep,
     /// Human clips every 8 frames, as the paper cuts Ego4D.
@@ -190,6 +190,7 @@ pub(crate) fn encode(
         out: out.to_path_buf(),
         stride,
         pad_start,
+        fill: c.data.history_fill,
         batch: 64,
         actions: c.actions.clone(),
         action_tokenizer: None,

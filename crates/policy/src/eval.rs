@@ -378,7 +378,7 @@ fn next_actions(
     if !deciding.is_empty() {
         let histories: Vec<Vec<u8>> = deciding
             .iter()
-            .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f))
+            .map(|&i| clip_ending_at(&running[i].frames, frame_bytes, running[i].frames.len() / frame_bytes - 1, f, c.data.history_fill))
             .collect();
         let proprio: Vec<Vec<f32>> = deciding.iter().map(|&i| running[i].proprio.clone()).collect();
         let start = Instant::now();

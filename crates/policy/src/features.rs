@@ -144,9 +144,7 @@ impl FeaturePolicy {
         instructions: Instructions,
     ) -> Result<Self> {
         let inputs = &state.inputs;
-        if inputs["action_model"] != json!(config.action_model) || inputs["actions"] != json!(config.actions) {
-            bail!("the head in {} was trained with another [action_model] or [actions] than this config's", dir.display());
-        }
+        vpdd_models::gpt2::require_acting_config("the head", dir, inputs, config)?;
         ensure!(
             inputs["language"]["encoder"] == json!(instructions.encoder),
             "the head in {} was trained with instructions embedded by {}, not by {}",

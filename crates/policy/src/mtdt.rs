@@ -6,7 +6,6 @@
 use crate::policy::{decode_plan, history_codes, proprio_tensor, require_frames_of, require_trained_on};
 use crate::Decision;
 use anyhow::{bail, ensure, Context, Result};
-use serde_json::json;
 use std::path::Path;
 use tch::{nn, Device, Kind};
 use vpdd_config::Config;
@@ -35,9 +34,7 @@ impl MtdtPolicy {
             bail!("{} holds a {} checkpoint, not Video-MTDT's ({STAGE})", dir.display(), state.stage);
         }
         let inputs = &state.inputs;
-        if inputs["action_model"] != json!(config.action_model) || inputs["actions"] != json!(config.actions) {
-            bail!("Video-MTDT in {} was trained with another [action_model] or [actions] than this config's", dir.display());
-        }
+        vpdd_models::gpt2::require_acting_config("Video-MTDT", dir, inputs, config)?;
         require_trained_on("Video-MTDT", dir, inputs, &vqvae, &instructions)?;
         let dim = inputs["language"]["dim"].as_i64().context("state.json: language.dim")?;
         let proprio_dims = inputs["proprio_dims"].as_i64().unwrap_or(0);

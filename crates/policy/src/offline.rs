@@ -251,7 +251,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
     };
     std::fs::create_dir_all(out)?;
     let (size, views) = (c.data.frame_size, c.data.views());
-    let (fb, f) = (c.data.frame_bytes(), c.data.clip_frames as usize);
+    let (fb, f, fill) = (c.data.frame_bytes(), c.data.clip_frames as usize, c.data.history_fill);
     let gap = c.data.future_gap as usize;
     let dims = c.action_dims() as usize;
     let p_dims = policy.proprio_dims();
@@ -272,9 +272,9 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
             for p in chunk {
                 let ep = ds.episode(p.episode)?;
                 let n = ep.frames.len() / fb;
-                let history = clip_ending_at(&ep.frames, fb, p.step, f);
+                let history = clip_ending_at(&ep.frames, fb, p.step, f, fill);
                 histories.push(if still_history { last_frame_repeated(&history, fb, f) } else { history });
-                futures.push(clip_ending_at(&ep.frames, fb, (p.step + gap).min(n - 1), f));
+                futures.push(clip_ending_at(&ep.frames, fb, (p.step + gap).min(n - 1), f, fill));
                 experts.push(ep.actions[p.step * dims..(p.step + 1) * dims].to_vec());
                 if p_dims > 0 {
                     ensure!(

@@ -1,4 +1,4 @@
-//! The VPDD policy: the last 4 frames (zero-filled at an episode's start)
+//! The VPDD policy: the last 4 frames (filled at an episode's start as `data.history_fill` says)
 //! are encoded by the VQ-VAE; video and action tokens are denoised jointly
 //! from all-[MASK] (p_θ1 gives x̃0 for the future clip and z, p_θ2 gives x̃0
 //! for the actions from z, at every reverse step); the first of the H

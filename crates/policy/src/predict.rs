@@ -18,8 +18,8 @@ pub fn predict_at_step(policy: &Policy, frames: &[u8], step: usize, instruction:
     let (fb, f) = (c.data.frame_bytes(), c.data.clip_frames as usize);
     let n = frames.len() / fb;
     ensure!(step < n, "step {step} is past the episode's {n} frames");
-    let history = clip_ending_at(frames, fb, step, f);
-    let real = clip_ending_at(frames, fb, (step + c.data.future_gap as usize).min(n - 1), f);
+    let history = clip_ending_at(frames, fb, step, f, c.data.history_fill);
+    let real = clip_ending_at(frames, fb, (step + c.data.future_gap as usize).min(n - 1), f, c.data.history_fill);
     let dev = policy.vqvae.vs.device();
     let codes = encode_clips(&policy.vqvae, &history)?;
     let codes = tch::Tensor::from_slice(&codes.iter().map(|&c| c as i64).collect::<Vec<_>>()).unsqueeze(0).to_device(dev);
@@ -74,7 +74,7 @@ mod tests {
         let frames: Vec<u8> = (0..n).flat_map(|t| std::iter::repeat_n(t as u8, fb)).collect();
         let step = 4;
         let (history, predicted, real) = predict_at_step(&policy, &frames, step, "reach the goal").unwrap();
-        assert_eq!(history, clip_ending_at(&frames, fb, step, f));
+        assert_eq!(history, clip_ending_at(&frames, fb, step, f, c.data.history_fill));
         assert_eq!(history[history.len() - 1], step as u8, "the history ends at the step");
         assert_eq!(real[real.len() - 1], (step + gap) as u8, "the real future ends future_gap frames later");
         assert_eq!(predicted.len(), f * fb, "one decoded clip");

@@ -9,7 +9,7 @@
 //!   "proprio": [x, y, z, gripper]}`: up to `clip_frames` frames, oldest
 //!   first, each `frame_size² × 3` raw RGB bytes (row-major, top row first;
 //!   with several `cameras`, their views stacked top to bottom, so
-//!   `views · frame_size² × 3`), base64; fewer frames are zero-filled in front as at an episode's start.
+//!   `views · frame_size² × 3`), base64; fewer frames are filled in front (`data.history_fill`: black, or the oldest frame repeated) as at an episode's start.
 //!   `proprio` only for a policy that takes it. Answer: `{"action": […],
 //!   "plan": [[…], …], "batch": n, "latency_ms": {"queue", "policy", "total"}}`:
 //!   the action to execute now, the H planned ones (a client executes
@@ -35,6 +35,7 @@ use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
+use vpdd_config::HistoryFill;
 use vpdd_policy::Policy;
 
 pub mod load;
@@ -108,6 +109,10 @@ pub struct PolicySpec {
     /// stacked top to bottom, `(views · frame_size) × frame_size × 3` bytes.
     pub cameras: Vec<String>,
     pub view_crop: f64,
+    /// What stands before the first frame when a request gives fewer than
+    /// `clip_frames` (at an episode's start): black frames or the oldest
+    /// given frame repeated, as the policy was trained.
+    pub history_fill: HistoryFill,
 }
 
 impl PolicySpec {
@@ -131,6 +136,7 @@ impl PolicySpec {
             camera: d.camera.clone(),
             cameras: d.cameras(),
             view_crop: d.view_crop,
+            history_fill: d.history_fill,
         }
     }
 
@@ -139,8 +145,8 @@ impl PolicySpec {
         self.cameras.len().max(1) * (self.frame_size * self.frame_size * 3) as usize
     }
 
-    /// The history clip (zero-filled in front) and proprioception of a
-    /// request, or why it cannot be answered.
+    /// The history clip (filled in front by `history_fill`) and
+    /// proprioception of a request, or why it cannot be answered.
     pub fn check(&self, r: &ActRequest) -> Result<(Vec<u8>, Vec<f32>), String> {
         if !self.instructions.contains(&r.instruction) {
             return Err(format!("unknown instruction \"{}\"; this policy knows: {}", r.instruction, self.instructions.join(" | ")));
@@ -150,15 +156,16 @@ impl PolicySpec {
             return Err(format!("frames: give 1 to {f} frames (oldest first), got {}", r.frames.len()));
         }
         let n = self.frame_bytes();
-        let mut clip = vec![0u8; n * (f - r.frames.len())];
+        let mut given = Vec::with_capacity(n * r.frames.len());
         for (i, b64) in r.frames.iter().enumerate() {
             let raw = base64::engine::general_purpose::STANDARD.decode(b64).map_err(|e| format!("frames[{i}]: not base64 ({e})"))?;
             if raw.len() != n {
                 let (s, v) = (self.frame_size, self.cameras.len().max(1));
                 return Err(format!("frames[{i}]: {} bytes, a frame is {v} view(s) of {s}×{s}×3 = {n} raw RGB bytes", raw.len()));
             }
-            clip.extend(raw);
+            given.extend(raw);
         }
+        let clip = vpdd_data::tokens::fill_front(&given, n, f - r.frames.len(), self.history_fill);
         let proprio = match (&r.proprio, self.proprio_dims) {
             (None, 0) => Vec::new(),
             (Some(p), d) if p.len() == d && d > 0 => {
@@ -415,6 +422,7 @@ mod tests {
             camera: "corner2".into(),
             cameras: vec!["corner2".into()],
             view_crop: 1.0,
+            history_fill: HistoryFill::Zeros,
         }
     }
 
@@ -422,15 +430,18 @@ mod tests {
         ActRequest { instruction: "reach the goal".into(), frames: frames.iter().map(|f| frame_base64(f)).collect(), proprio }
     }
 
-    /// Frames come back byte for byte, oldest first, zero-filled in front
-    /// when fewer than a clip's are given (as at an episode's start).
+    /// Frames come back byte for byte, oldest first, filled in front when
+    /// fewer than a clip's are given (as at an episode's start).
     #[test]
-    fn a_request_decodes_to_the_zero_filled_history_clip() {
+    fn a_request_decodes_to_the_filled_history_clip() {
         let a: Vec<u8> = (0..12).collect();
         let b: Vec<u8> = (100..112).collect();
         let (clip, proprio) = spec(0).check(&request(&[a.clone(), b.clone()], None)).unwrap();
         assert_eq!(clip, [vec![0u8; 12], a.clone(), b.clone()].concat());
         assert!(proprio.is_empty());
+        let first_frame = PolicySpec { history_fill: HistoryFill::FirstFrame, ..spec(0) };
+        let (clip, _) = first_frame.check(&request(&[a.clone(), b.clone()], None)).unwrap();
+        assert_eq!(clip, [a.clone(), a.clone(), b.clone()].concat(), "the oldest given frame repeated");
         let (clip, proprio) = spec(4).check(&request(&[b.clone(), a.clone(), b.clone()], Some(vec![0.1, 0.2, 0.3, 1.0]))).unwrap();
         assert_eq!(clip, [b.clone(), a, b].concat());
         assert_eq!(proprio, vec![0.1, 0.2, 0.3, 1.0]);

@@ -136,7 +136,7 @@ pub fn used_episodes(ds: &TokenDataset, demos_per_task: Option<u32>) -> Result<V
 }
 
 /// The clips at which the robot acts (fine-tuning): clip c must end at frame
-/// c (stride 1, zero-filled start) so that action c is the one taken there.
+/// c (stride 1, filled start) so that action c is the one taken there.
 pub fn acting_clips(datasets: &[TokenDataset], demos_per_task: Option<u32>) -> Result<Vec<Item>> {
     let mut items = Vec::new();
     for (d, ds) in datasets.iter().enumerate() {

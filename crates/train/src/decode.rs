@@ -4,6 +4,7 @@
 
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
+use vpdd_config::HistoryFill;
 use vpdd_data::tokens::{clip_ending_at, TokenDataset};
 use vpdd_data::visual::{frames_to_images, grid, save_gif, save_png, upscale};
 use vpdd_data::EpisodeDataset;
@@ -17,6 +18,8 @@ pub struct EpisodeCodes {
     pub original: Option<Vec<u8>>,
     /// The frame each clip ends at.
     pub ends: Vec<usize>,
+    /// What fills a clip's frames before the episode's start.
+    pub fill: HistoryFill,
     /// Task, instruction and (for a shifted copy) its offset, for people.
     pub what: String,
 }
@@ -37,7 +40,7 @@ pub fn codes_of_token_episode(vqvae: &TrainedVqVae, dir: &Path, episode: usize) 
     let copy =
         ep.record.shift.map_or(String::new(), |[dx, dy]| format!(", shifted copy ({dx}, {dy}) of demo {}", ep.record.source_episode));
     let what = format!("{} \"{}\"{copy}", ep.record.task, ep.record.instruction);
-    Ok(EpisodeCodes { codes: ep.video, original, ends, what })
+    Ok(EpisodeCodes { codes: ep.video, original, ends, fill: ds.meta.layout.fill, what })
 }
 
 /// Every clip of episode `episode` of the episode dataset `dir`, encoded.
@@ -48,10 +51,10 @@ pub fn codes_of_episode(vqvae: &TrainedVqVae, dir: &Path, episode: usize) -> Res
     ds.require_frames(d).with_context(|| format!("the VQ-VAE in {} was trained on other frames", vqvae.weights.display()))?;
     let ep = ds.episode(episode)?;
     let ends: Vec<usize> = (0..ep.frames.len() / frame_bytes).collect();
-    let clips: Vec<u8> = ends.iter().flat_map(|&e| clip_ending_at(&ep.frames, frame_bytes, e, f)).collect();
+    let clips: Vec<u8> = ends.iter().flat_map(|&e| clip_ending_at(&ep.frames, frame_bytes, e, f, d.history_fill)).collect();
     let codes = clips.chunks(64 * f * frame_bytes).map(|c| encode_clips(vqvae, c)).collect::<Result<Vec<_>>>()?.concat();
     let what = format!("{} \"{}\"", ep.record.task, ep.record.instruction);
-    Ok(EpisodeCodes { codes, original: Some(ep.frames), ends, what })
+    Ok(EpisodeCodes { codes, original: Some(ep.frames), ends, fill: d.history_fill, what })
 }
 
 /// What [`save_reconstruction`] wrote.
@@ -75,7 +78,7 @@ pub fn save_reconstruction(vqvae: &TrainedVqVae, e: &EpisodeCodes, shown: usize,
     let n = decoded.len() / clip_bytes;
     let clip_images = |c: usize| frames_to_images(&decoded[c * clip_bytes..(c + 1) * clip_bytes], size, views);
     let original_clip =
-        |c: usize| e.original.as_ref().map(|o| frames_to_images(&clip_ending_at(o, frame_bytes, e.ends[c], f), size, views));
+        |c: usize| e.original.as_ref().map(|o| frames_to_images(&clip_ending_at(o, frame_bytes, e.ends[c], f, e.fill), size, views));
     let k = shown.clamp(1, n);
     let rows: Vec<usize> = (0..k).map(|i| if k == 1 { 0 } else { i * (n - 1) / (k - 1) }).collect();
     let mut cells = Vec::new();
@@ -100,7 +103,7 @@ pub fn save_reconstruction(vqvae: &TrainedVqVae, e: &EpisodeCodes, shown: usize,
     save_gif(&gif, 10, &gif_path)?;
     // Clips of equal size: the PSNR of them all is the one over their concatenation.
     let psnr = e.original.as_ref().map(|o| {
-        let originals: Vec<u8> = (0..n).flat_map(|c| clip_ending_at(o, frame_bytes, e.ends[c], f)).collect();
+        let originals: Vec<u8> = (0..n).flat_map(|c| clip_ending_at(o, frame_bytes, e.ends[c], f, e.fill)).collect();
         vpdd_data::clips::psnr(&originals, &decoded)
     });
     Ok(Reconstruction { clips: n, psnr, png, gif: gif_path })

@@ -6,7 +6,7 @@
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
-use vpdd_config::ActionConfig;
+use vpdd_config::{ActionConfig, HistoryFill};
 use vpdd_data::clips::{shift_frames, shift_offset};
 use vpdd_data::tokens::{clip_ending_at, ClipLayout, ShiftRecord, TokenDataset, TokenEpisodeData, TokenMeta, TokenWriter, TOKEN_SCHEMA};
 use vpdd_data::{ActionTokenizer, EpisodeActions, EpisodeDataset};
@@ -19,8 +19,10 @@ pub struct EncodeOptions {
     pub out: PathBuf,
     /// Clip stride in frames: 1 for robot demos (a history clip at every step).
     pub stride: u32,
-    /// Zero-filled clips at the episode's start, as the policy sees them.
+    /// Filled clips at the episode's start, as the policy sees them.
     pub pad_start: bool,
+    /// What fills them (`data.history_fill`).
+    pub fill: HistoryFill,
     /// Clips per encoder call.
     pub batch: usize,
     /// How actions are binned; an existing tokenizer to reuse instead of fitting one.
@@ -63,14 +65,18 @@ pub fn frames_as_encoded(frames: &[u8], shift: Option<[i32; 2]>, size: usize) ->
     }
 }
 
+/// The clip layout that `opts` encodes clips of `clip_frames` frames in.
+fn layout_of(opts: &EncodeOptions, clip_frames: u32) -> ClipLayout {
+    ClipLayout { clip_frames, stride: opts.stride, pad_start: opts.pad_start, fill: opts.fill }
+}
+
 /// Whether `out` already holds the tokens that `opts` would write with `vqvae`.
 pub fn is_up_to_date(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> bool {
     match (TokenDataset::open(&opts.out), source_hash(&opts.source)) {
         (Ok(ds), Ok(h)) => {
             ds.meta.vqvae_hash == vqvae.hash
                 && ds.meta.source_hash == h
-                && ds.meta.layout
-                    == ClipLayout { clip_frames: vqvae.config.data.clip_frames, stride: opts.stride, pad_start: opts.pad_start }
+                && ds.meta.layout == layout_of(opts, vqvae.config.data.clip_frames)
                 && ds.meta.shift_augment == opts.shift_augment
         }
         _ => false,
@@ -108,7 +114,8 @@ fn encode_episode(vqvae: &TrainedVqVae, frames: &[u8], layout: ClipLayout, batch
     let ends: Vec<usize> = layout.clip_ends(frames.len() / frame_bytes).collect();
     let mut codes = Vec::new();
     for chunk in ends.chunks(batch.max(1)) {
-        let clips: Vec<u8> = chunk.iter().flat_map(|&e| clip_ending_at(frames, frame_bytes, e, c.clip_frames as usize)).collect();
+        let clips: Vec<u8> =
+            chunk.iter().flat_map(|&e| clip_ending_at(frames, frame_bytes, e, c.clip_frames as usize, layout.fill)).collect();
         codes.extend(encode_clips(vqvae, &clips)?);
         bar.inc(chunk.len() as u64);
     }
@@ -150,7 +157,7 @@ pub fn encode_dataset(opts: &EncodeOptions, vqvae: &TrainedVqVae) -> Result<Toke
     if opts.stride == 0 {
         bail!("--stride must be at least 1");
     }
-    let layout = ClipLayout { clip_frames: data.clip_frames, stride: opts.stride, pad_start: opts.pad_start };
+    let layout = layout_of(opts, data.clip_frames);
     let tokenizer = fit_actions(opts, &ds)?;
     if opts.shift_augment.is_some() && tokenizer.is_none() {
         bail!("{}: shifted copies (data.shift_augment) are made of robot demos only, and it has no actions", opts.source.display());

@@ -20,7 +20,7 @@ use serde_json::json;
 use std::collections::HashMap;
 use std::path::PathBuf;
 use tch::{nn, Device, Kind, Tensor};
-use vpdd_config::Config;
+use vpdd_config::{Config, HistoryFill};
 use vpdd_data::tokens::TokenDataset;
 use vpdd_diffusion::{Diffusion, LossTerms};
 use vpdd_models::feature_head::{feature_head_config, EncoderKind, FEATURE_BATCH, STAGE};
@@ -100,17 +100,26 @@ impl DemoFeatures {
     }
 
     /// z `[B, T, F]` of the items' history clips (T = `clip_frames`, the
-    /// last being the frame the action is taken at).
-    pub fn history(&self, datasets: &[TokenDataset], items: &[Item], clip_frames: usize, device: Device) -> Result<Tensor> {
+    /// last being the frame the action is taken at), filled before an
+    /// episode's start as the policy's history is (`fill`).
+    pub fn history(
+        &self,
+        datasets: &[TokenDataset],
+        items: &[Item],
+        clip_frames: usize,
+        fill: HistoryFill,
+        device: Device,
+    ) -> Result<Tensor> {
         let mut rows = Vec::with_capacity(items.len() * clip_frames);
         for it in items {
             let source = datasets[it.dataset].meta.episodes[it.episode].source_episode;
             let f = self.episodes.get(&(it.dataset, source)).context("an item whose episode's features were not computed")?;
             for i in 0..clip_frames {
-                // Acting clip c ends at frame c; frames before the start are blank.
+                // Acting clip c ends at frame c; frames before the start are blank or the first frame's.
                 rows.push(match (it.clip + i + 1).checked_sub(clip_frames) {
                     Some(frame) if (frame as i64) < f.size()[0] => f.get(frame as i64),
                     Some(_) => bail!("a clip past its episode's frames"),
+                    None if fill == HistoryFill::FirstFrame => f.get(0),
                     None => self.blank.shallow_clone(),
                 });
             }
@@ -137,7 +146,7 @@ enum ZOf<'a> {
 impl ZOf<'_> {
     fn of(&self, c: &Config, datasets: &[TokenDataset], drawn: &[Item], batch: &Batch, dev: Device) -> Result<Tensor> {
         match self {
-            ZOf::Frames(features) => features.history(datasets, drawn, c.data.clip_frames as usize, dev),
+            ZOf::Frames(features) => features.history(datasets, drawn, c.data.clip_frames as usize, c.data.history_fill, dev),
             ZOf::Soda(soda) => Ok(tch::no_grad(|| soda.represent(&batch.history, &batch.language))),
         }
     }
@@ -200,6 +209,7 @@ pub fn train_feature_head(opts: &FeatureOptions) -> Result<()> {
     for (key, value) in representation.as_object().expect("a JSON object") {
         inputs[key] = value.clone();
     }
+    vpdd_models::gpt2::record_acting_config(&mut inputs, c);
     let mut t = StageTrainer::start(stage, &mut vs, &opts.out, &c.finetune, inputs, &c.diffusion, opts.resume, opts.progress)?;
     tokenizer.save(&opts.out.join("actions.json"))?;
     let d = diffusion_of(c);

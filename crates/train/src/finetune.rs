@@ -123,6 +123,7 @@ pub fn finetune_inputs(
     if proprio_dims > 0 {
         inputs["proprio_dims"] = json!(proprio_dims);
     }
+    vpdd_models::gpt2::record_acting_config(&mut inputs, config);
     inputs
 }
 
@@ -178,6 +179,15 @@ pub struct DemoSteps {
 /// The [`DemoSteps`] of the token datasets `datasets` (opened from `dirs`) under `c`.
 pub fn demo_steps(c: &Config, dirs: &[PathBuf], datasets: &[TokenDataset]) -> Result<DemoSteps> {
     let tokenizer = shared_action_tokenizer(dirs)?;
+    // The policy will fill its history as the config says: the demos' first clips must have been cut the same way.
+    if let Some(ds) = datasets.iter().find(|d| d.meta.layout.fill != c.data.history_fill) {
+        bail!(
+            "token dataset {} was encoded with data.history_fill = \"{}\" and this config has \"{}\"; encode the demos again",
+            ds.dir.display(),
+            ds.meta.layout.fill.name(),
+            c.data.history_fill.name()
+        );
+    }
     let items = acting_clips(datasets, c.finetune.demos_per_task)?;
     if items.is_empty() {
         bail!("the token datasets hold no action step");

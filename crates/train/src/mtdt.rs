@@ -38,11 +38,13 @@ pub fn mtdt_inputs(
     instructions: &Instructions,
     proprio_dims: u32,
 ) -> serde_json::Value {
-    json!({
+    let mut inputs = json!({
         "baseline": "video-mtdt", "action_model": c.action_model, "actions": c.actions, "grid": c.token_grid(),
         "vqvae": vqvae_hash, "tokens": token_hashes, "language": { "encoder": instructions.encoder, "dim": instructions.dim },
         "proprio_dims": proprio_dims, "train": crate::stage::train_inputs(&c.finetune), "seed": c.seed,
-    })
+    });
+    vpdd_models::gpt2::record_acting_config(&mut inputs, c);
+    inputs
 }
 
 /// The behaviour-cloning loss on a robot batch (mean cross-entropy over the

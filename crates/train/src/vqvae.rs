@@ -6,7 +6,7 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use tch::nn;
 use tch::{Kind, Tensor};
-use vpdd_config::{Config, TrainConfig, VqVaeConfig};
+use vpdd_config::{Config, HistoryFill, TrainConfig, VqVaeConfig};
 use vpdd_data::clips::{load_clip, psnr_of_mse, split_clips, ClipRef};
 use vpdd_data::EpisodeDataset;
 use vpdd_dist::{rank_rows, Collective, Single};
@@ -43,6 +43,10 @@ pub fn vqvae_inputs(config: &Config, datasets: &[PathBuf], held_out: f64) -> Res
     if config.data.views() > 1 {
         inputs["cameras"] = serde_json::json!(config.data.cameras());
     }
+    // Named only when not zeros, for the same reason.
+    if !config.data.history_fill.is_zeros() {
+        inputs["history_fill"] = serde_json::json!(config.data.history_fill);
+    }
     Ok(inputs)
 }
 
@@ -69,10 +73,10 @@ pub fn same_architecture(a: &VqVaeConfig, b: &VqVaeConfig) -> bool {
 
 /// The clips' frames as the VQ-VAE's input, every view a clip of its own;
 /// `shape` is (view size, views).
-fn batch(datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, shape: (i64, i64)) -> Result<Tensor> {
+fn batch(datasets: &[EpisodeDataset], clips: &[ClipRef], frames: usize, fill: HistoryFill, shape: (i64, i64)) -> Result<Tensor> {
     let mut bytes = Vec::new();
     for &c in clips {
-        bytes.extend(load_clip(datasets, c, frames)?);
+        bytes.extend(load_clip(datasets, c, frames, fill)?);
     }
     Ok(vpdd_models::vqvae::clips_to_tensor(&bytes, clips.len() as i64, frames as i64, shape.0, shape.1))
 }
@@ -83,6 +87,7 @@ fn evaluate(
     datasets: &[EpisodeDataset],
     clips: &[ClipRef],
     frames: usize,
+    fill: HistoryFill,
     shape: (i64, i64),
     dev: tch::Device,
 ) -> Result<(f64, f64)> {
@@ -94,7 +99,7 @@ fn evaluate(
     let mut sum = 0.0;
     let mut used = vec![false; model.codebook.size() as usize];
     for chunk in picked.chunks(16) {
-        let out = model.forward(&batch(datasets, chunk, frames, shape)?.to_device(dev), false)?;
+        let out = model.forward(&batch(datasets, chunk, frames, fill, shape)?.to_device(dev), false)?;
         sum += out.mse.double_value(&[]) * chunk.len() as f64;
         for c in Vec::<i64>::try_from(out.codes.flatten(0, -1))? {
             used[c as usize] = true;
@@ -224,7 +229,7 @@ pub fn train_vqvae_in(opts: &VqVaeTrain, c: &dyn Collective, dev: tch::Device) -
             let draws = PoolDraws::draw(pool_rows, cfg.vqvae.code_dim as i64, cfg.vqvae.codebook_size as i64, dev);
             Ok((idx[rows.clone()].iter().map(|&i| train[i as usize]).collect::<Vec<ClipRef>>(), draws))
         })?;
-        let x = batch(&datasets, &picked, frames, shape)?.to_device(dev);
+        let x = batch(&datasets, &picked, frames, cfg.data.history_fill, shape)?.to_device(dev);
         let out = model.forward_in(&x, true, c, Some(&draws))?;
         let applied = t.apply_in(&out.loss, c)?;
         average_over_ranks(&batch_norm, c)?;
@@ -242,7 +247,7 @@ pub fn train_vqvae_in(opts: &VqVaeTrain, c: &dyn Collective, dev: tch::Device) -
             held_out_codes_used: None,
         };
         if c.is_root() && !held.is_empty() && (step % opts.eval_every == 0 || step == total) {
-            let (mse, used) = evaluate(&mut model, &datasets, &held, frames, shape, dev)?;
+            let (mse, used) = evaluate(&mut model, &datasets, &held, frames, cfg.data.history_fill, shape, dev)?;
             m.held_out_psnr = Some(psnr_of_mse(mse, 1.0));
             m.held_out_codes_used = Some(used);
         }

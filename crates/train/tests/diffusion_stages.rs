@@ -383,7 +383,7 @@ fn token_dataset(dir: &Path, c: &Config, hash: &str) {
         source_hash: "none".into(),
         grid: c.token_grid(),
         codebook_size: c.vqvae.codebook_size,
-        layout: ClipLayout { clip_frames: 4, stride: 1, pad_start: true },
+        layout: ClipLayout { clip_frames: 4, stride: 1, pad_start: true, fill: vpdd_config::HistoryFill::Zeros },
         frame_size: c.data.frame_size,
         action_dims: 2,
         action_bins: 8,
@@ -471,6 +471,15 @@ fn stages_checkpoint_resume_their_step_count_and_refuse_other_inputs() {
     let e = vpdd_models::gpt2::load_action_model(&fine_p, &c, c.video_model.width as i64, Device::Cpu, true).unwrap_err().to_string();
     assert!(e.contains("another [action_model]"), "{e}");
     std::fs::remove_dir_all(fine_p).unwrap();
+    // A history filled otherwise than the demos' tokens were cut is refused
+    // before training, and a p_θ2 under a config that fills otherwise than
+    // it was trained.
+    let mut filled = c.clone();
+    filled.data.history_fill = vpdd_config::HistoryFill::FirstFrame;
+    let e = finetune(&finetune_options(&tokens, &pre, &tmp("fine-filled"), &filled)).unwrap_err().to_string();
+    assert!(e.contains("history_fill = \"zeros\"") && e.contains("\"first_frame\"") && e.contains("encode the demos again"), "{e}");
+    let e = vpdd_models::gpt2::load_action_model(&fine, &filled, c.video_model.width as i64, Device::Cpu, true).unwrap_err().to_string();
+    assert!(e.contains("trained on histories filled with data.history_fill = \"zeros\""), "{e}");
     // 0 steps: the randomly initialised p_θ1 of the "without pre-training" baseline.
     let pre0 = tmp("pre0");
     let zero = PretrainOptions {

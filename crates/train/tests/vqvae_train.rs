@@ -4,7 +4,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use vpdd_config::Config;
+use vpdd_config::{Config, HistoryFill};
 use vpdd_data::{DatasetSpec, Episode, EpisodeWriter};
 use vpdd_train::vqvae::{train_vqvae, VqVaeTrain};
 
@@ -150,6 +150,7 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
         out: tokens.clone(),
         stride: 1,
         pad_start: true,
+        fill: HistoryFill::Zeros,
         batch: 5,
         actions: vpdd_config::Config::preset("micro").unwrap().actions,
         action_tokenizer: None,
@@ -173,7 +174,7 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
         // The stored codes are those of the clips, cut with zero-filled history.
         let frames = source.episode(e).unwrap().frames;
         for c in [0usize, 2, 12] {
-            let clip = clip_ending_at(&frames, frame_bytes, c, 4);
+            let clip = clip_ending_at(&frames, frame_bytes, c, 4, HistoryFill::Zeros);
             assert_eq!(encode_clips(&vq, &clip).unwrap(), ep.video[c * l..(c + 1) * l], "episode {e} clip {c}");
         }
         let decoded = decode_codes(&vq, &ep.video[..l]).unwrap();
@@ -182,6 +183,24 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
         assert_eq!(vpdd_models::vqvae::tensor_to_clips(&x, 1), decoded, "u8 → tensor → u8 is exact");
     }
     assert!(tokens.join("actions.json").is_file());
+
+    // Filled with the first frame (data.history_fill): another dataset, whose
+    // first clips are the first frame repeated and whose later clips are the
+    // zero-filled dataset's.
+    let first = tmp("enc-first-frame");
+    let first_opts = EncodeOptions { out: first.clone(), fill: HistoryFill::FirstFrame, ..opts.clone() };
+    assert!(!is_up_to_date(&EncodeOptions { out: tokens.clone(), ..first_opts.clone() }, &vq), "the zero-filled dataset is another");
+    encode_dataset(&first_opts, &vq).unwrap();
+    assert!(is_up_to_date(&first_opts, &vq));
+    let filled = TokenDataset::open(&first).unwrap();
+    assert_eq!(filled.meta.layout.fill, HistoryFill::FirstFrame);
+    let (ep, zero_filled) = (filled.episode(0).unwrap(), ds.episode(0).unwrap());
+    let frames = source.episode(0).unwrap().frames;
+    let still: Vec<u8> = frames[..frame_bytes].repeat(4);
+    assert_eq!(encode_clips(&vq, &still).unwrap(), ep.video[..l], "clip 0 is the first frame four times");
+    assert_ne!(ep.video[..l], zero_filled.video[..l]);
+    assert_eq!(ep.video[3 * l..], zero_filled.video[3 * l..], "from clip 3 on no frame is filled");
+    std::fs::remove_dir_all(first).unwrap();
 
     // Shifted copies: each demo, then 2 copies whose codes are those of its
     // frames moved by the recorded offset, with the demo's own actions.
@@ -208,7 +227,7 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
             assert_eq!((ep.record.source_episode, &ep.actions, &ep.record.task), (e as u32, &original.actions, &original.record.task));
             let moved = vpdd_data::clips::shift_frames(&frames, 16, dx, dy);
             for c in [0usize, 7] {
-                let clip = clip_ending_at(&moved, frame_bytes, c, 4);
+                let clip = clip_ending_at(&moved, frame_bytes, c, 4, HistoryFill::Zeros);
                 assert_eq!(encode_clips(&vq, &clip).unwrap(), ep.video[c * l..(c + 1) * l], "demo {e} copy {copy} clip {c}");
             }
         }
@@ -252,7 +271,7 @@ fn encode_writes_every_clip_decode_inverts_it_and_stale_tokens_are_refused() {
     let r = save_reconstruction(&vq, &from_tokens, 4, 2, &view.join("episode1")).unwrap();
     assert!(r.png.is_file() && r.gif.is_file());
     let frames = source.episode(1).unwrap().frames;
-    let originals: Vec<u8> = (0..13).flat_map(|c| clip_ending_at(&frames, frame_bytes, c, 4)).collect();
+    let originals: Vec<u8> = (0..13).flat_map(|c| clip_ending_at(&frames, frame_bytes, c, 4, HistoryFill::Zeros)).collect();
     let expected = vpdd_data::clips::psnr(&originals, &decode_codes(&vq, &from_tokens.codes).unwrap());
     assert_eq!(r.clips, 13);
     assert_eq!(r.psnr, Some(expected));
@@ -446,7 +465,7 @@ fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_r
 
     let frames = vpdd_data::EpisodeDataset::open(&data).unwrap().episode(1).unwrap().frames;
     let (view_bytes, frame_bytes) = (16 * 16 * 3, 2 * 16 * 16 * 3);
-    let clip = clip_ending_at(&frames, frame_bytes, 7, 4);
+    let clip = clip_ending_at(&frames, frame_bytes, 7, 4, HistoryFill::Zeros);
     let view = |v: usize| -> Vec<u8> { clip.chunks(frame_bytes).flat_map(|f| f[v * view_bytes..(v + 1) * view_bytes].to_vec()).collect() };
     let (codes0, codes1) = (encode_clips(&one, &view(0)).unwrap(), encode_clips(&one, &view(1)).unwrap());
     assert_ne!(codes0, codes1, "the views differ");
@@ -458,7 +477,7 @@ fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_r
         .flat_map(|f| [&decoded0[f * view_bytes..(f + 1) * view_bytes], &decoded1[f * view_bytes..(f + 1) * view_bytes]].concat())
         .collect();
     assert_eq!(decode_codes(&two, &codes).unwrap(), restacked, "each frame: view 0's decoding above view 1's");
-    let other = encode_clips(&two, &clip_ending_at(&frames, frame_bytes, 3, 4)).unwrap();
+    let other = encode_clips(&two, &clip_ending_at(&frames, frame_bytes, 3, 4, HistoryFill::Zeros)).unwrap();
     let both = [codes.clone(), other.clone()].concat();
     let one_by_one = [decode_codes(&two, &codes).unwrap(), decode_codes(&two, &other).unwrap()].concat();
     assert_eq!(decode_codes(&two, &both).unwrap(), one_by_one, "clips decoded together keep their order and views");
@@ -473,6 +492,7 @@ fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_r
         out: tokens.clone(),
         stride: 1,
         pad_start: true,
+        fill: HistoryFill::Zeros,
         batch: 8,
         actions: c.actions.clone(),
         action_tokenizer: Some(tokenizer.join("actions.json")),
