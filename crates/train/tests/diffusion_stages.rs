@@ -290,7 +290,9 @@ fn action_denoiser_tells_apart_by_proprioception_alone() {
 #[test]
 fn proprioception_left_out_makes_no_difference_to_the_condition() {
     let mut c = small_diffusion_config();
+    // No history at all (the read-out that `tiny` sets reads the history codes).
     c.action_model.history_input = false;
+    c.action_model.history_readout = 0;
     tch::manual_seed(5);
     let vs = nn::VarStore::new(Device::Cpu);
     let action = ActionDenoiser::new(&vs.root(), &c, 16, 8, 4);
@@ -316,6 +318,7 @@ fn proprioception_left_out_makes_no_difference_to_the_condition() {
 fn the_history_readout_starts_at_zero_and_is_one_linear_map_of_every_place() {
     let mut c = small_diffusion_config();
     c.action_model.history_input = true;
+    c.action_model.history_readout = 0;
     let (l, d, rank) = (c.tokens_per_clip() as i64, c.vqvae.code_dim as i64, 3i64);
     tch::manual_seed(5);
     let mut without_vs = nn::VarStore::new(Device::Cpu);
