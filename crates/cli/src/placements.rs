@@ -9,8 +9,10 @@ use vpdd_policy::placement::{fill_placements, placement_table};
 
 #[derive(Args, Debug)]
 pub struct PlacementArgs {
-    /// An evaluation's eval.json (`vpdd eval metaworld` or `vpdd run`).
-    eval: PathBuf,
+    /// Evaluations' eval.json (`vpdd eval metaworld` or `vpdd run`); several are pooled, each
+    /// episode counted once per file (the same goal under two policies counts twice).
+    #[arg(required = true, num_args = 1..)]
+    evals: Vec<PathBuf>,
     /// The config it was evaluated under (camera, crop and frame size of the simulator that
     /// replays goals recorded without their placement).
     #[arg(long, default_value = vpdd_config::DEFAULT_PRESET)]
@@ -21,14 +23,18 @@ pub struct PlacementArgs {
 
 impl PlacementArgs {
     pub fn run(self) -> Result<()> {
-        let text = std::fs::read_to_string(&self.eval).with_context(|| format!("{}: cannot read", self.eval.display()))?;
-        let mut report: EvalReport =
-            serde_json::from_str(&text).with_context(|| format!("{}: not an evaluation report (eval.json)", self.eval.display()))?;
         let config = crate::commands::load_config(&self.config)?;
-        fill_placements(&mut report.episodes, &config, &vpdd_sim::find_python(), Duration::from_secs(self.timeout))?;
-        let table = placement_table(&report.episodes);
+        let mut episodes = Vec::new();
+        for path in &self.evals {
+            let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+            let mut report: EvalReport =
+                serde_json::from_str(&text).with_context(|| format!("{}: not an evaluation report (eval.json)", path.display()))?;
+            fill_placements(&mut report.episodes, &config, &vpdd_sim::find_python(), Duration::from_secs(self.timeout))?;
+            episodes.extend(report.episodes);
+        }
+        let table = placement_table(&episodes);
         if table.is_empty() {
-            println!("every task of {} succeeded or failed in all its episodes: no split to show", self.eval.display());
+            println!("every task succeeded or failed in all its episodes: no split to show");
         } else {
             print!("{}", table.trim_start());
         }

@@ -27,7 +27,27 @@ pub struct Placement {
     /// or with its distance from the median (`from the middle`).
     pub correlation: f64,
     pub form: &'static str,
+    /// The same episodes split by a second coordinate as well, when one is
+    /// tied to success and does not move with the first.
+    pub grid: Option<Grid>,
 }
+
+/// Success over the thirds of two start coordinates at once: a failure
+/// region that one coordinate's thirds blur (window-open fails for windows
+/// far to the left *or* far back) shows as a corner of the grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grid {
+    /// The second coordinate (the columns; the rows are [`Placement::coordinate`]).
+    pub coordinate: &'static str,
+    pub correlation: f64,
+    pub form: &'static str,
+    /// (successes, episodes) by (third of the first coordinate, third of the second).
+    pub cells: [[(u32, u32); 3]; 3],
+}
+
+/// Two coordinates correlated this strongly over a task's episodes are one
+/// placement measured twice (window-open's goal x is its object x + 0.2 m).
+const SAME_PLACEMENT: f64 = 0.9;
 
 /// Pearson correlation of `y` with `x` (None when either is constant).
 fn correlation(x: &[f64], y: &[f64]) -> Option<f64> {
@@ -63,6 +83,34 @@ pub fn placements(episodes: &[EpisodeResult]) -> Vec<Placement> {
     tasks.into_iter().filter_map(|t| task_placement(t, episodes.iter().filter(|e| e.task == t).collect())).collect()
 }
 
+/// The coordinate (not excluded) whose value, or distance from its median,
+/// correlates most strongly with success: (correlation, index, form).
+fn strongest(columns: &[Vec<f64>], success: &[f64], excluded: impl Fn(usize) -> bool) -> Option<(f64, usize, &'static str)> {
+    let mut best: Option<(f64, usize, &'static str)> = None;
+    for (i, x) in columns.iter().enumerate().filter(|(i, _)| !excluded(*i)) {
+        let m = median(x);
+        let from_middle: Vec<f64> = x.iter().map(|v| (v - m).abs()).collect();
+        for (r, form) in [(correlation(x, success), "linear"), (correlation(&from_middle, success), "from the middle")] {
+            if let Some(r) = r.filter(|r| best.is_none_or(|b| r.abs() > b.0.abs())) {
+                best = Some((r, i, form));
+            }
+        }
+    }
+    best
+}
+
+/// Each episode's third (0, 1, 2) of `x`, by rank, so that the thirds hold
+/// equal counts whatever the spread of the values.
+fn thirds_by_rank(x: &[f64]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..x.len()).collect();
+    order.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
+    let mut third = vec![0; x.len()];
+    for (rank, &e) in order.iter().enumerate() {
+        third[e] = rank * 3 / x.len();
+    }
+    third
+}
+
 fn task_placement(task: &str, eps: Vec<&EpisodeResult>) -> Option<Placement> {
     let coords: Vec<[f64; 6]> = eps
         .iter()
@@ -71,29 +119,30 @@ fn task_placement(task: &str, eps: Vec<&EpisodeResult>) -> Option<Placement> {
             Some([o[0], o[1], o[2], g[0], g[1], g[2]].map(|v| v as f64))
         })
         .collect::<Option<_>>()?;
+    let columns: Vec<Vec<f64>> = (0..COORDINATES.len()).map(|i| coords.iter().map(|c| c[i]).collect()).collect();
     let success: Vec<f64> = eps.iter().map(|e| e.success as u8 as f64).collect();
-    let mut best: Option<(f64, usize, &'static str)> = None;
-    for (i, _) in COORDINATES.iter().enumerate() {
-        let x: Vec<f64> = coords.iter().map(|c| c[i]).collect();
-        let m = median(&x);
-        let from_middle: Vec<f64> = x.iter().map(|v| (v - m).abs()).collect();
-        for (r, form) in [(correlation(&x, &success), "linear"), (correlation(&from_middle, &success), "from the middle")] {
-            if let Some(r) = r.filter(|r| best.is_none_or(|b| r.abs() > b.0.abs())) {
-                best = Some((r, i, form));
-            }
-        }
-    }
-    let (correlation, i, form) = best?;
-    let mut order: Vec<usize> = (0..eps.len()).collect();
-    order.sort_by(|&a, &b| coords[a][i].total_cmp(&coords[b][i]));
+    let (correlation, i, form) = strongest(&columns, &success, |_| false)?;
+    let rows = thirds_by_rank(&columns[i]);
     let mut thirds = [(0u32, 0u32); 3];
-    for (rank, &e) in order.iter().enumerate() {
-        let third = &mut thirds[rank * 3 / eps.len()];
-        third.0 += eps[e].success as u32;
-        third.1 += 1;
+    for (e, &t) in rows.iter().enumerate() {
+        thirds[t].0 += eps[e].success as u32;
+        thirds[t].1 += 1;
     }
-    let (lo, hi) = (coords[order[0]][i], coords[*order.last()?][i]);
-    Some(Placement { task: task.into(), coordinate: COORDINATES[i], range: [lo, hi], thirds, correlation, form })
+    let same_placement = |j: usize| j == i || correlation_or_zero(&columns[i], &columns[j]).abs() > SAME_PLACEMENT;
+    let grid = strongest(&columns, &success, same_placement).map(|(r, j, form)| {
+        let mut cells = [[(0u32, 0u32); 3]; 3];
+        for (e, (&a, &b)) in rows.iter().zip(&thirds_by_rank(&columns[j])).enumerate() {
+            cells[a][b].0 += eps[e].success as u32;
+            cells[a][b].1 += 1;
+        }
+        Grid { coordinate: COORDINATES[j], correlation: r, form, cells }
+    });
+    let range = columns[i].iter().fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], &v| [lo.min(v), hi.max(v)]);
+    Some(Placement { task: task.into(), coordinate: COORDINATES[i], range, thirds, correlation, form, grid })
+}
+
+fn correlation_or_zero(x: &[f64], y: &[f64]) -> f64 {
+    correlation(x, y).unwrap_or(0.0)
 }
 
 /// Fills in the start placements of episodes recorded without them (files
@@ -128,12 +177,33 @@ pub fn placement_table(episodes: &[EpisodeResult]) -> String {
          | task | coordinate | range (m) | lowest third | middle third | highest third | correlation |\n\
          |---|---|---:|---:|---:|---:|---:|\n",
     );
-    for p in rows {
+    for p in &rows {
         let [a, b, c] = p.thirds.map(|(k, n)| format!("{k}/{n}"));
         s += &format!(
             "| {} | {} | {:.3} – {:.3} | {a} | {b} | {c} | {:+.2} ({}) |\n",
             p.task, p.coordinate, p.range[0], p.range[1], p.correlation, p.form
         );
+    }
+    s + &grid_tables(&rows)
+}
+
+/// The two-coordinate splits of [`Grid`], one small table per task that has one.
+fn grid_tables(rows: &[Placement]) -> String {
+    let mut s = String::new();
+    for p in rows {
+        let Some(g) = &p.grid else { continue };
+        if s.is_empty() {
+            s += "\nThe same episodes split by a second start coordinate as well (the one most correlated with success \
+                  among those that do not move with the first; rows: the first's thirds, columns: the second's):\n";
+        }
+        s += &format!(
+            "\n| {}: {} ↓, {} → ({:+.2}, {}) | lowest third | middle third | highest third |\n|---|---:|---:|---:|\n",
+            p.task, p.coordinate, g.coordinate, g.correlation, g.form
+        );
+        for (name, row) in ["lowest third", "middle third", "highest third"].iter().zip(&g.cells) {
+            let [a, b, c] = row.map(|(k, n)| format!("{k}/{n}"));
+            s += &format!("| {name} | {a} | {b} | {c} |\n");
+        }
     }
     s
 }
@@ -176,6 +246,37 @@ mod tests {
         assert_eq!(rows[0].thirds, [(4, 4), (4, 4), (0, 4)]);
         assert!(placement_table(&eps).contains("| door | object x | 0.200 – 0.310 | 4/4 | 4/4 | 0/4 |"));
         assert_eq!(placement_table(&eps[12..]), "");
+    }
+
+    #[test]
+    fn a_second_coordinate_splits_the_first_s_thirds_and_a_copy_of_the_first_is_not_it() {
+        // Window-open's shape: the goal is the object moved 0.2 m in x, so goal
+        // x is object x again. Failure for the lowest third of x, and for the
+        // farthest y where x is not high.
+        let eps: Vec<EpisodeResult> = (0..36)
+            .map(|i| {
+                let (x, y) = ((i % 6) as f32, (i / 6) as f32);
+                let success = x >= 2.0 && y != 5.0;
+                EpisodeResult {
+                    task: "window".into(),
+                    seed: i as u64,
+                    success,
+                    steps: 1,
+                    object: Some([0.01 * x, 0.6, 0.1]),
+                    goal: Some([0.01 * x + 0.2, 0.7 + 0.01 * y, 0.2]),
+                }
+            })
+            .collect();
+        let p = &placements(&eps)[0];
+        assert_eq!((p.coordinate, p.form), ("object x", "linear"));
+        assert_eq!(p.thirds, [(0, 12), (10, 12), (10, 12)]);
+        let g = p.grid.as_ref().expect("goal y is tied to success too");
+        assert_eq!((g.coordinate, g.form), ("goal y", "linear"));
+        assert!(g.correlation < 0.0, "{g:?}");
+        assert_eq!(g.cells, [[(0, 4), (0, 4), (0, 4)], [(4, 4), (4, 4), (2, 4)], [(4, 4), (4, 4), (2, 4)]]);
+        let table = placement_table(&eps);
+        assert!(table.contains("| window: object x ↓, goal y → ("), "{table}");
+        assert!(table.contains("| middle third | 4/4 | 4/4 | 2/4 |"), "{table}");
     }
 
     #[test]
