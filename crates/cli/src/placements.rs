@@ -27,11 +27,12 @@ impl PlacementArgs {
         let mut episodes = Vec::new();
         for path in &self.evals {
             let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
-            let mut report: EvalReport =
+            let report: EvalReport =
                 serde_json::from_str(&text).with_context(|| format!("{}: not an evaluation report (eval.json)", path.display()))?;
-            fill_placements(&mut report.episodes, &config, &vpdd_sim::find_python(), Duration::from_secs(self.timeout))?;
             episodes.extend(report.episodes);
         }
+        // One simulator replays the older files' goals for all of them.
+        fill_placements(&mut episodes, &config, &vpdd_sim::find_python(), Duration::from_secs(self.timeout))?;
         let table = placement_table(&episodes);
         if table.is_empty() {
             println!("every task succeeded or failed in all its episodes: no split to show");

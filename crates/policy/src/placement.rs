@@ -121,28 +121,24 @@ fn task_placement(task: &str, eps: Vec<&EpisodeResult>) -> Option<Placement> {
         .collect::<Option<_>>()?;
     let columns: Vec<Vec<f64>> = (0..COORDINATES.len()).map(|i| coords.iter().map(|c| c[i]).collect()).collect();
     let success: Vec<f64> = eps.iter().map(|e| e.success as u8 as f64).collect();
-    let (correlation, i, form) = strongest(&columns, &success, |_| false)?;
+    let (r, i, form) = strongest(&columns, &success, |_| false)?;
     let rows = thirds_by_rank(&columns[i]);
     let mut thirds = [(0u32, 0u32); 3];
     for (e, &t) in rows.iter().enumerate() {
         thirds[t].0 += eps[e].success as u32;
         thirds[t].1 += 1;
     }
-    let same_placement = |j: usize| j == i || correlation_or_zero(&columns[i], &columns[j]).abs() > SAME_PLACEMENT;
-    let grid = strongest(&columns, &success, same_placement).map(|(r, j, form)| {
+    let same_placement = |j: usize| j == i || correlation(&columns[i], &columns[j]).unwrap_or(0.0).abs() > SAME_PLACEMENT;
+    let grid = strongest(&columns, &success, same_placement).map(|(rj, j, form)| {
         let mut cells = [[(0u32, 0u32); 3]; 3];
         for (e, (&a, &b)) in rows.iter().zip(&thirds_by_rank(&columns[j])).enumerate() {
             cells[a][b].0 += eps[e].success as u32;
             cells[a][b].1 += 1;
         }
-        Grid { coordinate: COORDINATES[j], correlation: r, form, cells }
+        Grid { coordinate: COORDINATES[j], correlation: rj, form, cells }
     });
     let range = columns[i].iter().fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], &v| [lo.min(v), hi.max(v)]);
-    Some(Placement { task: task.into(), coordinate: COORDINATES[i], range, thirds, correlation, form, grid })
-}
-
-fn correlation_or_zero(x: &[f64], y: &[f64]) -> f64 {
-    correlation(x, y).unwrap_or(0.0)
+    Some(Placement { task: task.into(), coordinate: COORDINATES[i], range, thirds, correlation: r, form, grid })
 }
 
 /// Fills in the start placements of episodes recorded without them (files
