@@ -204,8 +204,8 @@ pub struct PolicyArgs {
     /// Reverse diffusion steps per action (default: eval.sample_steps; K for the full sampler).
     #[arg(long)]
     steps: Option<usize>,
-    /// How executed actions are read: `sample` (the sampler's tokens) or `argmax` (of x̃0 at the
-    /// last step) (default: eval.action_decoding).
+    /// How executed actions are read: `sample` (the sampler's tokens), `argmax` or `median` (of
+    /// x̃0's bins at the last step) (default: eval.action_decoding).
     #[arg(long)]
     decoding: Option<String>,
     /// Planned actions executed per decision (default: eval.execute).
@@ -227,7 +227,8 @@ impl PolicyArgs {
             config.eval.action_decoding = match d.as_str() {
                 "sample" => vpdd_config::ActionDecoding::Sample,
                 "argmax" => vpdd_config::ActionDecoding::Argmax,
-                other => anyhow::bail!("--decoding is `sample` or `argmax`, not `{other}`"),
+                "median" => vpdd_config::ActionDecoding::Median,
+                other => anyhow::bail!("--decoding is `sample`, `argmax` or `median`, not `{other}`"),
             };
         }
         set_execute(&mut config, self.execute)?;

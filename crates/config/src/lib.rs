@@ -498,6 +498,11 @@ pub enum ActionDecoding {
     /// The argmax of p_θ2's x̃0 at the last reverse step, when the future
     /// clip and the other actions are in place.
     Argmax,
+    /// The median bin of p_θ2's x̃0 at the last reverse step, per action
+    /// dimension: the bin that minimises the expected distance (in bins) to
+    /// the model's distribution, where a drawn bin scatters around it and the
+    /// argmax can sit at one end of a wide mode.
+    Median,
 }
 
 /// The unified token vocabulary: ids `0..J` are video codes, `J..J+J*` action

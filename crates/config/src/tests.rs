@@ -127,6 +127,8 @@ fn view_crop_and_action_execution_are_checked() {
     assert!(e.contains("action_decoding") && e.contains("greedy"), "{e}");
     let c = Config::from_toml_str(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"argmax\""), "x").unwrap();
     assert_eq!(c.eval.action_decoding, ActionDecoding::Argmax);
+    let c = Config::from_toml_str(&tiny_with("action_decoding = \"sample\"", "action_decoding = \"median\""), "x").unwrap();
+    assert_eq!(c.eval.action_decoding, ActionDecoding::Median);
     // configs written before these keys existed load with the paper's behaviour
     let old = tiny_with("view_crop = 0.5417\n", "").replace("action_decoding = \"sample\"\n", "").replace("execute = 2\n", "");
     let old = old.replace("history_skip = true\n", "");

@@ -7,7 +7,7 @@
 //! imagines a future.
 
 use crate::policy::{
-    current_frames, decisions_of, history_codes, proprio_tensor, require_frames_of, require_trained_on, with_argmax_actions,
+    current_frames, decisions_of, history_codes, proprio_tensor, require_frames_of, require_trained_on, with_decoded_actions,
 };
 use crate::Decision;
 use anyhow::{bail, ensure, Context, Result};
@@ -205,7 +205,7 @@ impl FeaturePolicy {
             last_action_logits = Some(logits);
             log_x0
         });
-        decisions_of(&self.tokenizer, &with_argmax_actions(&self.config, x, last_action_logits, 0), 0, self.config.vocab().video as i64)
+        decisions_of(&self.tokenizer, &with_decoded_actions(&self.config, x, last_action_logits, 0), 0, self.config.vocab().video as i64)
     }
 }
 

@@ -129,7 +129,7 @@ impl Policy {
         let shared = Instant::now();
         let d = &self.diffusion;
         let j = self.config.vocab().video as i64;
-        // p_θ2's logits at the last reverse step, for argmax decoding.
+        // p_θ2's logits at the last reverse step, for argmax and median decoding.
         let mut last_action_logits: Option<Tensor> = None;
         // What the reverse steps share is embedded once per decision.
         let video_context = self.video.context(&history, &language);
@@ -149,7 +149,7 @@ impl Policy {
             log_x0
         });
         times.bookkeeping_ms = ms_since(sampling) - times.video_ms - times.action_ms;
-        let decisions = decisions_of(&self.tokenizer, &with_argmax_actions(&self.config, x, last_action_logits, l), layout.video, j)?;
+        let decisions = decisions_of(&self.tokenizer, &with_decoded_actions(&self.config, x, last_action_logits, l), layout.video, j)?;
         times.total_ms = ms_since(start);
         Ok((decisions, times))
     }
@@ -210,16 +210,24 @@ pub(crate) fn current_frames(config: &Config, histories: &[Vec<u8>], dev: Device
 }
 
 /// The sampled sequences `x` `[B, L + A]` with their action positions
-/// replaced by the argmax of p_θ2's last logits where `eval.action_decoding`
-/// says so.
-pub(crate) fn with_argmax_actions(config: &Config, x: Tensor, last_action_logits: Option<Tensor>, l: i64) -> Tensor {
-    match (config.eval.action_decoding, last_action_logits) {
-        (ActionDecoding::Argmax, Some(logits)) => {
-            let j = config.vocab().video as i64;
-            Tensor::cat(&[x.narrow(1, 0, l), logits.argmax(-1, false).to_kind(x.kind()) + j], 1)
-        }
-        _ => x,
-    }
+/// replaced by the argmax or the median bin of p_θ2's last logits where
+/// `eval.action_decoding` says so.
+pub(crate) fn with_decoded_actions(config: &Config, x: Tensor, last_action_logits: Option<Tensor>, l: i64) -> Tensor {
+    let bins = match (config.eval.action_decoding, last_action_logits) {
+        (ActionDecoding::Argmax, Some(logits)) => logits.argmax(-1, false),
+        (ActionDecoding::Median, Some(logits)) => median_bins(&logits),
+        _ => return x,
+    };
+    let j = config.vocab().video as i64;
+    Tensor::cat(&[x.narrow(1, 0, l), bins.to_kind(x.kind()) + j], 1)
+}
+
+/// The median bin of each distribution `logits` `[.., N]` over ordered bins:
+/// the first bin whose cumulative probability reaches one half.
+pub(crate) fn median_bins(logits: &Tensor) -> Tensor {
+    let n = *logits.size().last().expect("logits over bins");
+    let cdf = logits.to_kind(Kind::Float).softmax(-1, Kind::Float).cumsum(-1, Kind::Float);
+    cdf.lt(0.5).sum_dim_intlist(-1, false, Kind::Int64).clamp_max(n - 1)
 }
 
 /// The decisions of sampled sequences `x` `[B, video + A]`: the first
@@ -374,6 +382,12 @@ mod tests {
     /// A p_θ2 whose logits ignore their input: bin 7 gets the largest
     /// logit, bin 3 one just below, so that both sit inside the top-0.88 mass.
     fn policy_preferring_bin_7(decoding: ActionDecoding) -> Policy {
+        policy_with_bin_logits(decoding, &[(7, 8.0), (3, 7.8)])
+    }
+
+    /// A p_θ2 whose logits ignore their input: `logits` at the bins named,
+    /// 0 at the others.
+    fn policy_with_bin_logits(decoding: ActionDecoding, logits: &[(i64, f64)]) -> Policy {
         tch::manual_seed(3);
         let mut c: Config = vpdd_models::testing::small_diffusion_config();
         c.actions.dims = 4;
@@ -385,8 +399,9 @@ mod tests {
                 if name.starts_with("heads.") {
                     let _ = v.zero_();
                     if name.ends_with(".bias") {
-                        let _ = v.get(7).fill_(8.0);
-                        let _ = v.get(3).fill_(7.8);
+                        for &(bin, logit) in logits {
+                            let _ = v.get(bin).fill_(logit);
+                        }
                     }
                 }
             }
@@ -429,5 +444,32 @@ mod tests {
         let sampled = executed_bins(&policy_preferring_bin_7(ActionDecoding::Sample));
         assert!(sampled.contains(&7) && sampled.contains(&3), "{sampled:?}");
         assert!(sampled.iter().all(|&b| b == 7 || b == 3), "only the two bins inside the top-r mass: {sampled:?}");
+    }
+
+    /// Median decoding commits, at every action position, the bin where the
+    /// cumulative probability first reaches one half: with bin 7 the most
+    /// probable (p ≈ 0.45) and bins 2 and 3 at p ≈ 0.27 each, that is bin 3,
+    /// not the argmax's 7.
+    #[test]
+    fn median_decoding_commits_the_bin_where_half_the_probability_is_reached() {
+        let median = executed_bins(&policy_with_bin_logits(ActionDecoding::Median, &[(7, 8.0), (2, 7.5), (3, 7.5)]));
+        assert_eq!(median.len(), 6 * 2 * 4);
+        assert!(median.iter().all(|&b| b == 3), "{median:?}");
+    }
+
+    /// The median bin minimises the expected distance in bins, Σ_i p_i |i − m|
+    /// (checked against every m by brute force), on random distributions.
+    #[test]
+    fn the_median_bin_minimises_the_expected_distance_in_bins() {
+        tch::manual_seed(11);
+        let logits = Tensor::randn([64, 9], (Kind::Float, Device::Cpu)) * 3.0;
+        let median = Vec::<i64>::try_from(median_bins(&logits)).unwrap();
+        let p = Vec::<f64>::try_from(logits.softmax(-1, Kind::Double).flatten(0, -1)).unwrap();
+        for (row, &m) in median.iter().enumerate() {
+            let p = &p[row * 9..(row + 1) * 9];
+            let cost = |m: i64| (0..9).map(|i| p[i as usize] * (i - m).abs() as f64).sum::<f64>();
+            let best = (0..9).map(cost).fold(f64::INFINITY, f64::min);
+            assert!(cost(m) <= best + 1e-9, "row {row}: bin {m} costs {} > {best}", cost(m));
+        }
     }
 }
