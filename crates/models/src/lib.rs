@@ -53,6 +53,11 @@ pub mod testing {
         c.vqvae.res_blocks = 1;
         c.vqvae.codebook_size = 32;
         c.vqvae.code_dim = 16;
+        // Off whatever `tiny` sets: its first-frame fill is tested where a
+        // test names it (fixtures cut their clips zero-filled), and its read-out
+        // of 32 values per code vector is more than these 16.
+        c.data.history_fill = vpdd_config::HistoryFill::Zeros;
+        c.action_model.history_readout = 8;
         c
     }
 
