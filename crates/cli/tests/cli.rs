@@ -25,28 +25,39 @@ fn stage_commands_on_missing_inputs_name_them_and_fail_cleanly() {
     }
 }
 
+/// A flag parsed by the config's own serde names: a wrong word is refused with every right one
+/// listed, each right word gets past parsing (to the error `reached` names, a missing input),
+/// and the config key takes the same word (`[section] key = "word"`, shown by `vpdd config`).
+fn flag_takes_the_config_words(head: &[&'static str], flag: &'static str, words: &[&'static str], reached: &str, section: &str, key: &str) {
+    let with = |word: &'static str| -> Vec<&'static str> { head.iter().copied().chain([flag, word]).collect() };
+    let (code, _, err) = vpdd(&with("middle"));
+    assert_ne!(code, 0);
+    assert!(err.contains("middle") && words.iter().all(|w| err.contains(w)), "{err}");
+    let dir = std::env::temp_dir().join(format!("vpdd-cli-{}-{}", flag.trim_start_matches('-'), std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for &word in words {
+        let (code, _, err) = vpdd(&with(word));
+        assert_ne!(code, 0);
+        assert!(err.contains(reached) && !err.contains(flag), "{word}: {err}");
+        let path = dir.join(format!("{word}.toml"));
+        std::fs::write(&path, format!("base = \"micro\"\n[{section}]\n{key} = \"{word}\"\n")).unwrap();
+        let (code, out, err) = vpdd(&["config", path.to_str().unwrap()]);
+        assert_eq!(code, 0, "{word}: {err}");
+        assert!(out.contains(&format!("{key} = \"{word}\"")), "{word}: {out}");
+    }
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
 #[test]
 fn decoding_takes_the_config_words_and_a_wrong_one_lists_them() {
     let policy = ["eval", "metaworld", "--vqvae", "/no/vqvae", "--pretrained", "/no/pre", "--finetuned", "/no/fine", "--out", "/tmp/x"];
-    let with = |word: &'static str| -> Vec<&'static str> { policy.iter().copied().chain(["--decoding", word]).collect() };
-    let (code, _, err) = vpdd(&with("middle"));
-    assert_ne!(code, 0);
-    assert!(err.contains("middle") && ["sample", "argmax", "median"].iter().all(|w| err.contains(w)), "{err}");
-    let dir = std::env::temp_dir().join(format!("vpdd-cli-decoding-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    for word in ["sample", "argmax", "median"] {
-        // The flag takes the word and gets as far as the missing VQ-VAE ...
-        let (code, _, err) = vpdd(&with(word));
-        assert_ne!(code, 0);
-        assert!(err.contains("/no/vqvae") && !err.contains("--decoding"), "{word}: {err}");
-        // ... and the config key takes the same word.
-        let path = dir.join(format!("{word}.toml"));
-        std::fs::write(&path, format!("base = \"micro\"\n[eval]\naction_decoding = \"{word}\"\n")).unwrap();
-        let (code, out, err) = vpdd(&["config", path.to_str().unwrap()]);
-        assert_eq!(code, 0, "{word}: {err}");
-        assert!(out.contains(&format!("action_decoding = \"{word}\"")), "{word}: {out}");
-    }
-    std::fs::remove_dir_all(dir).unwrap();
+    flag_takes_the_config_words(&policy, "--decoding", &["sample", "argmax", "median"], "/no/vqvae", "eval", "action_decoding");
+}
+
+#[test]
+fn labels_takes_the_config_words_and_a_wrong_one_lists_them() {
+    let collect = ["collect", "metaworld", "--config", "/no/config.toml", "--out", "/tmp/x"];
+    flag_takes_the_config_words(&collect, "--labels", &["executed", "expert"], "/no/config.toml", "data", "action_labels");
 }
 
 #[test]
