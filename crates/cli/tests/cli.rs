@@ -241,6 +241,11 @@ fn run_makes_every_artefact_skips_them_the_second_time_and_resumes_a_killed_stag
     assert!(code != 0 && why.contains("not a feature baseline's") && !why.contains("panicked"), "{why}");
     let (code, _, why) = vpdd(&[&eval[..], &["--model", &head, "--vc1", &r3m, "--out", &format!("{o}/r3m-bad")]].concat());
     assert!(code != 0 && why.contains("cannot be used with"), "{why}");
+    // the stand-in encoder's flag reaches the same loop, and R3M's head is not taken for its
+    let eval_mobilenet =
+        ["--threads", "1", "baseline", "features", "eval", "--config", "micro", "--mobilenet", &r3m, "--episodes", "1", "--model", &head];
+    let (code, _, why) = vpdd(&[&eval_mobilenet[..], &["--out", &format!("{o}/r3m-bad")]].concat());
+    assert!(code != 0 && why.contains("trained on r3m-diffusion features, not imagenet-mobilenet-diffusion"), "{why}");
 
     // SODA on the run's tokens: pre-trained on the same clips, its head trained on its frozen z,
     // evaluated through the same loop; p_θ1's folder is not taken for SODA, nor R3M's head for SODA's.

@@ -1,5 +1,6 @@
 //! The feature baselines of the paper's comparison (R3M-Diffusion and
-//! VC-1-Diffusion): p_θ2's action denoiser ([`crate::gpt2`]) whose z is not
+//! VC-1-Diffusion, and an ImageNet MobileNetV2 standing in for their encoders
+//! where their weights cannot be had): p_θ2's action denoiser ([`crate::gpt2`]) whose z is not
 //! p_θ1's hidden states but a frozen image encoder's features of the history
 //! clip's frames, one z position a frame. Everything else of p_θ2 is the
 //! config's (sizes, proprioception, the current frame's keypoints), so the
@@ -7,6 +8,7 @@
 //! no token-grid coordinates (those belong to the video tokens).
 
 use crate::gpt2::ActionDenoiserConfig;
+use crate::mobilenet::MobileNetV2;
 use crate::r3m::R3m;
 use crate::released::features_of_frames;
 use crate::released::FrameFeatures;
@@ -28,6 +30,9 @@ pub enum EncoderKind {
     R3m,
     /// VC-1's ViT (Majumdar et al. 2023): the VC-1-Diffusion baseline.
     Vc1,
+    /// An ImageNet-supervised MobileNetV2 ([`crate::mobilenet`]): the stand-in
+    /// for R3M's and VC-1's encoders, named as such in reports.
+    Mobilenet,
 }
 
 impl EncoderKind {
@@ -36,6 +41,7 @@ impl EncoderKind {
         match self {
             EncoderKind::R3m => "r3m-diffusion",
             EncoderKind::Vc1 => "vc1-diffusion",
+            EncoderKind::Mobilenet => "imagenet-mobilenet-diffusion",
         }
     }
 
@@ -44,6 +50,7 @@ impl EncoderKind {
         Ok(match self {
             EncoderKind::R3m => Box::new(R3m::load(path, device)?),
             EncoderKind::Vc1 => Box::new(Vc1::load(path, device)?),
+            EncoderKind::Mobilenet => Box::new(MobileNetV2::load(path, device)?),
         })
     }
 }

@@ -22,6 +22,7 @@ pub mod frame;
 pub mod gpt2;
 pub mod i3d;
 pub mod layers;
+pub mod mobilenet;
 pub mod mtdt;
 pub mod perceiver;
 pub mod precision;

@@ -1,7 +1,7 @@
-//! Frozen image encoders whose weights another project released (R3M, VC-1):
-//! their tensors read by name from the safetensors file that
-//! `python/convert_encoders.py` writes, the image preparation both releases
-//! share, and the interface the feature baselines call.
+//! Frozen image encoders whose weights another project released (R3M, VC-1,
+//! the stand-in MobileNetV2): their tensors read by name from the safetensors
+//! file that `python/convert_encoders.py` writes, the image preparation R3M's
+//! and VC-1's releases share, and the interface the feature baselines call.
 
 use anyhow::{ensure, Context, Result};
 use std::collections::HashMap;
@@ -9,8 +9,13 @@ use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
 
 /// A frozen encoder of single frames: `[n, 3, 224, 224]` as
-/// [`imagenet_input`] prepares them → `[n, dim]`.
+/// [`FrameFeatures::prepare`] prepares them → `[n, dim]`.
 pub trait FrameFeatures {
+    /// u8 RGB frames `[n, h, w, 3]` as this encoder's release prepares its
+    /// input; R3M's and VC-1's: [`imagenet_input`].
+    fn prepare(&self, frames: &Tensor) -> Tensor {
+        imagenet_input(frames)
+    }
     fn features(&self, x: &Tensor) -> Tensor;
     fn dim(&self) -> i64;
     fn device(&self) -> Device;
@@ -39,8 +44,12 @@ pub fn imagenet_input(frames: &Tensor) -> Tensor {
     let x = x.internal_upsample_bilinear2d_aa(size, false, None::<f64>, None::<f64>);
     let top = ((size[0] - INPUT_SIZE) as f64 / 2.0).round() as i64;
     let left = ((size[1] - INPUT_SIZE) as f64 / 2.0).round() as i64;
-    let x = x.narrow(2, top, INPUT_SIZE).narrow(3, left, INPUT_SIZE);
-    let dev = frames.device();
+    imagenet_normalised(&x.narrow(2, top, INPUT_SIZE).narrow(3, left, INPUT_SIZE))
+}
+
+/// `[n, 3, h, w]` in [0, 1] normalised by ImageNet's mean and std.
+pub fn imagenet_normalised(x: &Tensor) -> Tensor {
+    let dev = x.device();
     let mean = Tensor::from_slice(&IMAGENET_MEAN).to_device(dev).view([1, 3, 1, 1]);
     let std = Tensor::from_slice(&IMAGENET_STD).to_device(dev).view([1, 3, 1, 1]);
     (x - mean) / std
@@ -53,7 +62,7 @@ pub fn features_of_frames(encoder: &dyn FrameFeatures, frames: &Tensor, batch: i
     let parts: Vec<Tensor> = (0..n)
         .step_by(batch.max(1) as usize)
         .map(|start| {
-            let x = imagenet_input(&frames.narrow(0, start, batch.max(1).min(n - start)).to_device(encoder.device()));
+            let x = encoder.prepare(&frames.narrow(0, start, batch.max(1).min(n - start)).to_device(encoder.device()));
             tch::no_grad(|| encoder.features(&x))
         })
         .collect();

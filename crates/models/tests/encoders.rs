@@ -1,4 +1,4 @@
-//! R3M's ResNet and VC-1's ViT against their PyTorch references
+//! R3M's ResNet, VC-1's ViT and the stand-in MobileNetV2 against their PyTorch references
 //! (python/encoders_reference.py) on random weights saved as the released
 //! checkpoints are saved and converted by python/convert_encoders.py, image
 //! preparation included; the loaders' and the converter's refusals.
@@ -8,6 +8,7 @@ mod reference;
 use reference::{arg, read_f32, relative_error, run, run_ok, scratch, script};
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
+use vpdd_models::mobilenet::MobileNetV2;
 use vpdd_models::r3m::R3m;
 use vpdd_models::released::{features_of_frames, FrameFeatures};
 use vpdd_models::vc1::Vc1;
@@ -85,6 +86,29 @@ fn vc1_on_random_released_weights_matches_the_pytorch_reference() {
 }
 
 #[test]
+fn mobilenet_on_random_released_weights_matches_the_pytorch_reference() {
+    tch::set_num_threads(1);
+    let d = scratch("mobilenet-reference");
+    let (pt, st) = (d.join("mobilenetv2_bottleneck_wts.pt"), d.join("mobilenet.safetensors"));
+    run_ok(&[arg(&script("encoders_reference.py")), "random", "mobilenet", arg(&pt), "--seed", "5"]);
+    run_ok(&[arg(&script("convert_encoders.py")), "mobilenet", arg(&pt), arg(&st)]);
+    let net = MobileNetV2::load(&st, Device::Cpu).unwrap();
+    assert_eq!(net.dim(), 1280);
+    // the whole frame resized to 224×224, square or not (no crop)
+    compare("mobilenet", &net, &pt, &d, [3, 64, 64]);
+    compare("mobilenet", &net, &pt, &d, [2, 48, 80]);
+    // another network's file: R3M's ResNet-18 is not a MobileNetV2
+    let r3m = d.join("r3m18.pt");
+    run_ok(&[arg(&script("encoders_reference.py")), "random", "r3m", arg(&r3m), "--depth", "18"]);
+    let out = run(&[arg(&script("convert_encoders.py")), "mobilenet", arg(&r3m), arg(&d.join("x.safetensors"))]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("not an ImageNet MobileNetV2"), "{err}");
+    let e = format!("{:#}", MobileNetV2::load(&d.join("absent.safetensors"), Device::Cpu).err().unwrap());
+    assert!(e.contains("no such file"), "{e}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
 fn foreign_and_broken_encoder_weights_are_refused_with_their_path() {
     let d = scratch("encoders-foreign");
     let e = format!("{:#}", R3m::load(&d.join("absent.safetensors"), Device::Cpu).err().unwrap());
@@ -96,9 +120,11 @@ fn foreign_and_broken_encoder_weights_are_refused_with_their_path() {
     // a safetensors file of another model
     let other = d.join("other.safetensors");
     Tensor::write_safetensors(&[("encoder.weight", Tensor::zeros([2, 2], (Kind::Float, Device::Cpu)))], &other).unwrap();
-    for e in
-        [format!("{:#}", R3m::load(&other, Device::Cpu).err().unwrap()), format!("{:#}", Vc1::load(&other, Device::Cpu).err().unwrap())]
-    {
+    for e in [
+        format!("{:#}", R3m::load(&other, Device::Cpu).err().unwrap()),
+        format!("{:#}", Vc1::load(&other, Device::Cpu).err().unwrap()),
+        format!("{:#}", MobileNetV2::load(&other, Device::Cpu).err().unwrap()),
+    ] {
         assert!(e.contains("other.safetensors") && e.contains("convert_encoders.py"), "{e}");
     }
     // a ResNet-18 file with one tensor too many, and one with a tensor missing
