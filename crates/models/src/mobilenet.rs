@@ -10,19 +10,19 @@
 //! The layout is that wheel's `MobileNetV2_bottle` (tonylins'
 //! pytorch-mobilenet-v2 without its classifier): a 3×3 stride-2 stem to 32,
 //! seventeen inverted residuals (1×1 expansion, 3×3 depthwise, 1×1 linear
-//! projection, batch norm after each, ReLU6 after the first two, the input
-//! added back where stride and width allow), a 1×1 to 1280 and the spatial
+//! projection, batch norm after each, ReLU6 after all but the projection, the
+//! input added back where stride and width allow; the first block, t = 1,
+//! has no expansion), a 1×1 to 1280 and the spatial
 //! mean: 1280 values a frame. Its frames are prepared as that wheel does
 //! ([`resized_input`]: the whole frame resized to 224×224, ImageNet's mean and
 //! std). Weights: that `.pt` converted by `python/convert_encoders.py
 //! mobilenet`.
 
-use crate::released::{imagenet_normalised, FrameFeatures, ReleasedWeights, INPUT_SIZE};
-use anyhow::{bail, Result};
+use crate::released::{imagenet_normalised, ConvBn, FrameFeatures, ReleasedWeights, INPUT_SIZE};
+use anyhow::Result;
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
-const BN_EPS: f64 = 1e-5;
 /// MobileNetV2's inverted residual stages: expansion t, width c, blocks n,
 /// first stride s (the paper's Table 2, width multiplier 1).
 const STAGES: [(i64, i64, usize, i64); 7] =
@@ -30,33 +30,10 @@ const STAGES: [(i64, i64, usize, i64); 7] =
 const STEM: i64 = 32;
 const LAST: i64 = 1280;
 
-/// A convolution without bias (grouped when depthwise) and its batch norm.
-struct ConvBn {
-    weight: Tensor,
-    /// weight, bias, running mean, running variance
-    norm: [Tensor; 4],
-    stride: i64,
-    groups: i64,
-}
-
-impl ConvBn {
-    /// `{prefix}.{conv}` and `{prefix}.{conv + 1}` of an `nn.Sequential`.
-    fn take(w: &mut ReleasedWeights, prefix: &str, conv: usize, [cin, cout, k]: [i64; 3], stride: i64, depthwise: bool) -> Result<Self> {
-        let groups = if depthwise { cin } else { 1 };
-        let weight = w.take(&format!("{prefix}.{conv}.weight"), &[cout, cin / groups, k, k])?;
-        let mut part = |n: &str| w.take(&format!("{prefix}.{}.{n}", conv + 1), &[cout]);
-        let norm = [part("weight")?, part("bias")?, part("running_mean")?, part("running_var")?];
-        Ok(Self { weight, norm, stride, groups })
-    }
-
-    fn forward(&self, x: &Tensor) -> Tensor {
-        let [w, b, mean, var] = &self.norm;
-        let padding = self.weight.size()[2] / 2;
-        let y = crate::precision::in_product_precision(&[x, &self.weight], |t| {
-            t[0].conv2d(&t[1], None::<&Tensor>, [self.stride; 2], [padding; 2], [1, 1], self.groups)
-        });
-        y.batch_norm(Some(w), Some(b), Some(mean), Some(var), false, 0.0, BN_EPS, false)
-    }
+/// `{prefix}.{at}` (a convolution) and `{prefix}.{at + 1}` (its norm) of an `nn.Sequential`.
+fn conv_bn(w: &mut ReleasedWeights, prefix: &str, at: usize, shape: [i64; 3], stride: i64, depthwise: bool) -> Result<ConvBn> {
+    let groups = if depthwise { shape[0] } else { 1 };
+    ConvBn::take(w, &format!("{prefix}.{at}"), &format!("{prefix}.{}", at + 1), shape, stride, groups)
 }
 
 /// An inverted residual: its convolutions in order (the last one linear).
@@ -94,15 +71,11 @@ impl MobileNetV2 {
     /// The converted weights at `path`.
     pub fn load(path: &Path, device: Device) -> Result<Self> {
         let mut w = ReleasedWeights::open(path, "an ImageNet MobileNetV2", device)?;
-        let expected = 2 + STAGES.iter().map(|s| s.2).sum::<usize>();
-        if w.count("features.") != expected {
-            bail!(
-                "{}: not an ImageNet MobileNetV2 converted by python/convert_encoders.py ({} layers under features., MobileNetV2 has {expected})",
-                path.display(),
-                w.count("features.")
-            );
+        let (layers, expected) = (w.count("features."), 2 + STAGES.iter().map(|s| s.2).sum::<usize>());
+        if layers != expected {
+            return Err(w.refuse(format!("{layers} layers under features., MobileNetV2 has {expected}")));
         }
-        let stem = ConvBn::take(&mut w, "features.0", 0, [3, STEM, 3], 2, false)?;
+        let stem = conv_bn(&mut w, "features.0", 0, [3, STEM, 3], 2, false)?;
         let mut blocks = Vec::new();
         let mut cin = STEM;
         for &(t, c, n, s) in &STAGES {
@@ -114,16 +87,16 @@ impl MobileNetV2 {
                 let mut convs = Vec::new();
                 let mut at = 0;
                 if t != 1 {
-                    convs.push(ConvBn::take(&mut w, &p, 0, [cin, hidden, 1], 1, false)?);
+                    convs.push(conv_bn(&mut w, &p, 0, [cin, hidden, 1], 1, false)?);
                     at = 3;
                 }
-                convs.push(ConvBn::take(&mut w, &p, at, [hidden, hidden, 3], stride, true)?);
-                convs.push(ConvBn::take(&mut w, &p, at + 3, [hidden, c, 1], 1, false)?);
+                convs.push(conv_bn(&mut w, &p, at, [hidden, hidden, 3], stride, true)?);
+                convs.push(conv_bn(&mut w, &p, at + 3, [hidden, c, 1], 1, false)?);
                 blocks.push(InvertedResidual { convs, residual: stride == 1 && cin == c });
                 cin = c;
             }
         }
-        let last = ConvBn::take(&mut w, &format!("features.{}", blocks.len() + 1), 0, [cin, LAST, 1], 1, false)?;
+        let last = conv_bn(&mut w, &format!("features.{}", blocks.len() + 1), 0, [cin, LAST, 1], 1, false)?;
         w.finish()?;
         Ok(Self { stem, blocks, last, device })
     }

@@ -7,40 +7,13 @@
 //! runs on its running statistics (inference). Weights: the released
 //! `model.pt` converted by `python/convert_encoders.py r3m`.
 
-use crate::released::{FrameFeatures, ReleasedWeights};
+use crate::released::{ConvBn, FrameFeatures, ReleasedWeights};
 use anyhow::{bail, Result};
 use std::path::Path;
 use tch::{Device, Tensor};
 
-const BN_EPS: f64 = 1e-5;
 /// Stage widths of torchvision's ResNets.
 const WIDTHS: [i64; 4] = [64, 128, 256, 512];
-
-/// A convolution without bias and its batch norm.
-struct ConvBn {
-    weight: Tensor,
-    /// weight, bias, running mean, running variance
-    norm: [Tensor; 4],
-    stride: i64,
-    padding: i64,
-}
-
-impl ConvBn {
-    fn take(w: &mut ReleasedWeights, conv: &str, bn: &str, [cin, cout, k]: [i64; 3], stride: i64) -> Result<Self> {
-        let weight = w.take(&format!("{conv}.weight"), &[cout, cin, k, k])?;
-        let mut part = |n: &str| w.take(&format!("{bn}.{n}"), &[cout]);
-        let norm = [part("weight")?, part("bias")?, part("running_mean")?, part("running_var")?];
-        Ok(Self { weight, norm, stride, padding: k / 2 })
-    }
-
-    fn forward(&self, x: &Tensor) -> Tensor {
-        let [w, b, mean, var] = &self.norm;
-        let y = crate::precision::in_product_precision(&[x, &self.weight], |t| {
-            t[0].conv2d(&t[1], None::<&Tensor>, [self.stride; 2], [self.padding; 2], [1, 1], 1)
-        });
-        y.batch_norm(Some(w), Some(b), Some(mean), Some(var), false, 0.0, BN_EPS, false)
-    }
-}
 
 /// torchvision's BasicBlock (two 3×3) or Bottleneck (1×1, 3×3 at the
 /// stride, 1×1 to four times the width), with its projection shortcut.
@@ -84,7 +57,7 @@ impl R3m {
         let Some(&(depth, _, _)) = DEPTHS.iter().find(|(_, c, b)| *c == counts && *b == bottleneck) else {
             bail!("{}: not R3M's ResNet-18/34/50 converted by python/convert_encoders.py ({counts:?} blocks per stage)", path.display());
         };
-        let stem = ConvBn::take(&mut w, "convnet.conv1", "convnet.bn1", [3, 64, 7], 2)?;
+        let stem = ConvBn::take(&mut w, "convnet.conv1", "convnet.bn1", [3, 64, 7], 2, 1)?;
         let expansion = if bottleneck { 4 } else { 1 };
         let mut cin = 64;
         let mut stages = Vec::new();
@@ -101,11 +74,11 @@ impl R3m {
                 let convs = shapes
                     .into_iter()
                     .enumerate()
-                    .map(|(j, (shape, st))| ConvBn::take(&mut w, &format!("{p}.conv{}", j + 1), &format!("{p}.bn{}", j + 1), shape, st))
+                    .map(|(j, (shape, st))| ConvBn::take(&mut w, &format!("{p}.conv{}", j + 1), &format!("{p}.bn{}", j + 1), shape, st, 1))
                     .collect::<Result<Vec<_>>>()?;
                 let cout = width * expansion;
                 let shortcut = if stride != 1 || cin != cout {
-                    Some(ConvBn::take(&mut w, &format!("{p}.downsample.0"), &format!("{p}.downsample.1"), [cin, cout, 1], stride)?)
+                    Some(ConvBn::take(&mut w, &format!("{p}.downsample.0"), &format!("{p}.downsample.1"), [cin, cout, 1], stride, 1)?)
                 } else {
                     None
                 };

@@ -94,7 +94,8 @@ impl ReleasedWeights {
         Ok(Self { path: path.to_path_buf(), what, tensors })
     }
 
-    fn refuse(&self, reason: String) -> anyhow::Error {
+    /// The error for a file that is not the network `what` names.
+    pub(crate) fn refuse(&self, reason: String) -> anyhow::Error {
         anyhow::anyhow!("{}: not {} converted by python/convert_encoders.py ({reason})", self.path.display(), self.what)
     }
 
@@ -125,5 +126,39 @@ impl ReleasedWeights {
         }
         left.sort();
         Err(self.refuse(format!("{} tensors the network does not have, e.g. {}", left.len(), left[0])))
+    }
+}
+
+/// torchvision's batch norm epsilon, which R3M's ResNet and the MobileNetV2 keep.
+const BN_EPS: f64 = 1e-5;
+
+/// A bias-free k×k convolution (grouped for a depthwise one), padded by k/2,
+/// and the batch norm after it on its running statistics: the unit both
+/// released CNNs are built of.
+pub(crate) struct ConvBn {
+    weight: Tensor,
+    /// weight, bias, running mean, running variance
+    norm: [Tensor; 4],
+    stride: i64,
+    groups: i64,
+}
+
+impl ConvBn {
+    /// `{conv}.weight` (`[cout, cin / groups, k, k]`) and the norm's four
+    /// tensors under `{bn}.`.
+    pub(crate) fn take(w: &mut ReleasedWeights, conv: &str, bn: &str, [cin, cout, k]: [i64; 3], stride: i64, groups: i64) -> Result<Self> {
+        let weight = w.take(&format!("{conv}.weight"), &[cout, cin / groups, k, k])?;
+        let mut part = |n: &str| w.take(&format!("{bn}.{n}"), &[cout]);
+        let norm = [part("weight")?, part("bias")?, part("running_mean")?, part("running_var")?];
+        Ok(Self { weight, norm, stride, groups })
+    }
+
+    pub(crate) fn forward(&self, x: &Tensor) -> Tensor {
+        let [w, b, mean, var] = &self.norm;
+        let padding = self.weight.size()[2] / 2;
+        let y = crate::precision::in_product_precision(&[x, &self.weight], |t| {
+            t[0].conv2d(&t[1], None::<&Tensor>, [self.stride; 2], [padding; 2], [1, 1], self.groups)
+        });
+        y.batch_norm(Some(w), Some(b), Some(mean), Some(var), false, 0.0, BN_EPS, false)
     }
 }
