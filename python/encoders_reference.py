@@ -46,8 +46,8 @@ RESNETS = {18: ("basic", (2, 2, 2, 2)), 34: ("basic", (3, 4, 6, 3)), 50: ("bottl
 HEAD_WIDTH = 64
 
 
-def conv_bn(cin, cout, k, stride):
-    return nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout)
+def conv_bn(cin, cout, k, stride, groups=1):
+    return nn.Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=False), nn.BatchNorm2d(cout)
 
 
 class Block(nn.Module):
@@ -165,7 +165,7 @@ MOBILENET_STAGES = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), 
 
 
 def conv_bn_relu6(cin, cout, k, stride=1, groups=1, relu=True):
-    layers = [nn.Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=False), nn.BatchNorm2d(cout)]
+    layers = [*conv_bn(cin, cout, k, stride, groups)]
     return layers + [nn.ReLU6()] if relu else layers
 
 

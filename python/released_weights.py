@@ -108,7 +108,11 @@ def imagenet_input(frames, resize=256, crop=224):
     size = (resize, round(w * resize / h)) if h <= w else (round(h * resize / w), resize)
     x = torch.nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
     top, left = int(round((size[0] - crop) / 2.0)), int(round((size[1] - crop) / 2.0))
-    x = x[:, :, top : top + crop, left : left + crop]
+    return imagenet_normalised(x[:, :, top : top + crop, left : left + crop])
+
+
+def imagenet_normalised(x):
+    """[n, 3, h, w] in [0, 1] normalised by ImageNet's mean and std."""
     mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
     return (x - mean) / std
@@ -123,7 +127,4 @@ def resized_input(frames, size=224):
     Meta-World's 64-px frames need (the choice is argued, not tested against
     OpenCV, which is not in the project's venv)."""
     x = frames.permute(0, 3, 1, 2).float() / 255.0
-    x = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    return (x - mean) / std
+    return imagenet_normalised(torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False))

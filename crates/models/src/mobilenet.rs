@@ -18,7 +18,7 @@
 //! std). Weights: that `.pt` converted by `python/convert_encoders.py
 //! mobilenet`.
 
-use crate::released::{imagenet_normalised, ConvBn, FrameFeatures, ReleasedWeights, INPUT_SIZE};
+use crate::released::{conv_branch, imagenet_normalised, ConvBn, FrameFeatures, ReleasedWeights, INPUT_SIZE};
 use anyhow::Result;
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
@@ -36,6 +36,10 @@ fn conv_bn(w: &mut ReleasedWeights, prefix: &str, at: usize, shape: [i64; 3], st
     ConvBn::take(w, &format!("{prefix}.{at}"), &format!("{prefix}.{}", at + 1), shape, stride, groups)
 }
 
+fn relu6(x: Tensor) -> Tensor {
+    x.clamp(0.0, 6.0)
+}
+
 /// An inverted residual: its convolutions in order (the last one linear).
 struct InvertedResidual {
     convs: Vec<ConvBn>,
@@ -44,13 +48,7 @@ struct InvertedResidual {
 
 impl InvertedResidual {
     fn forward(&self, x: &Tensor) -> Tensor {
-        let mut y = x.shallow_clone();
-        for (i, c) in self.convs.iter().enumerate() {
-            y = c.forward(&y);
-            if i + 1 < self.convs.len() {
-                y = y.clamp(0.0, 6.0);
-            }
-        }
+        let y = conv_branch(&self.convs, x, relu6);
         if self.residual {
             y + x
         } else {
@@ -118,11 +116,11 @@ impl FrameFeatures for MobileNetV2 {
     }
 
     fn features(&self, x: &Tensor) -> Tensor {
-        let mut h = self.stem.forward(x).clamp(0.0, 6.0);
+        let mut h = relu6(self.stem.forward(x));
         for block in &self.blocks {
             h = block.forward(&h);
         }
-        self.last.forward(&h).clamp(0.0, 6.0).mean_dim([2i64, 3].as_slice(), false, Kind::Float)
+        relu6(self.last.forward(&h)).mean_dim([2i64, 3].as_slice(), false, Kind::Float)
     }
 
     fn dim(&self) -> i64 {

@@ -7,7 +7,7 @@
 //! runs on its running statistics (inference). Weights: the released
 //! `model.pt` converted by `python/convert_encoders.py r3m`.
 
-use crate::released::{ConvBn, FrameFeatures, ReleasedWeights};
+use crate::released::{conv_branch, ConvBn, FrameFeatures, ReleasedWeights};
 use anyhow::{bail, Result};
 use std::path::Path;
 use tch::{Device, Tensor};
@@ -24,13 +24,7 @@ struct Block {
 
 impl Block {
     fn forward(&self, x: &Tensor) -> Tensor {
-        let mut y = x.shallow_clone();
-        for (i, c) in self.convs.iter().enumerate() {
-            y = c.forward(&y);
-            if i + 1 < self.convs.len() {
-                y = y.relu();
-            }
-        }
+        let y = conv_branch(&self.convs, x, |y| y.relu());
         (y + self.shortcut.as_ref().map_or_else(|| x.shallow_clone(), |s| s.forward(x))).relu()
     }
 }

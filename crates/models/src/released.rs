@@ -162,3 +162,11 @@ impl ConvBn {
         y.batch_norm(Some(w), Some(b), Some(mean), Some(var), false, 0.0, BN_EPS, false)
     }
 }
+
+/// `convs` applied in order with `between` after each but the last: a
+/// residual branch, whose last norm the shortcut is added to (R3M's ResNet
+/// blocks, the MobileNetV2's inverted residuals).
+pub(crate) fn conv_branch(convs: &[ConvBn], x: &Tensor, between: impl Fn(Tensor) -> Tensor) -> Tensor {
+    let (last, rest) = convs.split_last().expect("a branch of at least one convolution");
+    last.forward(&rest.iter().fold(x.shallow_clone(), |y, c| between(c.forward(&y))))
+}
