@@ -385,6 +385,15 @@ pub struct ActionModelConfig {
     /// the scene-blind reference at an episode's start.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub history_readout: u32,
+    /// Beyond the paper: p_θ2's own sequence holds only [timestep, condition,
+    /// action tokens], and every layer reads z by cross-attention (a
+    /// transformer decoder, as Diffusion Policy's reads its condition), where
+    /// the paper's GPT2 holds z's positions in its causal sequence. z is one
+    /// clip's tokens (256 on `tiny`) against 2 + H·D = 18 positions of p_θ2's
+    /// own, and the layers' cost is per position: on `tiny` a fine-tuning step
+    /// is bound by p_θ2's layers over z, and success by the steps the hour allows.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub cross_attend_z: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

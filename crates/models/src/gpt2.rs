@@ -10,11 +10,16 @@
 //! `token_coordinates` (beyond the paper) each z position also gets its place
 //! in the token grid as Fourier features ([`grid_coordinate_features`]). With
 //! `history_readout` (beyond the paper) a linear read-out of the whole history
-//! clip is added to the language token ([`HistoryReadout`]).
+//! clip is added to the language token ([`HistoryReadout`]). With
+//! `cross_attend_z` (beyond the paper) z leaves the causal sequence, which
+//! holds [timestep, language, noisy action tokens] alone, and every layer
+//! reads z by cross-attention before its self-attention.
 
 use crate::checkpoint::{read_state, stage_file, EMA_FILE, MODEL_FILE};
 use crate::frame::FrameEncoder;
-use crate::layers::{grid_coordinate_features, linear, zero_linear, Activation, Block, LanguageEmbedding, Linear, Mlp, TimeEmbedding};
+use crate::layers::{
+    grid_coordinate_features, linear, zero_linear, Activation, Block, CrossBlock, Heads, LanguageEmbedding, Linear, Mlp, TimeEmbedding,
+};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::Path;
@@ -136,6 +141,9 @@ pub struct ActionDenoiser {
     action: nn::Embedding,
     position: Tensor,
     blocks: Vec<Block>,
+    /// With `cross_attend_z`: each block's cross-attention over z, before it
+    /// (its output added to the sequence); empty when z is in the sequence.
+    cross: Vec<CrossBlock>,
     ln_f: nn::LayerNorm,
     heads: Vec<Linear>,
     /// J: unified action ids start here.
@@ -172,6 +180,11 @@ impl ActionDenoiser {
             action: nn::embedding(vs / "action", bins + 1, w, Default::default()),
             position: vs.var("position", &[2 + video_tokens + steps * dims, w], nn::Init::Randn { mean: 0.0, stdev: 0.02 }),
             blocks: (0..m.layers).map(|i| Block::new(vs / "blocks" / i, w, m.heads as i64, m.inner as i64)).collect(),
+            cross: if m.cross_attend_z {
+                (0..m.layers).map(|i| CrossBlock::attention_only(&(vs / "cross" / i), w, Heads::splitting(w, m.heads as i64))).collect()
+            } else {
+                Vec::new()
+            },
             ln_f: nn::layer_norm(vs / "ln_f", vec![w], Default::default()),
             heads: (0..dims).map(|d| linear(vs / "heads" / d, w, bins)).collect(),
             first_action_id: config.first_action_id,
@@ -288,16 +301,31 @@ impl ActionDenoiser {
         if let Some(beside) = &context.beside_z {
             video_in = video_in + beside;
         }
-        let seq =
-            Tensor::cat(&[self.time.forward(k).unsqueeze(1), context.condition.shallow_clone(), video_in, self.action.forward(&ids)], 1)
-                + &self.position;
+        let head = Tensor::cat(&[self.time.forward(k).unsqueeze(1), context.condition.shallow_clone()], 1);
+        let actions = self.action.forward(&ids);
         // Only the action positions are read out, so the last block computes those rows alone.
         let (last, rest) = self.blocks.split_last().expect("p_θ2 has a block");
-        let mut h = seq;
-        for block in rest {
-            h = block.forward(&h, true);
-        }
-        let h = self.ln_f.forward(&last.forward_last(&h, true, a)).view([b, self.steps, self.dims, -1]);
+        let h = if self.cross.is_empty() {
+            let mut h = Tensor::cat(&[head, video_in, actions], 1) + &self.position;
+            for block in rest {
+                h = block.forward(&h, true);
+            }
+            last.forward_last(&h, true, a)
+        } else {
+            // The same position table as with z in the sequence: z's rows
+            // place the memory, the others p_θ2's own positions.
+            let l = self.video_tokens;
+            let memory = video_in + self.position.narrow(0, 2, l);
+            let own_positions = Tensor::cat(&[self.position.narrow(0, 0, 2), self.position.narrow(0, 2 + l, a)], 0);
+            let mut h = Tensor::cat(&[head, actions], 1) + own_positions;
+            for (block, cross) in rest.iter().zip(&self.cross) {
+                h = &h + cross.forward(&h, &memory);
+                h = block.forward(&h, true);
+            }
+            h = &h + self.cross.last().expect("a cross-attention per block").forward(&h, &memory);
+            last.forward_last(&h, true, a)
+        };
+        let h = self.ln_f.forward(&h).view([b, self.steps, self.dims, -1]);
         let per_dim: Vec<Tensor> = self.heads.iter().enumerate().map(|(d, head)| head.forward(&h.select(2, d as i64))).collect();
         Tensor::stack(&per_dim, 2).view([b, a, self.bins])
     }

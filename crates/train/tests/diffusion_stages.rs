@@ -191,11 +191,49 @@ fn action_denoiser_overfits_one_batch_and_never_changes_the_video_model() {
 #[test]
 #[ignore = "a child process of action_denoiser_overfits_one_batch_and_never_changes_the_video_model"]
 fn action_overfit_child() {
-    for coordinates in [false, true] {
+    for (coordinates, cross) in [(false, false), (true, false), (false, true)] {
         tch::manual_seed(1);
         let mut c = small_diffusion_config();
         c.action_model.token_coordinates = coordinates;
+        c.action_model.cross_attend_z = cross;
         overfits_one_batch_and_never_changes_the_video_model(&c);
+    }
+}
+
+/// p_θ2's logits at action position i read z and the action tokens up to
+/// i, and no later one: with z in its causal sequence (the paper's GPT2) and
+/// with z read by cross-attention (`cross_attend_z`).
+#[test]
+fn action_logits_read_z_and_no_later_action_token() {
+    let f = (Kind::Float, Device::Cpu);
+    for cross in [false, true] {
+        tch::manual_seed(5);
+        let mut c = small_diffusion_config();
+        c.action_model.cross_attend_z = cross;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let (w, l, a) = (24, c.tokens_per_clip() as i64, (c.actions.horizon * c.actions.dims) as i64);
+        let model = ActionDenoiser::new(&vs.root(), &c, w, 8, 0);
+        let (first, bins) = (c.vocab().video as i64, c.actions.bins as i64);
+        let z = Tensor::randn([1, l, w], f);
+        let codes = Tensor::randn([1, l, c.vqvae.code_dim as i64], f);
+        let x_k = Tensor::randint(bins, [1, a], (Kind::Int64, Device::Cpu)) + first;
+        let (k, language) = (Tensor::from_slice(&[50i64]), Tensor::randn([1, 8], f));
+        let logits = |z: &Tensor, x: &Tensor| tch::no_grad(|| model.forward(z, Some(&codes), x, &k, &language, None, None));
+        // The largest change of each action position's logits `[A]`.
+        let change = |other: &Tensor| Vec::<f64>::try_from((other - logits(&z, &x_k)).abs().amax([2], false).squeeze_dim(0)).unwrap();
+        let moved_z = change(&logits(&(&z + Tensor::randn_like(&z)), &x_k));
+        assert!(moved_z.iter().all(|&d| d > 1e-4), "cross_attend_z = {cross}: a position ignores z: {moved_z:?}");
+        let j = a / 2;
+        let x_j = x_k.copy();
+        let _ = x_j.get(0).get(j).fill_((x_k.int64_value(&[0, j]) - first + 1) % bins + first);
+        let moved_j = change(&logits(&z, &x_j));
+        for (i, d) in moved_j.iter().enumerate() {
+            if (i as i64) < j {
+                assert!(*d < 1e-6, "cross_attend_z = {cross}: position {i} reads the later action token {j} ({d})");
+            } else {
+                assert!(*d > 1e-6, "cross_attend_z = {cross}: position {i} ignores action token {j} at or before it ({d})");
+            }
+        }
     }
 }
 
