@@ -305,26 +305,24 @@ impl ActionDenoiser {
         let actions = self.action.forward(&ids);
         // Only the action positions are read out, so the last block computes those rows alone.
         let (last, rest) = self.blocks.split_last().expect("p_θ2 has a block");
-        let h = if self.cross.is_empty() {
-            let mut h = Tensor::cat(&[head, video_in, actions], 1) + &self.position;
-            for block in rest {
-                h = block.forward(&h, true);
-            }
-            last.forward_last(&h, true, a)
+        let l = self.video_tokens;
+        // With cross_attend_z, z leaves the sequence as the memory every layer
+        // reads; the position table stays whole, z's rows placing the memory.
+        let (mut h, memory) = if self.cross.is_empty() {
+            (Tensor::cat(&[head, video_in, actions], 1) + &self.position, None)
         } else {
-            // The same position table as with z in the sequence: z's rows
-            // place the memory, the others p_θ2's own positions.
-            let l = self.video_tokens;
-            let memory = video_in + self.position.narrow(0, 2, l);
             let own_positions = Tensor::cat(&[self.position.narrow(0, 0, 2), self.position.narrow(0, 2 + l, a)], 0);
-            let mut h = Tensor::cat(&[head, actions], 1) + own_positions;
-            for (block, cross) in rest.iter().zip(&self.cross) {
-                h = &h + cross.forward(&h, &memory);
-                h = block.forward(&h, true);
-            }
-            h = &h + self.cross.last().expect("a cross-attention per block").forward(&h, &memory);
-            last.forward_last(&h, true, a)
+            (Tensor::cat(&[head, actions], 1) + own_positions, Some(video_in + self.position.narrow(0, 2, l)))
         };
+        // Block i's input: the sequence, plus its cross-attention's reading of z when z is a memory.
+        let read_z = |h: Tensor, i: usize| match &memory {
+            Some(m) => &h + self.cross[i].forward(&h, m),
+            None => h,
+        };
+        for (i, block) in rest.iter().enumerate() {
+            h = block.forward(&read_z(h, i), true);
+        }
+        let h = last.forward_last(&read_z(h, rest.len()), true, a);
         let h = self.ln_f.forward(&h).view([b, self.steps, self.dims, -1]);
         let per_dim: Vec<Tensor> = self.heads.iter().enumerate().map(|(d, head)| head.forward(&h.select(2, d as i64))).collect();
         Tensor::stack(&per_dim, 2).view([b, a, self.bins])

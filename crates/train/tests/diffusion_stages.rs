@@ -219,8 +219,9 @@ fn action_logits_read_z_and_no_later_action_token() {
         let x_k = Tensor::randint(bins, [1, a], (Kind::Int64, Device::Cpu)) + first;
         let (k, language) = (Tensor::from_slice(&[50i64]), Tensor::randn([1, 8], f));
         let logits = |z: &Tensor, x: &Tensor| tch::no_grad(|| model.forward(z, Some(&codes), x, &k, &language, None, None));
+        let base = logits(&z, &x_k);
         // The largest change of each action position's logits `[A]`.
-        let change = |other: &Tensor| Vec::<f64>::try_from((other - logits(&z, &x_k)).abs().amax([2], false).squeeze_dim(0)).unwrap();
+        let change = |other: &Tensor| Vec::<f64>::try_from((other - &base).abs().amax([2], false).squeeze_dim(0)).unwrap();
         let moved_z = change(&logits(&(&z + Tensor::randn_like(&z)), &x_k));
         assert!(moved_z.iter().all(|&d| d > 1e-4), "cross_attend_z = {cross}: a position ignores z: {moved_z:?}");
         let j = a / 2;
