@@ -132,12 +132,15 @@ fn view_crop_and_action_execution_are_checked() {
     assert_eq!(c.eval.action_decoding, ActionDecoding::Median);
     // configs written before these keys existed load with the paper's behaviour
     let old = tiny_with("view_crop = 0.5417\n", "").replace("action_decoding = \"sample\"\n", "").replace("execute = 2\n", "");
-    let old = old.replace("history_skip = true\n", "");
+    let old = old.replace("history_skip = true\n", "").replace("cross_attend_z = true\n", "");
     let c = Config::from_toml_str(&old, "old.toml").unwrap();
     assert_eq!(
-        (c.data.view_crop, c.eval.action_decoding, c.eval.execute, c.video_model.history_skip),
-        (1.0, ActionDecoding::Sample, 1, false)
+        (c.data.view_crop, c.eval.action_decoding, c.eval.execute, c.video_model.history_skip, c.action_model.cross_attend_z),
+        (1.0, ActionDecoding::Sample, 1, false, false)
     );
+    // tiny's p_θ2 reads z by cross-attention; the paper's holds z in its causal sequence
+    assert!(tiny.action_model.cross_attend_z && tiny.to_toml().contains("cross_attend_z = true"));
+    assert!(!Config::preset("paper").unwrap().action_model.cross_attend_z);
 }
 
 #[test]
