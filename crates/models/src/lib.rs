@@ -120,8 +120,10 @@ pub mod testing {
         c.action_model.heads = 2;
         c.action_model.inner = 64;
         c.data.future_gap = 3;
-        // Off whatever `tiny` sets: the tests that need proprioception turn it on.
+        // Off whatever `tiny` sets: the tests that need proprioception, or p_θ2
+        // reading z by cross-attention, turn them on.
         c.action_model.proprio = false;
+        c.action_model.cross_attend_z = false;
         for t in [&mut c.pretrain, &mut c.finetune] {
             t.batch_size = 4;
             t.lr = 1e-3;

@@ -307,7 +307,9 @@ fn accuracy_on_two_told_apart_by(c: &Config, states: Option<&Tensor>, frames: Op
         frame: frames.filter(|_| action.takes_frames()).map(Tensor::shallow_clone),
         proprio_kept: None,
     };
-    let _ = overfit(&vs, 60, || action_loss(&video, &action, &d, &batch, &k).0.vlb);
+    // 150 steps: at 60, the frame's two targets were learnt on one CPU and not on
+    // another (an AVX-512 EPYC: masked accuracy 0.50), a margin too thin to test.
+    let _ = overfit(&vs, 150, || action_loss(&video, &action, &d, &batch, &k).0.vlb);
     tch::manual_seed(7);
     action_loss(&video, &action, &d, &batch, &k).1
 }
