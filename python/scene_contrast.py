@@ -23,8 +23,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-TILE = 64  # frame size of the decode strip, at --scale 1
-GAP = 2  # the strip's border between tiles
+GAP = 2  # the decode strip's border around and between its tiles
 
 
 def first_clip(vpdd, vqvae, data, episode, folder):
@@ -36,8 +35,9 @@ def first_clip(vpdd, vqvae, data, episode, folder):
         check=True, capture_output=True,
     )
     strip = np.asarray(Image.open(f"{prefix}.png").convert("RGB")).astype(np.float64)
-    tiles = (strip.shape[1] - GAP) // (TILE + GAP)  # the clip's frames, original then decoded
-    tile = lambda k: strip[GAP : GAP + TILE, GAP + (TILE + GAP) * k : (TILE + GAP) * (k + 1)]
+    size = strip.shape[0] - 2 * GAP  # one row (one clip) at --scale 1: the frame size
+    tiles = (strip.shape[1] - GAP) // (size + GAP)  # the clip's frames, original then decoded
+    tile = lambda k: strip[GAP : GAP + size, GAP + (size + GAP) * k : (size + GAP) * (k + 1)]
     return tile(tiles // 2 - 1), tile(tiles - 1)
 
 
