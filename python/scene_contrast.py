@@ -29,11 +29,14 @@ GAP = 2  # the decode strip's border around and between its tiles
 def first_clip(vpdd, vqvae, data, episode, folder):
     """The last frame of an episode's first clip: (original, decoded), float RGB."""
     prefix = Path(folder) / f"e{episode}"
-    subprocess.run(
+    done = subprocess.run(
         [vpdd, "--threads", "1", "vqvae", "decode", "--checkpoint", vqvae, "--data", data, "--episode", str(episode),
          "--clips", "1", "--scale", "1", "--out", str(prefix)],
-        check=True, capture_output=True,
+        capture_output=True, text=True,
     )
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines() or ["no message"]
+        raise SystemExit(f"scene_contrast: vpdd vqvae decode of episode {episode} failed: {lines[-1]}")
     strip = np.asarray(Image.open(f"{prefix}.png").convert("RGB")).astype(np.float64)
     size = strip.shape[0] - 2 * GAP  # one row (one clip) at --scale 1: the frame size
     tiles = (strip.shape[1] - GAP) // (size + GAP)  # the clip's frames, original then decoded
@@ -51,8 +54,11 @@ def main():
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         for group in args.episodes:
-            name, span = group.split("=")
-            first, last = (int(x) for x in span.split("-"))
+            try:
+                name, span = group.split("=")
+                first, last = (int(x) for x in span.split("-"))
+            except ValueError:
+                raise SystemExit(f"scene_contrast: --episodes `{group}` is not NAME=FIRST-LAST, e.g. reach-v3=80-99")
             pairs = [first_clip(args.vpdd, args.vqvae, args.data, e, folder) for e in range(first, last + 1)]
             original = np.stack([p[0] for p in pairs])
             decoded = np.stack([p[1] for p in pairs])
