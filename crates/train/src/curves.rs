@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result};
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -142,17 +143,24 @@ pub fn plot_bands(png: &Path, title: &str, x_label: &str, y_label: &str, series:
         }
         let mut c = chart.build_cartesian_2d(x0 - pad..x1 + pad, 0.0..1.0)?;
         if text {
-            let ticks = xs.clone();
+            // The x axis is log10(x), and only the measured x are labelled. Each is
+            // drawn at its own position: labelling whichever mesh ticks fall near
+            // it labels one x twice when the range is narrow (a grid of one n).
             c.configure_mesh()
                 .x_desc(x_label)
                 .y_desc(y_label)
                 .disable_x_mesh()
                 .max_light_lines(1)
                 .y_labels(11)
-                .x_labels(ticks.len().max(2) * 8)
-                .x_label_formatter(&|x| ticks.iter().find(|t| (t.log10() - x).abs() < 0.02).map(|t| format!("{t}")).unwrap_or_default())
+                .x_labels(0)
                 .y_label_formatter(&|y| format!("{:.0} %", 100.0 * y))
                 .draw()?;
+            let font = ("sans-serif", 12).into_font().color(&BLACK).pos(Pos::new(HPos::Center, VPos::Top));
+            for &x in &xs {
+                let (px, py) = c.backend_coord(&(x.log10(), 0.0));
+                root.draw(&PathElement::new(vec![(px, py), (px, py + 5)], BLACK))?;
+                root.draw(&Text::new(format!("{x}"), (px, py + 8), font.clone()))?;
+            }
         }
         for (i, s) in series.iter().enumerate() {
             let color = band_colour(i);
@@ -231,8 +239,41 @@ mod tests {
             let pale = img.pixels().filter(|p| p.0 != [255; 3] && p.0.iter().zip([r, g, b]).all(|(&v, c)| v > c || c == 255)).count();
             assert!(pale > 1000, "series {i}: {pale} pixels paler than the line (its band)");
         }
+        if have_font() {
+            // one label under each measured x, however many there are
+            let at = |xs: &[f64]| {
+                let s = BandSeries { name: "a".into(), points: xs.iter().map(|&x| (x, 0.5, 0.4, 0.6)).collect() };
+                plot_bands(&png, "t", "demos per task", "success", &[s]).unwrap();
+                x_label_runs(&image::open(&png).unwrap().to_rgb8())
+            };
+            assert_eq!(at(&[5.0]), 1, "a grid of one n is labelled once");
+            assert_eq!(at(&[1.0, 5.0, 20.0]), 3);
+            assert_eq!(at(&[1.0, 2.0, 5.0, 10.0, 20.0, 50.0]), 6);
+        }
         let e = plot_bands(&png, "t", "x", "y", &[BandSeries { name: "a".into(), points: vec![] }]).unwrap_err();
         assert!(e.to_string().contains("nothing to plot"), "{e}");
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    /// How many separate runs of dark columns the strip of x tick labels holds
+    /// (below the axis, above the axis title): one per label, as a label's glyphs
+    /// are at most a pixel or two apart and labels much further.
+    fn x_label_runs(img: &image::RgbImage) -> usize {
+        // the axis is the lowest row that is dark across most of the plot's width
+        let dark = |x: u32, y: u32| img.get_pixel(x, y).0.iter().all(|&v| v < 110);
+        let axis = (0..img.height()).rev().find(|&y| (0..img.width()).filter(|&x| dark(x, y)).count() > 300).unwrap();
+        let cols: Vec<bool> = (70..img.width()).map(|x| (axis + 7..axis + 20).any(|y| dark(x, y))).collect();
+        let (mut runs, mut gap) = (0, usize::MAX);
+        for c in cols {
+            if c {
+                if gap > 4 {
+                    runs += 1;
+                }
+                gap = 0;
+            } else {
+                gap = gap.saturating_add(1);
+            }
+        }
+        runs
     }
 }
