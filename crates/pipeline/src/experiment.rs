@@ -206,6 +206,11 @@ pub struct CellResult {
     pub fvd_predicted: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fvd_copy_history: Option<f64>,
+    /// The fraction of the predicted future's codes that are the real future's, and of the history's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub token_accuracy_predicted: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub token_accuracy_copy_history: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -330,6 +335,8 @@ fn run_cell(
         ssim_copy_history: mean("ssim_copy_clip"),
         fvd_predicted: mean("fvd_predicted"),
         fvd_copy_history: mean("fvd_copy_clip"),
+        token_accuracy_predicted: mean("token_accuracy_predicted"),
+        token_accuracy_copy_history: mean("token_accuracy_copy_clip"),
     })
 }
 

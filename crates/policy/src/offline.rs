@@ -67,6 +67,12 @@ pub struct OfflineTask {
     pub ssim_predicted: f64,
     /// Mean SSIM of the history clip taken as the prediction.
     pub ssim_copy_clip: f64,
+    /// The fraction of the predicted future clip's codes that equal the
+    /// VQ-VAE's codes of the real future clip (every position is sampled from
+    /// [MASK], so none is given away).
+    pub token_accuracy_predicted: f64,
+    /// The same fraction for the history clip's codes taken as the prediction.
+    pub token_accuracy_copy_clip: f64,
     /// FVD of the predicted future clips to the real ones (with I3D weights).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fvd_predicted: Option<f64>,
@@ -290,13 +296,25 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
             let predicted = vpdd_models::vqvae::decode_codes(&policy.vqvae, &imagined)?;
             let real_codes = vpdd_models::vqvae::encode_clips(&policy.vqvae, &futures.concat())?;
             let reconstructed = vpdd_models::vqvae::decode_codes(&policy.vqvae, &real_codes)?;
+            let history_codes = vpdd_models::vqvae::encode_clips(&policy.vqvae, &histories.concat())?;
+            let codes = real_codes.len() / chunk.len();
             let clip = f * fb;
             for (i, d) in decisions.iter().enumerate() {
                 let (h, real) = (&histories[i], &futures[i]);
                 let (pred, rec) = (&predicted[i * clip..(i + 1) * clip], &reconstructed[i * clip..(i + 1) * clip]);
                 let last = last_frame_repeated(h, fb, f);
                 let s = size as usize;
-                let scores = [psnr(pred, real), psnr(h, real), psnr(&last, real), psnr(rec, real), ssim(pred, real, s), ssim(h, real, s)];
+                let real_code = &real_codes[i * codes..(i + 1) * codes];
+                let scores = [
+                    psnr(pred, real),
+                    psnr(h, real),
+                    psnr(&last, real),
+                    psnr(rec, real),
+                    ssim(pred, real, s),
+                    ssim(h, real, s),
+                    token_agreement(&d.imagined, real_code),
+                    token_agreement(&history_codes[i * codes..(i + 1) * codes], real_code),
+                ];
                 let episode = chunk[i].episode;
                 let fraction = chunk[i].step as f64 / ds.meta.episodes[episode].length as f64;
                 let reference = match blind {
@@ -360,9 +378,32 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
     Ok(report)
 }
 
+impl OfflineTask {
+    /// The task's mean scores, in the order of [`Sums::scores`].
+    fn scores(&self) -> [f64; SCORES] {
+        [
+            self.psnr_predicted,
+            self.psnr_copy_clip,
+            self.psnr_copy_last,
+            self.psnr_reconstruction,
+            self.ssim_predicted,
+            self.ssim_copy_clip,
+            self.token_accuracy_predicted,
+            self.token_accuracy_copy_clip,
+        ]
+    }
+}
+
 /// The per-sample scores, in the order of [`Sums::scores`]: PSNR predicted,
-/// copied clip, copied last frame, reconstruction; SSIM predicted, copied clip.
-const SCORES: usize = 6;
+/// copied clip, copied last frame, reconstruction; SSIM predicted, copied
+/// clip; token accuracy predicted, copied clip.
+const SCORES: usize = 8;
+
+/// The fraction of positions where two code sequences of one length agree.
+fn token_agreement(a: &[u16], b: &[u16]) -> f64 {
+    assert_eq!(a.len(), b.len(), "code sequences of different lengths");
+    a.iter().zip(b).filter(|(x, y)| x == y).count() as f64 / a.len().max(1) as f64
+}
 
 /// Running sums of one task's figures.
 struct Sums {
@@ -418,8 +459,7 @@ impl Sums {
         for (s, m) in self.abs.iter_mut().zip(&t.action_mae) {
             *s += m * n;
         }
-        let p = [t.psnr_predicted, t.psnr_copy_clip, t.psnr_copy_last, t.psnr_reconstruction, t.ssim_predicted, t.ssim_copy_clip];
-        for (s, m) in self.scores.iter_mut().zip(p) {
+        for (s, m) in self.scores.iter_mut().zip(t.scores()) {
             *s += m * n;
         }
     }
@@ -446,6 +486,8 @@ impl Sums {
             psnr_reconstruction: self.scores[3] / n,
             ssim_predicted: self.scores[4] / n,
             ssim_copy_clip: self.scores[5] / n,
+            token_accuracy_predicted: self.scores[6] / n,
+            token_accuracy_copy_clip: self.scores[7] / n,
             fvd_predicted: None,
             fvd_copy_clip: None,
             probes: Vec::new(),
@@ -458,11 +500,11 @@ pub fn markdown(r: &OfflineReport) -> String {
     let blind = r.mean.blind_error_early.is_some();
     let mut s = String::from("| task | samples | action error (mean abs, x y z grip) | early / later in the episode |");
     s += if blind { " scene-blind reference, early / later |" } else { "" };
-    s += " predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling | predicted SSIM | copy history SSIM |";
+    s += " predicted future PSNR | copy history clip | copy last frame | VQ-VAE ceiling | predicted SSIM | copy history SSIM | predicted tokens right | copy history tokens right |";
     s += if fvd { " predicted FVD | copy history FVD |\n" } else { "\n" };
     s += "|---|---:|---|---:|";
     s += if blind { "---:|" } else { "" };
-    s += "---:|---:|---:|---:|---:|---:|";
+    s += "---:|---:|---:|---:|---:|---:|---:|---:|";
     s += if fvd { "---:|---:|\n" } else { "\n" };
     for t in r.tasks.iter().chain([&r.mean]) {
         let dims: Vec<String> = t.action_mae.iter().map(|v| format!("{v:.3}")).collect();
@@ -478,10 +520,8 @@ pub fn markdown(r: &OfflineReport) -> String {
         if let (Some(e), Some(l)) = (t.blind_error_early, t.blind_error_late) {
             s += &format!(" {e:.3} / {l:.3} |");
         }
-        s += &format!(
-            " {:.2} dB | {:.2} dB | {:.2} dB | {:.2} dB | {:.3} | {:.3} |",
-            t.psnr_predicted, t.psnr_copy_clip, t.psnr_copy_last, t.psnr_reconstruction, t.ssim_predicted, t.ssim_copy_clip
-        );
+        let [p, h, l, r, sp, sh, tp, th] = t.scores();
+        s += &format!(" {p:.2} dB | {h:.2} dB | {l:.2} dB | {r:.2} dB | {sp:.3} | {sh:.3} | {:.1} % | {:.1} % |", 100.0 * tp, 100.0 * th);
         if let (Some(p), Some(h)) = (t.fvd_predicted, t.fvd_copy_clip) {
             s += &format!(" {p:.1} | {h:.1} |");
         }
@@ -547,6 +587,33 @@ mod tests {
         assert!((m.action_error_early - 0.3).abs() < 1e-6, "{}", m.action_error_early);
         assert!((m.action_error_late - (0.1 + 0.5 + 0.5) / 3.0).abs() < 1e-6, "{}", m.action_error_late);
         assert!(m.blind_error_early.is_none() && !markdown_has_blind(&m));
+    }
+
+    #[test]
+    fn token_accuracy_is_the_fraction_of_agreeing_codes_and_merges_as_a_mean_over_samples() {
+        assert_eq!(token_agreement(&[1, 2, 3, 4], &[1, 0, 3, 0]), 0.5);
+        assert_eq!(token_agreement(&[7; 5], &[7; 5]), 1.0);
+        assert_eq!(token_agreement(&[1, 2], &[2, 1]), 0.0);
+        let with = |p: f64, h: f64| {
+            let mut s = [0.0; SCORES];
+            (s[6], s[7]) = (p, h);
+            s
+        };
+        let mut a = Sums::new(1);
+        a.add(&[0.0], &[0.0], false, None, with(0.2, 0.6));
+        let mut b = Sums::new(1);
+        b.add(&[0.0], &[0.0], false, None, with(0.5, 0.9));
+        b.add(&[0.0], &[0.0], false, None, with(0.8, 0.3));
+        let (ra, rb) = (a.result("a"), b.result("b"));
+        assert!((rb.token_accuracy_predicted - 0.65).abs() < 1e-12 && (rb.token_accuracy_copy_clip - 0.6).abs() < 1e-12);
+        let mut all = Sums::new(1);
+        all.merge(&ra);
+        all.merge(&rb);
+        let m = all.result("mean");
+        assert!((m.token_accuracy_predicted - 0.5).abs() < 1e-12, "the mean of three samples, not of two tasks");
+        assert!((m.token_accuracy_copy_clip - 0.6).abs() < 1e-12);
+        let r = OfflineReport { tasks: vec![ra, rb], mean: m, sample_steps: 1, strips: vec![] };
+        assert!(markdown(&r).contains("| 50.0 % | 60.0 % |"), "{}", markdown(&r));
     }
 
     fn markdown_has_blind(t: &OfflineTask) -> bool {

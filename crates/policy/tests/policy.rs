@@ -193,6 +193,8 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
     assert!(markdown(&r).contains("scene-blind reference, early / later"), "{}", markdown(&r));
     assert!(t.ssim_predicted > -1.0 && t.ssim_predicted < 1.0, "{t:?}");
     assert!(t.ssim_copy_clip > 0.0 && t.ssim_copy_clip <= 1.0, "consecutive frames of one scene are alike: {t:?}");
+    assert!((0.0..=1.0).contains(&t.token_accuracy_predicted), "{t:?}");
+    assert!(t.token_accuracy_copy_clip > 0.2 && t.token_accuracy_copy_clip <= 1.0, "the still background keeps its codes: {t:?}");
     assert!(t.fvd_predicted.is_none() && !markdown(&r).contains("FVD"));
 
     let weights = dir.join("i3d.safetensors");

@@ -61,6 +61,9 @@ pub fn markdown(r: &ExperimentResults) -> String {
         if let (Some(p), Some(h)) = (c.fvd_predicted, c.fvd_copy_history) {
             db += &format!(", FVD {p:.1} vs {h:.1}");
         }
+        if let (Some(p), Some(h)) = (c.token_accuracy_predicted, c.token_accuracy_copy_history) {
+            db += &format!(", tokens {:.1} % vs {:.1} %", 100.0 * p, 100.0 * h);
+        }
         md += &format!(" {} | {db} | {:.1} |\n", c.action_error.map_or("—".into(), |e| format!("{e:.3}")), c.cpu_minutes);
     }
     md += &format!("\nShared stages (collection, VQ-VAE, encoding, the random p_θ1): {:.0} CPU minutes.\n", r.shared_cpu_minutes);
