@@ -256,6 +256,9 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
         None => None,
     };
     std::fs::create_dir_all(out)?;
+    // The futures and actions are sampled: seeding makes a rerun of the
+    // diagnostic on the same weights give the same figures.
+    tch::manual_seed(c.seed as i64);
     let (size, views) = (c.data.frame_size, c.data.views());
     let (fb, f, fill) = (c.data.frame_bytes(), c.data.clip_frames as usize, c.data.history_fill);
     let gap = c.data.future_gap as usize;

@@ -174,6 +174,9 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
     let r = evaluate_offline(&policy, &ds, &OfflineOptions::new(3, 2), &dir.join("plain")).unwrap();
     let t = &r.tasks[0];
     assert_eq!(t.samples, 3);
+    // seeded by the config: a rerun on the same weights gives the same figures
+    let again = evaluate_offline(&policy, &ds, &OfflineOptions::new(3, 2), &dir.join("again")).unwrap();
+    assert_eq!(serde_json::to_string(&again).unwrap(), serde_json::to_string(&r).unwrap(), "a rerun is the same");
     // each probe's record: the demo's own expert action at its step, the seed that fixes its scene
     let (ep, dims) = (ds.episode(0).unwrap(), ds.meta.spec.action_dims as usize);
     assert_eq!(t.probes.len(), 3);
