@@ -523,8 +523,12 @@ pub fn markdown(r: &OfflineReport) -> String {
         if let (Some(e), Some(l)) = (t.blind_error_early, t.blind_error_late) {
             s += &format!(" {e:.3} / {l:.3} |");
         }
-        let [p, h, l, r, sp, sh, tp, th] = t.scores();
-        s += &format!(" {p:.2} dB | {h:.2} dB | {l:.2} dB | {r:.2} dB | {sp:.3} | {sh:.3} | {:.1} % | {:.1} % |", 100.0 * tp, 100.0 * th);
+        let [p, h, last, rec, sp, sh, tp, th] = t.scores();
+        s += &format!(
+            " {p:.2} dB | {h:.2} dB | {last:.2} dB | {rec:.2} dB | {sp:.3} | {sh:.3} | {:.1} % | {:.1} % |",
+            100.0 * tp,
+            100.0 * th
+        );
         if let (Some(p), Some(h)) = (t.fvd_predicted, t.fvd_copy_clip) {
             s += &format!(" {p:.1} | {h:.1} |");
         }
