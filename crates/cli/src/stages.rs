@@ -435,7 +435,12 @@ impl OfflineEvalArgs {
         };
         let report = vpdd_policy::offline::evaluate_offline(&policy, &ds, &opts, &self.out)?;
         print!("{}", vpdd_policy::offline::markdown(&report));
-        println!("wrote {}/offline.json, offline.md and {} strips", self.out.display(), report.strips.len());
+        println!(
+            "wrote {}/offline.json, offline.md, {} strips and {} GIFs of imagined futures",
+            self.out.display(),
+            report.strips.len(),
+            report.gifs.len()
+        );
         Ok(())
     }
 }

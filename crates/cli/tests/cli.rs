@@ -504,6 +504,7 @@ fn few_demos_experiment_runs_every_cell_and_skips_them_the_second_time() {
     assert!(grid.join("success.png").is_file() && grid.join("results.md").is_file());
     let md = std::fs::read_to_string(grid.join("results.md")).unwrap();
     assert!(md.contains("| 1 demo / task | 2 demos / task |") && md.contains("no pre-training"), "{md}");
+    assert_cells_show_their_imagined_futures(&grid, cells, 2, &md);
     assert!(stdout.contains("# Experiment: few demos"), "{stdout}");
 
     // What each p_θ1 and p_θ2 was trained on.
@@ -554,6 +555,19 @@ fn few_demos_experiment_runs_every_cell_and_skips_them_the_second_time() {
     std::fs::remove_dir_all(out).unwrap();
 }
 
+/// Every cell's GIFs of imagined futures, one per task, are files in the
+/// experiment's folder `grid`, and `md` shows each.
+fn assert_cells_show_their_imagined_futures(grid: &std::path::Path, cells: &[serde_json::Value], tasks: usize, md: &str) {
+    assert!(md.contains("## Imagined futures"), "{md}");
+    for c in cells {
+        let gifs = c["gifs"].as_array().unwrap();
+        assert_eq!(gifs.len(), tasks, "{c}");
+        for g in gifs.iter().map(|g| g.as_str().unwrap()) {
+            assert!(grid.join(g).is_file() && md.contains(&format!("]({g})")), "{g}: {md}");
+        }
+    }
+}
+
 /// `vpdd experiment unseen-tasks` on `micro`: p_θ1 pre-trained on actionless
 /// video of the seen task only, against the oracle that also saw the unseen
 /// one; both fine-tuned and evaluated on the unseen task.
@@ -588,6 +602,8 @@ fn unseen_tasks_experiment_pretrains_without_the_unseen_task_and_with_it_for_the
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(grid.join("results.json")).unwrap()).unwrap();
     let names: Vec<&str> = r["cells"].as_array().unwrap().iter().map(|c| c["variant"].as_str().unwrap()).collect();
     assert_eq!(names, ["unseen", "oracle"]);
+    let md = std::fs::read_to_string(grid.join("results.md")).unwrap();
+    assert_cells_show_their_imagined_futures(&grid, r["cells"].as_array().unwrap(), 1, &md);
     for c in r["cells"].as_array().unwrap() {
         assert_eq!(c["eval"]["tasks"][0]["task"], "reach-v3", "evaluated on the unseen task: {c}");
     }

@@ -211,6 +211,10 @@ pub struct CellResult {
     pub token_accuracy_predicted: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub token_accuracy_copy_history: Option<f64>,
+    /// The offline diagnostic's GIFs of imagined futures, one per task,
+    /// relative to the experiment's folder.
+    #[serde(default)]
+    pub gifs: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -295,16 +299,19 @@ enum CellPretrain<'a> {
 }
 
 /// Pre-trains (when the cell has its own p_θ1), fine-tunes on `robot_tokens`,
-/// runs the offline diagnostic and evaluates, in `dir`, with `c`.
+/// runs the offline diagnostic and evaluates, in the experiment folder
+/// `out`'s `cells/NAME`, with `c`.
 fn run_cell(
     c: &Config,
-    dir: &Path,
+    (out, name): (&Path, &str),
     pretrain: CellPretrain,
     robot_tokens: &[PathBuf],
     shared: &CellShared,
     parallel: usize,
     progress: bool,
 ) -> Result<CellResult> {
+    let cell = Path::new("cells").join(name);
+    let dir = &out.join(&cell);
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     vpdd_data::atomic::write(&dir.join("config.toml"), c.to_toml().as_bytes())?;
     let mut cs = Stages::open(dir);
@@ -323,6 +330,7 @@ fn run_cell(
     let eval = stages::eval(&mut cs, "eval", c, &w, shared.instructions, shared.encoder, parallel, &dir.join("eval"), progress)?;
     let offline = crate::stages::read_json(&dir.join("offline").join("offline.json"));
     let mean = |k: &str| offline.as_ref().and_then(|o| o["mean"][k].as_f64());
+    let gifs = offline.as_ref().and_then(|o| o["gifs"].as_array().cloned()).unwrap_or_default();
     Ok(CellResult {
         variant: String::new(),
         demos_per_task: c.finetune.demos_per_task.unwrap_or(c.data.demos_per_task),
@@ -337,6 +345,7 @@ fn run_cell(
         fvd_copy_history: mean("fvd_copy_clip"),
         token_accuracy_predicted: mean("token_accuracy_predicted"),
         token_accuracy_copy_history: mean("token_accuracy_copy_clip"),
+        gifs: gifs.iter().filter_map(|g| g.as_str()).map(|g| cell.join("offline").join(g).to_string_lossy().into_owned()).collect(),
     })
 }
 
@@ -483,7 +492,7 @@ pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, op
     for &n in &spec.demos {
         for &variant in &spec.variants {
             let c = cell_config(&base, spec, variant, n);
-            let dir = out.join("cells").join(format!("{}-n{n}", variant.name()));
+            let name = format!("{}-n{n}", variant.name());
             eprintln!("cell {} with {n} demos per task: {}", variant.name(), variant.describe());
             let pretrain = match variant {
                 Variant::None => CellPretrain::Shared(&at.random_p1),
@@ -491,7 +500,7 @@ pub fn run_few_demos(file: &FewDemosSpec, grid: &FewDemosSpec, base: &Config, op
                 Variant::Actionless => CellPretrain::On(&all_tokens[..]),
                 Variant::WithoutHuman => CellPretrain::On(&all_tokens[..robot_tokens]),
             };
-            let mut cell = run_cell(&c, &dir, pretrain, &all_tokens[..1], &shared, parallel, opts.progress)?;
+            let mut cell = run_cell(&c, (out, &name), pretrain, &all_tokens[..1], &shared, parallel, opts.progress)?;
             cell.variant = variant.name().into();
             cell.demos_per_task = n;
             r.cells.push(cell);

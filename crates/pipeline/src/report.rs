@@ -74,7 +74,7 @@ pub fn write_report(opts: &RunOptions, at: &RunLayout, stages: &BTreeMap<String,
     md += "## Offline diagnostic (held-out demos)\n\n";
     md += &std::fs::read_to_string(at.offline.join("offline.md")).unwrap_or_else(|_| "(not run)\n".into());
     md += "\n";
-    for s in &files_ending(&at.offline, "png", out) {
+    for s in files_ending(&at.offline, "png", out).iter().chain(&files_ending(&at.offline, "gif", out)) {
         md += &format!("![{s}]({s})\n");
     }
     md += "\n## Success in Meta-World\n\n";

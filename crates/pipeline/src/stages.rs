@@ -327,9 +327,10 @@ pub(crate) fn offline(
     inputs["heldout"] = serde_json::to_value(&heldout_demos.meta)?;
     inputs["blind_reference"] = serde_json::json!({ "demos": training_demos.meta, "per_task": c.finetune.demos_per_task });
     inputs["samples"] = OFFLINE_SAMPLES.into();
-    // 2: SSIM beside PSNR; 3: token accuracy beside both. Diagnostics recorded
-    // before the current version are made again.
-    inputs["metrics"] = 3.into();
+    // 2: SSIM beside PSNR; 3: token accuracy beside both; 4: a GIF per task of
+    // the imagined future. Diagnostics recorded before the current version are
+    // made again.
+    inputs["metrics"] = 4.into();
     if let Some(i3d) = &c.eval.i3d {
         let bytes = std::fs::read(i3d).with_context(|| format!("eval.i3d: cannot read {}", i3d.display()))?;
         inputs["i3d"] = vpdd_config::hash_bytes(&bytes).into();

@@ -185,6 +185,8 @@ pub struct OfflineReport {
     pub mean: OfflineTask,
     pub sample_steps: usize,
     pub strips: Vec<String>,
+    /// One GIF per task of its first probe: the history, then the imagined | real future.
+    pub gifs: Vec<String>,
 }
 
 /// `n` probes spread over the episodes of `episodes` (indices into the
@@ -265,7 +267,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
     let dims = c.action_dims() as usize;
     let p_dims = policy.proprio_dims();
     let mut tasks = Vec::new();
-    let mut strips = Vec::new();
+    let (mut strips, mut gifs) = (Vec::new(), Vec::new());
     let mut features: Vec<TaskFeatures> = Vec::new();
     for task in ds.task_stats().iter().map(|s| &s.task) {
         let episodes: Vec<usize> = (0..ds.len()).filter(|&i| &ds.meta.episodes[i].task == task).collect();
@@ -340,6 +342,11 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
                         all.extend_from_slice(clip);
                     }
                 }
+                if strip_rows.is_empty() {
+                    let name = format!("predict-{task}.gif");
+                    crate::predict::write_prediction_gif(h, pred, real, size, views, &out.join(&name))?;
+                    gifs.push(name);
+                }
                 if strip_rows.len() < 4 * 4 {
                     let frame = |x: &[u8]| frames_to_images(&x[(f - 1) * fb..], size, views).remove(0);
                     strip_rows.extend([frame(h), frame(real), frame(pred), frame(rec)]);
@@ -375,7 +382,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
         let (p, h) = fvd_of(&all)?;
         (mean.fvd_predicted, mean.fvd_copy_clip) = (Some(p), Some(h));
     }
-    let report = OfflineReport { mean, tasks, sample_steps: policy.steps, strips };
+    let report = OfflineReport { mean, tasks, sample_steps: policy.steps, strips, gifs };
     vpdd_data::atomic::write(&out.join("offline.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     vpdd_data::atomic::write(&out.join("offline.md"), markdown(&report).as_bytes())?;
     Ok(report)
@@ -536,7 +543,8 @@ pub fn markdown(r: &OfflineReport) -> String {
     }
     s += &format!(
         "\nFull reverse sampling from all-[MASK], {} steps. Early: the probes in the first {:.0} % of their episode, \
-         where the robot leaves the start pose that every episode shares, so that the scene alone decides the action. Strips (last frame of each clip): history | real future | predicted | VQ-VAE reconstruction.\n",
+         where the robot leaves the start pose that every episode shares, so that the scene alone decides the action. Strips (last frame of each clip): history | real future | predicted | VQ-VAE reconstruction; \
+         GIFs (`predict-TASK.gif`, each task's first probe): the history clip, then the predicted | real future.\n",
         r.sample_steps,
         EARLY * 100.0
     );
@@ -619,12 +627,12 @@ mod tests {
         let m = all.result("mean");
         assert!((m.token_accuracy_predicted - 0.5).abs() < 1e-12, "the mean of three samples, not of two tasks");
         assert!((m.token_accuracy_copy_clip - 0.6).abs() < 1e-12);
-        let r = OfflineReport { tasks: vec![ra, rb], mean: m, sample_steps: 1, strips: vec![] };
+        let r = OfflineReport { tasks: vec![ra, rb], mean: m, sample_steps: 1, strips: vec![], gifs: vec![] };
         assert!(markdown(&r).contains("| 50.0 % | 60.0 % |"), "{}", markdown(&r));
     }
 
     fn markdown_has_blind(t: &OfflineTask) -> bool {
-        let r = OfflineReport { tasks: vec![t.clone()], mean: t.clone(), sample_steps: 1, strips: vec![] };
+        let r = OfflineReport { tasks: vec![t.clone()], mean: t.clone(), sample_steps: 1, strips: vec![], gifs: vec![] };
         markdown(&r).contains("scene-blind")
     }
 

@@ -39,17 +39,12 @@ pub struct PredictionScores {
     pub ssim_copy_history: f64,
 }
 
-/// [`predict_at_step`] as a GIF at `path`: the history's frames twice, then
-/// the predicted | real future frames side by side, 3× upscaled; returns
-/// the prediction's scores.
+/// [`predict_at_step`] as a GIF at `path` ([`write_prediction_gif`]);
+/// returns the prediction's scores.
 pub fn save_prediction_gif(policy: &Policy, frames: &[u8], step: usize, instruction: &str, path: &Path) -> Result<PredictionScores> {
     let (history, predicted, real) = predict_at_step(policy, frames, step, instruction)?;
     let (size, views) = (policy.config.data.frame_size, policy.config.data.views());
-    let images_of = |frames: &[u8]| frames_to_images(frames, size, views);
-    let (h, p, r) = (images_of(&history), images_of(&predicted), images_of(&real));
-    let mut images: Vec<_> = h.iter().map(|x| upscale(&grid(&[x.clone(), x.clone()], 2), 3)).collect();
-    images.extend(p.iter().zip(&r).map(|(p, r)| upscale(&grid(&[p.clone(), r.clone()], 2), 3)));
-    save_gif(&images, 4, path)?;
+    write_prediction_gif(&history, &predicted, &real, size, views, path)?;
     let s = size as usize;
     Ok(PredictionScores {
         psnr_predicted: psnr(&predicted, &real),
@@ -57,6 +52,16 @@ pub fn save_prediction_gif(policy: &Policy, frames: &[u8], step: usize, instruct
         ssim_predicted: ssim(&predicted, &real, s),
         ssim_copy_history: ssim(&history, &real, s),
     })
+}
+
+/// A GIF at `path` of three clips of one length: the history's frames twice
+/// side by side, then the predicted | real future frames, 3× upscaled.
+pub fn write_prediction_gif(history: &[u8], predicted: &[u8], real: &[u8], size: u32, views: u32, path: &Path) -> Result<()> {
+    let images_of = |frames: &[u8]| frames_to_images(frames, size, views);
+    let (h, p, r) = (images_of(history), images_of(predicted), images_of(real));
+    let mut images: Vec<_> = h.iter().map(|x| upscale(&grid(&[x.clone(), x.clone()], 2), 3)).collect();
+    images.extend(p.iter().zip(&r).map(|(p, r)| upscale(&grid(&[p.clone(), r.clone()], 2), 3)));
+    Ok(save_gif(&images, 4, path)?)
 }
 
 #[cfg(test)]

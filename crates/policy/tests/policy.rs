@@ -157,6 +157,39 @@ fn the_wilson_interval_matches_its_formula() {
     assert!(lo == 0.0 && (hi - 0.1611).abs() < 1e-3, "[{lo}, {hi}]");
 }
 
+/// The GIF at `path` of episode 0's history clip ending at `step` and its
+/// future: the history's frames twice side by side, then the future's, the
+/// real one on the right (palette colours: within 25 dB of the demo's frames).
+fn assert_prediction_gif_shows_the_real_future(policy: &Policy, ds: &vpdd_data::EpisodeDataset, step: usize, path: &std::path::Path) {
+    use image::AnimationDecoder;
+    let c = &policy.config;
+    let (fb, f, size, views) = (c.data.frame_bytes(), c.data.clip_frames as usize, c.data.frame_size, c.data.views());
+    let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+    let frames: Vec<_> = image::codecs::gif::GifDecoder::new(file).unwrap().into_frames().map(|x| x.unwrap().into_buffer()).collect();
+    assert_eq!(frames.len(), 2 * f, "the history's frames, then the future's");
+    // 3× upscaled, two images of size × views·size with 2-pixel gutters
+    assert_eq!(frames[0].dimensions(), (3 * (2 * size + 6), 3 * (views * size + 4)));
+    let ep = ds.episode(0).unwrap();
+    let n = ep.frames.len() / fb;
+    let real = vpdd_data::tokens::clip_ending_at(&ep.frames, fb, (step + c.data.future_gap as usize).min(n - 1), f, c.data.history_fill);
+    // one pixel per 3×3 block of the image at left `x0` of a GIF frame
+    let half = |frame: &image::RgbaImage, x0: u32| -> Vec<u8> {
+        let mut out = Vec::new();
+        for y in 0..views * size {
+            for x in 0..size {
+                out.extend_from_slice(&frame.get_pixel(3 * (x0 + x) + 1, 3 * (2 + y) + 1).0[..3]);
+            }
+        }
+        out
+    };
+    let (left, right) = (2, size + 4);
+    assert_eq!(half(&frames[0], left), half(&frames[0], right), "the history is shown on both sides");
+    for t in 0..f {
+        let psnr = vpdd_data::clips::psnr(&half(&frames[f + t], right), &real[t * fb..(t + 1) * fb]);
+        assert!(psnr > 25.0, "future frame {t}: the right half is the real future ({psnr:.1} dB)");
+    }
+}
+
 /// The offline diagnostic on a real held-out demo: SSIM of every sample
 /// beside PSNR, and, given I3D weights (random here), FVD of the predicted
 /// and of the copied clips, each view a video of its own.
@@ -185,6 +218,8 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
         assert_eq!((p.episode, p.seed, p.executed.len()), (0, ds.meta.episodes[0].seed, dims), "{p:?}");
     }
     assert_eq!(t.samples_early, t.probes.iter().filter(|p| p.fraction < vpdd_policy::offline::EARLY).count());
+    assert_prediction_gif_shows_the_real_future(&policy, &ds, t.probes[0].step, &dir.join("plain").join(&r.gifs[0]));
+    assert_eq!(r.gifs, [format!("predict-{TASK}.gif")]);
     assert!(r.mean.probes.is_empty(), "the mean row holds no probes of its own");
     assert!(t.blind_error_early.is_none() && !markdown(&r).contains("scene-blind"));
     // the scene-blind reference of the held-out demo itself: its median is that demo's own action

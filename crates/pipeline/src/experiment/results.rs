@@ -1,6 +1,6 @@
 //! The few-demos grid's results: Markdown tables and the success plot.
 
-use super::{ExperimentResults, Variant};
+use super::{CellResult, ExperimentResults, Variant};
 use anyhow::Result;
 use std::path::Path;
 use vpdd_policy::eval::wilson95;
@@ -67,6 +67,36 @@ pub fn markdown(r: &ExperimentResults) -> String {
         md += &format!(" {} | {db} | {:.1} |\n", c.action_error.map_or("—".into(), |e| format!("{e:.3}")), c.cpu_minutes);
     }
     md += &format!("\nShared stages (collection, VQ-VAE, encoding, the random p_θ1): {:.0} CPU minutes.\n", r.shared_cpu_minutes);
+    md += &imagined_futures(&r.tasks, &r.cells);
+    md
+}
+
+/// A table of the cells' GIFs of imagined futures, a row per cell that has
+/// them and a column per task (links relative to the experiment's folder).
+pub(super) fn imagined_futures(tasks: &[String], cells: &[CellResult]) -> String {
+    if cells.iter().all(|c| c.gifs.is_empty()) {
+        return String::new();
+    }
+    let mut md = String::from(
+        "\n## Imagined futures (held-out clips)\n\nEach cell's offline diagnostic, one held-out clip per task: the history clip, \
+         then the future that the policy imagined there (left) beside the real one (right).\n\n| p_θ1 | demos / task |",
+    );
+    for t in tasks {
+        md += &format!(" {t} |");
+    }
+    md += "\n|---|---:|";
+    md += &"---|".repeat(tasks.len());
+    md += "\n";
+    for c in cells.iter().filter(|c| !c.gifs.is_empty()) {
+        md += &format!("| {} | {} |", c.variant, c.demos_per_task);
+        for t in tasks {
+            md += &match c.gifs.iter().find(|g| g.ends_with(&format!("predict-{t}.gif"))) {
+                Some(g) => format!(" ![{} {t}]({g}) |", c.variant),
+                None => " — |".into(),
+            };
+        }
+        md += "\n";
+    }
     md
 }
 

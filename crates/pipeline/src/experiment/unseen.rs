@@ -146,8 +146,7 @@ pub fn run_unseen_tasks(spec: &UnseenTasksSpec, base: &Config, opts: &Experiment
         eprintln!("cell {name}: {describe}");
         let mut c = base.clone();
         c.name = format!("{}-{name}", base.name);
-        let mut cell =
-            run_cell(&c, &out.join("cells").join(name), CellPretrain::On(pretrain_tokens), &tokens[..1], &shared, parallel, opts.progress)?;
+        let mut cell = run_cell(&c, (out, name), CellPretrain::On(pretrain_tokens), &tokens[..1], &shared, parallel, opts.progress)?;
         cell.variant = name.to_string();
         r.cells.push(cell);
         vpdd_data::atomic::write(&out.join("results.json"), serde_json::to_string_pretty(&r)?.as_bytes())?;
@@ -189,5 +188,6 @@ pub fn unseen_markdown(r: &UnseenResults) -> String {
         md += &format!(" {:+.0} | |\n", 100.0 * (o.eval.mean.rate - u.eval.mean.rate));
     }
     md += &format!("\nShared stages (collection, VQ-VAE, encoding): {:.0} CPU minutes.\n", r.shared_cpu_minutes);
+    md += &super::results::imagined_futures(&r.tasks, &r.cells);
     md
 }
