@@ -185,9 +185,13 @@ pub struct OfflineReport {
     pub mean: OfflineTask,
     pub sample_steps: usize,
     pub strips: Vec<String>,
-    /// One GIF per task of its first probe: the history, then the imagined | real future.
+    /// One GIF per task of its probe [`GIF_PROBE`]: the history, then the imagined | real future.
     pub gifs: Vec<String>,
 }
+
+/// The probe of each task whose imagined future the offline diagnostic
+/// shows as a GIF.
+pub const GIF_PROBE: usize = 1;
 
 /// `n` probes spread over the episodes of `episodes` (indices into the
 /// dataset): episode i % E, at evenly spaced fractions of its length, so
@@ -278,7 +282,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
         let mut strip_rows = Vec::new();
         // every clip of the task, for FVD: real, predicted, copied history
         let mut clips: [Vec<u8>; 3] = Default::default();
-        for chunk in probes.chunks(batch) {
+        for (first, chunk) in probes.chunks(batch).enumerate().map(|(k, c)| (k * batch, c)) {
             let (mut histories, mut futures, mut experts, mut proprio) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             for p in chunk {
                 let ep = ds.episode(p.episode)?;
@@ -342,7 +346,9 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
                         all.extend_from_slice(clip);
                     }
                 }
-                if strip_rows.is_empty() {
+                // The task's second probe, where there is one: the first is
+                // its episode's start, whose history clip is the first frame.
+                if first + i == GIF_PROBE.min(probes.len() - 1) {
                     let name = format!("predict-{task}.gif");
                     crate::predict::write_prediction_gif(h, pred, real, size, views, &out.join(&name))?;
                     gifs.push(name);
@@ -544,7 +550,7 @@ pub fn markdown(r: &OfflineReport) -> String {
     s += &format!(
         "\nFull reverse sampling from all-[MASK], {} steps. Early: the probes in the first {:.0} % of their episode, \
          where the robot leaves the start pose that every episode shares, so that the scene alone decides the action. Strips (last frame of each clip): history | real future | predicted | VQ-VAE reconstruction; \
-         GIFs (`predict-TASK.gif`, each task's first probe): the history clip, then the predicted | real future.\n",
+         GIFs (`predict-TASK.gif`, each task's second probe): the history clip, then the predicted | real future.\n",
         r.sample_steps,
         EARLY * 100.0
     );

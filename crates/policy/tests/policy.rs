@@ -218,14 +218,21 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
         assert_eq!((p.episode, p.seed, p.executed.len()), (0, ds.meta.episodes[0].seed, dims), "{p:?}");
     }
     assert_eq!(t.samples_early, t.probes.iter().filter(|p| p.fraction < vpdd_policy::offline::EARLY).count());
-    assert_prediction_gif_shows_the_real_future(&policy, &ds, t.probes[0].step, &dir.join("plain").join(&r.gifs[0]));
+    assert_prediction_gif_shows_the_real_future(
+        &policy,
+        &ds,
+        t.probes[vpdd_policy::offline::GIF_PROBE].step,
+        &dir.join("plain").join(&r.gifs[0]),
+    );
     assert_eq!(r.gifs, [format!("predict-{TASK}.gif")]);
     assert!(r.mean.probes.is_empty(), "the mean row holds no probes of its own");
     assert!(t.blind_error_early.is_none() && !markdown(&r).contains("scene-blind"));
     // the scene-blind reference of the held-out demo itself: its median is that demo's own action
     let blind = vpdd_policy::offline::SceneBlind::of_demos(&ds, None).unwrap();
     let r =
-        evaluate_offline(&policy, &ds, &OfflineOptions { blind: Some(&blind), ..OfflineOptions::new(3, 2) }, &dir.join("blind")).unwrap();
+        evaluate_offline(&policy, &ds, &OfflineOptions { blind: Some(&blind), ..OfflineOptions::new(3, 1) }, &dir.join("blind")).unwrap();
+    // one probe a batch: the GIF's probe is found across batches
+    assert!(r.gifs.len() == 1 && dir.join("blind").join(&r.gifs[0]).is_file(), "{:?}", r.gifs);
     let t = &r.tasks[0];
     assert_eq!((t.blind_error_early, t.blind_error_late), (Some(0.0), Some(0.0)), "{t:?}");
     assert!(markdown(&r).contains("scene-blind reference, early / later"), "{}", markdown(&r));
