@@ -531,9 +531,12 @@ fn few_demos_experiment_runs_every_cell_and_skips_them_the_second_time() {
     let other = vpdd_data::EpisodeDataset::open(&grid.join("actionless-other")).unwrap();
     assert_eq!(other.meta.spec.tasks, vec!["drawer-close-v3".to_string()], "the own tasks are left out of the others");
 
-    let (code, _, err) = vpdd(&args);
+    // Run again with the grid's n in another order: nothing runs, the columns stay in order of n.
+    let (code, _, err) = vpdd(&[&args[..], &["--demos", "2,1"]].concat());
     assert_eq!(code, 0, "{err}");
     assert!(stage_lines(&err, "ok:").is_empty(), "a stage ran again: {err}");
+    let md = std::fs::read_to_string(grid.join("results.md")).unwrap();
+    assert!(md.contains("| 1 demo / task | 2 demos / task |"), "{md}");
 
     // The paper's "w/o human", cut to one cell: the robot video without the human clips.
     let (code, _, err) = vpdd(&[&args[..], &["--variants", "without-human", "--demos", "1"]].concat());

@@ -19,16 +19,20 @@ pub fn markdown(r: &ExperimentResults) -> String {
         r.spec.episodes_per_task,
         r.tasks.join(", ")
     );
+    // columns by demos per task, whatever order the grid was run in
+    let mut demos = r.spec.demos.clone();
+    demos.sort_unstable();
+    demos.dedup();
     md += "| p_θ1 |";
-    for n in &r.spec.demos {
+    for n in &demos {
         md += &format!(" {n} demo{} / task |", if *n == 1 { "" } else { "s" });
     }
     md += "\n|---|";
-    md += &"---:|".repeat(r.spec.demos.len());
+    md += &"---:|".repeat(demos.len());
     md += "\n";
     for &v in &r.spec.variants {
         md += &format!("| {} |", v.describe());
-        for &n in &r.spec.demos {
+        for &n in &demos {
             md += &match cell(v, n) {
                 Some(c) => format!(" {} |", percent(c.eval.mean.successes, c.eval.mean.episodes)),
                 None => " — |".into(),
