@@ -193,6 +193,11 @@ pub struct OfflineReport {
 /// shows as a GIF.
 pub const GIF_PROBE: usize = 1;
 
+/// The file name of `task`'s GIF of an imagined future, in the diagnostic's folder.
+pub fn gif_name(task: &str) -> String {
+    format!("predict-{task}.gif")
+}
+
 /// `n` probes spread over the episodes of `episodes` (indices into the
 /// dataset): episode i % E, at evenly spaced fractions of its length, so
 /// that early (reaching) and late (manipulating) steps both appear.
@@ -349,7 +354,7 @@ pub fn evaluate_offline(policy: &Policy, ds: &EpisodeDataset, opts: &OfflineOpti
                 // The task's second probe, where there is one: the first is
                 // its episode's start, whose history clip is the first frame.
                 if first + i == GIF_PROBE.min(probes.len() - 1) {
-                    let name = format!("predict-{task}.gif");
+                    let name = gif_name(task);
                     crate::predict::write_prediction_gif(h, pred, real, size, views, &out.join(&name))?;
                     gifs.push(name);
                 }

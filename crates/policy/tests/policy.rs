@@ -224,7 +224,7 @@ fn the_offline_diagnostic_scores_ssim_and_with_i3d_weights_fvd() {
         t.probes[vpdd_policy::offline::GIF_PROBE].step,
         &dir.join("plain").join(&r.gifs[0]),
     );
-    assert_eq!(r.gifs, [format!("predict-{TASK}.gif")]);
+    assert_eq!(r.gifs, ["predict-reach-v3.gif"]);
     assert!(r.mean.probes.is_empty(), "the mean row holds no probes of its own");
     assert!(t.blind_error_early.is_none() && !markdown(&r).contains("scene-blind"));
     // the scene-blind reference of the held-out demo itself: its median is that demo's own action

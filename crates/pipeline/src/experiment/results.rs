@@ -94,7 +94,7 @@ pub(super) fn imagined_futures(tasks: &[String], cells: &[CellResult]) -> String
     for c in cells.iter().filter(|c| !c.gifs.is_empty()) {
         md += &format!("| {} | {} |", c.variant, c.demos_per_task);
         for t in tasks {
-            md += &match c.gifs.iter().find(|g| g.ends_with(&format!("predict-{t}.gif"))) {
+            md += &match c.gifs.iter().find(|g| Path::new(g).file_name() == Some(vpdd_policy::offline::gif_name(t).as_ref())) {
                 Some(g) => format!(" ![{} {t}]({g}) |", c.variant),
                 None => " — |".into(),
             };
