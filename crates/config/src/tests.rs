@@ -377,6 +377,17 @@ fn cameras_stack_views_and_bad_lists_are_named() {
 }
 
 #[test]
+fn the_tiny_long_config_is_tiny_with_twice_the_fine_tuning() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny-long.toml");
+    let long = Config::load(path).unwrap();
+    let mut want = Config::preset("tiny").unwrap();
+    want.name = "tiny-long".into();
+    want.finetune.steps = 2 * want.finetune.steps;
+    assert_eq!(want.finetune.steps, 15000);
+    assert_eq!(long, want);
+}
+
+#[test]
 fn the_shifts_config_is_tiny_on_the_papers_two_shifted_tasks() {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/shifts.toml");
     let shifts = Config::load(path).unwrap();
