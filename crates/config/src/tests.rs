@@ -376,10 +376,14 @@ fn cameras_stack_views_and_bad_lists_are_named() {
     assert!(e.contains("data.cameras") && e.contains("twice"), "{e}");
 }
 
+/// A config file of the repository's `configs/` folder, loaded as a user would.
+fn shipped_config(file: &str) -> Config {
+    Config::load(&format!("{}/../../configs/{file}", env!("CARGO_MANIFEST_DIR"))).unwrap()
+}
+
 #[test]
 fn the_tiny_long_config_is_tiny_with_twice_the_fine_tuning() {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/tiny-long.toml");
-    let long = Config::load(path).unwrap();
+    let long = shipped_config("tiny-long.toml");
     let mut want = Config::preset("tiny").unwrap();
     want.name = "tiny-long".into();
     want.finetune.steps = 2 * want.finetune.steps;
@@ -389,8 +393,7 @@ fn the_tiny_long_config_is_tiny_with_twice_the_fine_tuning() {
 
 #[test]
 fn the_shifts_config_is_tiny_on_the_papers_two_shifted_tasks() {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/shifts.toml");
-    let shifts = Config::load(path).unwrap();
+    let shifts = shipped_config("shifts.toml");
     let mut want = Config::preset("tiny").unwrap();
     want.name = "shifts".into();
     want.data.tasks = vec!["button-press-v3".into(), "handle-press-v3".into()];
