@@ -308,15 +308,20 @@ impl ActionDenoiser {
         let l = self.video_tokens;
         // With cross_attend_z, z leaves the sequence as the memory every layer
         // reads; the position table stays whole, z's rows placing the memory.
+        // Every layer normalises that one memory the same way before its own
+        // affine, so it is normalised once and each layer reads it folded
+        // (`CrossBlock::read_normalized`: the memory's 256 keys and values are
+        // never formed for the sequence's 18 queries).
         let (mut h, memory) = if self.cross.is_empty() {
             (Tensor::cat(&[head, video_in, actions], 1) + &self.position, None)
         } else {
             let own_positions = Tensor::cat(&[self.position.narrow(0, 0, 2), self.position.narrow(0, 2 + l, a)], 0);
-            (Tensor::cat(&[head, actions], 1) + own_positions, Some(video_in + self.position.narrow(0, 2, l)))
+            let memory = CrossBlock::normalized(&(video_in + self.position.narrow(0, 2, l)));
+            (Tensor::cat(&[head, actions], 1) + own_positions, Some(memory))
         };
         // Block i's input: the sequence, plus its cross-attention's reading of z when z is a memory.
         let read_z = |h: Tensor, i: usize| match &memory {
-            Some(m) => &h + self.cross[i].forward(&h, m),
+            Some(m) => &h + self.cross[i].read_normalized(&h, m),
             None => h,
         };
         for (i, block) in rest.iter().enumerate() {

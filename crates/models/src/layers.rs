@@ -133,6 +133,35 @@ impl CrossAttention {
         let kv = self.kv.forward(context).view([n, lk, 2, count, dh]).permute([2, 0, 3, 1, 4]);
         self.out.forward(&attend(&q, &kv.get(0), &kv.get(1), false))
     }
+
+    /// [`Self::forward`] over the context `γ ⊙ normalized + β` (a layer
+    /// norm's affine of `normalized` `[N, Lk, C]`), with the key and value
+    /// projections folded into the queries instead of applied to the context:
+    /// the scores are `(q·W_kᵢ ⊙ γ)·normalizedᵀ` (the key bias and β add
+    /// a constant to each query's scores, which the softmax drops) and head
+    /// i reads `W_vᵢ·(γ ⊙ p·normalized + β) + b_vᵢ` (p's rows sum to 1).
+    /// It costs heads·Lq·Lk·C products per sequence where [`Self::forward`]
+    /// costs 2·Lk·C·inner for the context's keys and values, so it pays when
+    /// the queries are few beside the context (p_θ2's 18 over z's 256:
+    /// about half the products).
+    fn forward_folded(&self, x: &Tensor, normalized: &Tensor, gamma: &Tensor, beta: &Tensor) -> Tensor {
+        let (n, lq, _) = x.size3().expect("[N, Lq, C]");
+        let c = normalized.size()[2];
+        let Heads { count, dim: dh } = self.heads;
+        let inner = self.heads.inner();
+        let q = self.q.forward(x).view([n, lq, count, dh]).transpose(1, 2);
+        let (ws, bs) = (&self.kv.0.ws, self.kv.0.bs.as_ref().expect("attention projections have biases"));
+        let (w_k, w_v) = (ws.narrow(0, 0, inner).view([count, dh, c]), ws.narrow(0, inner, inner).view([count, dh, c]));
+        let b_v = bs.narrow(0, inner, inner).view([1, count, 1, dh]);
+        // Products in the thread's precision; the softmax and the affine in f32.
+        let product = |a: &Tensor, b: &Tensor| in_product_precision(&[a, b], |t| t[0].matmul(&t[1]));
+        // [N, heads, Lq, C] → [N, heads·Lq, C]: one product per sequence for every head's scores.
+        let folded = (product(&q, &w_k) * (gamma * (dh as f64).powf(-0.5))).view([n, count * lq, c]);
+        let p = product(&folded, &normalized.transpose(1, 2)).softmax(-1, Kind::Float);
+        let read = product(&p, normalized).view([n, count, lq, c]) * gamma + beta;
+        let y = product(&read, &w_v.transpose(1, 2)) + b_v;
+        self.out.forward(&y.transpose(1, 2).contiguous().view([n, lq, inner]))
+    }
 }
 
 /// Linear → activation → Linear.
@@ -262,6 +291,24 @@ impl CrossBlock {
             attn: CrossAttention::new(vs / "attn", dim, heads),
             ff: None,
         }
+    }
+
+    /// The context's layer norm before its affine: what every
+    /// attention-only block reading the same context through
+    /// [`Self::read_normalized`] shares.
+    pub fn normalized(context: &Tensor) -> Tensor {
+        let width = *context.size().last().expect("a context of at least one dimension");
+        context.layer_norm([width], None::<&Tensor>, None::<&Tensor>, 1e-5, false)
+    }
+
+    /// An attention-only block's [`Self::forward`] given its context as
+    /// [`Self::normalized`] gives it: the context's keys and values are
+    /// never formed ([`CrossAttention::forward_folded`]), for queries few
+    /// beside the context.
+    pub fn read_normalized(&self, x: &Tensor, normalized: &Tensor) -> Tensor {
+        assert!(self.ff.is_none(), "read_normalized is an attention-only block's");
+        let affine = |t: &Option<Tensor>| t.as_ref().expect("the context's layer norm has an affine").shallow_clone();
+        self.attn.forward_folded(&self.ln_q.forward(x), normalized, &affine(&self.ln_kv.ws), &affine(&self.ln_kv.bs))
     }
 
     pub fn forward(&self, x: &Tensor, context: &Tensor) -> Tensor {
@@ -471,6 +518,40 @@ mod tests {
         assert!(some.allclose(&all.narrow(1, 3, 3), 1e-5, 1e-6, false));
         // and no residual: the output is not the input plus something small
         assert!(!all.allclose(&x, 0.5, 0.5, false));
+    }
+
+    /// An attention-only block reading a normalised context with the keys and
+    /// values folded into the queries gives [`CrossBlock::forward`]'s output
+    /// and gradients (the dense computation: the context's layer norm with
+    /// its affine, its keys and values), with the layer norm's affine and
+    /// every bias random so that none of the folds holds by accident.
+    #[test]
+    fn a_folded_read_of_a_normalised_context_is_the_cross_block() {
+        tch::manual_seed(3);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let block = CrossBlock::attention_only(&(vs.root() / "c"), 16, Heads { count: 4, dim: 4 });
+        tch::no_grad(|| {
+            for (_, v) in vs.variables() {
+                let _ = v.shallow_clone().copy_(&(Tensor::randn_like(&v) * 0.5 + 0.3));
+            }
+        });
+        let x = Tensor::randn([3, 5, 16], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let ctx = (Tensor::randn([3, 9, 16], (Kind::Float, Device::Cpu)) * 2.0 + 1.0).set_requires_grad(true);
+        let weights = Tensor::randn([3, 5, 16], (Kind::Float, Device::Cpu));
+        let grads = |y: Tensor| {
+            let mut inputs: Vec<Tensor> = vec![x.shallow_clone(), ctx.shallow_clone()];
+            inputs.extend(vs.trainable_variables());
+            let g = Tensor::run_backward(&[(&y * &weights).sum(Kind::Float)], &inputs, false, false);
+            (y.detach(), g)
+        };
+        let (want, want_g) = grads(block.forward(&x, &ctx));
+        let (got, got_g) = grads(block.read_normalized(&x, &CrossBlock::normalized(&ctx)));
+        let close = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap() / (1.0 + f64::try_from(b.abs().max()).unwrap());
+        assert!(close(&got, &want) < 1e-5, "outputs differ by {}", close(&got, &want));
+        assert_eq!(got_g.len(), 2 + 10, "x, the context and the block's 10 variables (two layer norms, three projections)");
+        for (i, (g, w)) in got_g.iter().zip(&want_g).enumerate() {
+            assert!(close(g, w) < 1e-4, "gradient {i} differs by {}", close(g, w));
+        }
     }
 
     /// Each cell's features are its coordinates and their sinusoids, by the

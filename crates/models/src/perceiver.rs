@@ -136,6 +136,19 @@ impl VideoDenoiser {
     /// [`Self::forward`] with the history and instruction already embedded
     /// ([`Self::context`]): what a sampler calls at each reverse step.
     pub fn forward_in(&self, context: &VideoContext, x_k: &Tensor, k: &Tensor) -> VideoPrediction {
+        let hidden = self.hidden_in(context, x_k, k);
+        VideoPrediction { logits: self.head.forward(&hidden), hidden, history: context.history_codes.shallow_clone() }
+    }
+
+    /// [`Self::forward`] without x̃0's logits, which p_θ2's fine-tuning never
+    /// reads (at `tiny`'s sizes the head is a 64 → 512 product at each of the
+    /// 256 positions): (z `[B, L, W]`, the history's code vectors `[B, L, d]`).
+    pub fn hidden(&self, history: &Tensor, x_k: &Tensor, k: &Tensor, language: &Tensor) -> (Tensor, Tensor) {
+        let context = self.context(history, language);
+        (self.hidden_in(&context, x_k, k), context.history_codes)
+    }
+
+    fn hidden_in(&self, context: &VideoContext, x_k: &Tensor, k: &Tensor) -> Tensor {
         let b = x_k.size()[0];
         assert_eq!(x_k.size(), [b, self.tokens], "noisy future tokens [B, L]");
         assert_eq!(context.history.size()[0], b, "a context of as many sequences as x_k");
@@ -152,8 +165,7 @@ impl VideoDenoiser {
         }
         // Only the future positions are read back out: nothing downstream uses the others.
         let queries = h.narrow(1, 2 + self.tokens, self.tokens);
-        let hidden = self.ln_out.forward(&self.read_out.forward(&queries, &latents));
-        VideoPrediction { logits: self.head.forward(&hidden), hidden, history: context.history_codes.shallow_clone() }
+        self.ln_out.forward(&self.read_out.forward(&queries, &latents))
     }
 }
 

@@ -76,10 +76,11 @@ pub fn action_loss_with(
     let x0 = Tensor::cat(&[future.shallow_clone(), bins + d.vocab.video as i64], 1);
     let x_k = d.q_sample_with(&x0, k, noise);
     let kt = vpdd_diffusion::steps_tensor(k, future.device());
-    let z = tch::no_grad(|| video.forward(history, &x_k.narrow(1, 0, l), &kt, language));
+    let (z, history_codes) = tch::no_grad(|| video.hidden(history, &x_k.narrow(1, 0, l), &kt, language));
     let x_k_a = x_k.narrow(1, l, a);
-    let context = action.context(Some(&z.history), language, proprio_for(action, batch), batch.frame.as_ref(), batch.proprio_kept.as_ref());
-    let logits = action.forward_in(&context, &z.hidden, &x_k_a, &kt);
+    let context =
+        action.context(Some(&history_codes), language, proprio_for(action, batch), batch.frame.as_ref(), batch.proprio_kept.as_ref());
+    let logits = action.forward_in(&context, &z, &x_k_a, &kt);
     action_vlb(d, batch, &logits, &x_k_a, k)
 }
 

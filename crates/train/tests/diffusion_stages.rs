@@ -200,6 +200,24 @@ fn action_overfit_child() {
     }
 }
 
+/// p_θ1's hidden states alone (what fine-tuning reads) are the full forward's,
+/// with the same history code vectors.
+#[test]
+fn the_video_models_hidden_states_alone_are_the_full_forwards() {
+    tch::manual_seed(6);
+    let c = small_diffusion_config();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let video = VideoDenoiser::new(&vs.root(), &c, &codebook(&c), 8);
+    let (j, l) = (c.vqvae.codebook_size as i64, c.tokens_per_clip() as i64);
+    let ids = |hi: i64| Tensor::randint(hi, [3, l], (Kind::Int64, Device::Cpu));
+    let (history, x_k) = (ids(j), ids(j + 1));
+    let (k, language) = (Tensor::from_slice(&[1i64, 40, 99]), Tensor::randn([3, 8], (Kind::Float, Device::Cpu)));
+    let full = tch::no_grad(|| video.forward(&history, &x_k, &k, &language));
+    let (hidden, codes) = tch::no_grad(|| video.hidden(&history, &x_k, &k, &language));
+    assert_eq!(hidden.size(), full.hidden.size());
+    assert!(hidden.equal(&full.hidden) && codes.equal(&full.history));
+}
+
 /// p_θ2's logits at action position i read z and the action tokens up to
 /// i, and no later one: with z in its causal sequence (the paper's GPT2) and
 /// with z read by cross-attention (`cross_attend_z`).
