@@ -140,10 +140,11 @@ impl CrossAttention {
     /// the scores are `(q·W_kᵢ ⊙ γ)·normalizedᵀ` (the key bias and β add
     /// a constant to each query's scores, which the softmax drops) and head
     /// i reads `W_vᵢ·(γ ⊙ p·normalized + β) + b_vᵢ` (p's rows sum to 1).
-    /// It costs heads·Lq·Lk·C products per sequence where [`Self::forward`]
-    /// costs 2·Lk·C·inner for the context's keys and values, so it pays when
-    /// the queries are few beside the context (p_θ2's 18 over z's 256:
-    /// about half the products).
+    /// It costs 2·heads·Lq·Lk·C products per sequence where [`Self::forward`]
+    /// costs 2·Lk·C·inner for the context's keys and values and
+    /// 2·heads·Lq·Lk·dh for the attention, so it pays when the queries are
+    /// few beside the context (p_θ2's 4 heads of 18 queries over z's 256
+    /// positions at width 128: 4.7 M against 9.6 M).
     fn forward_folded(&self, x: &Tensor, normalized: &Tensor, gamma: &Tensor, beta: &Tensor) -> Tensor {
         let (n, lq, _) = x.size3().expect("[N, Lq, C]");
         let c = normalized.size()[2];
@@ -293,9 +294,9 @@ impl CrossBlock {
         }
     }
 
-    /// The context's layer norm before its affine: what every
-    /// attention-only block reading the same context through
-    /// [`Self::read_normalized`] shares.
+    /// The context's layer norm before its affine (ε as the blocks' own
+    /// norms, `nn::LayerNormConfig`'s default): what every attention-only
+    /// block reading the same context through [`Self::read_normalized`] shares.
     pub fn normalized(context: &Tensor) -> Tensor {
         let width = *context.size().last().expect("a context of at least one dimension");
         context.layer_norm([width], None::<&Tensor>, None::<&Tensor>, 1e-5, false)
