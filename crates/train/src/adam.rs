@@ -3,6 +3,7 @@
 //! rather than taken from tch because an exact resume needs the moments in
 //! the checkpoint, and tch's optimizer does not expose them.
 
+use crate::fused::{on_values, Elem, Pass};
 use anyhow::{bail, Context, Result};
 use std::collections::HashMap;
 use std::path::Path;
@@ -46,18 +47,12 @@ impl Adam {
         self.steps += 1;
         let t = self.steps as i32;
         let (c1, c2) = (1.0 - BETA1.powi(t), 1.0 - BETA2.powi(t));
-        tch::no_grad(|| {
-            for (((_, p), m), v) in self.params.iter().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                let _ = m.g_mul_scalar_(BETA1).g_add_(&(&g * (1.0 - BETA1)));
-                let _ = v.g_mul_scalar_(BETA2).g_add_(&(&g * &g * (1.0 - BETA2)));
-                let denom = v.sqrt() / c2.sqrt() + EPS;
-                let _ = p.shallow_clone().g_sub_(&(&*m / denom * (lr / c1)));
+        for (((_, p), m), v) in self.params.iter().zip(&self.m).zip(&self.v) {
+            let g = p.grad();
+            if g.defined() {
+                update(p, &g, m, v, lr / c1, c2.sqrt());
             }
-        });
+        }
     }
 
     /// The first and second moments, in a fixed order (what data-parallel
@@ -108,6 +103,39 @@ impl Adam {
         self.steps = steps.int64_value(&[]) as u64;
         Ok(())
     }
+}
+
+/// Adam's update of parameter `p` from its gradient `g` and moments `m`, `v`
+/// in place: `m ← β₁m + (1 − β₁)g`, `v ← β₂v + (1 − β₂)g²`,
+/// `p ← p − step · m / (√v / root_c2 + ε)`, where `step` is the learning rate
+/// over the first moment's bias correction and `root_c2` the square root of
+/// the second's. One loop over the values where they allow it
+/// ([`crate::fused`]), ATen's calls otherwise.
+fn update(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, step: f64, root_c2: f64) {
+    struct Update {
+        step: f64,
+        root_c2: f64,
+    }
+    impl Pass<4> for Update {
+        fn run<T: Elem>(self, [p, g, m, v]: [&mut [T]; 4]) {
+            let (b1, b2, rest1, rest2) = (T::of(BETA1), T::of(BETA2), T::of(1.0 - BETA1), T::of(1.0 - BETA2));
+            let (step, root_c2, eps) = (T::of(self.step), T::of(self.root_c2), T::of(EPS));
+            for (((p, &g), m), v) in p.iter_mut().zip(g.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = *m * b1 + g * rest1;
+                *v = *v * b2 + g * g * rest2;
+                *p = *p - *m / (v.sqrt() / root_c2 + eps) * step;
+            }
+        }
+    }
+    if on_values([p, g, m, v], Update { step, root_c2 }) {
+        return;
+    }
+    tch::no_grad(|| {
+        let _ = m.shallow_clone().g_mul_scalar_(BETA1).g_add_(&(g * (1.0 - BETA1)));
+        let _ = v.shallow_clone().g_mul_scalar_(BETA2).g_add_(&(g * g * (1.0 - BETA2)));
+        let denom = v.sqrt() / root_c2 + EPS;
+        let _ = p.shallow_clone().g_sub_(&(m / denom * step));
+    });
 }
 
 #[cfg(test)]
@@ -163,5 +191,35 @@ mod tests {
         let mut renamed = Adam::new(&[("y".into(), p.shallow_clone())]);
         let e = renamed.load_state(opt.state().into_iter().collect()).unwrap_err().to_string();
         assert!(e.contains("lacks m.y"), "{e}");
+    }
+
+    /// The loop over f32 memory equals ATen's calls on the same values (held
+    /// in strided views, which take ATen's path) over several updates, to f32 rounding.
+    #[test]
+    fn the_loop_over_memory_is_atens_update() {
+        tch::manual_seed(3);
+        let n = 1027;
+        let strided = |t: &Tensor| {
+            let s = Tensor::zeros([n, 3], (Kind::Float, tch::Device::Cpu));
+            let mut view = s.select(1, 1);
+            view.copy_(t);
+            assert!(!view.is_contiguous());
+            view
+        };
+        let (p, m) = (Tensor::randn([n], (Kind::Float, tch::Device::Cpu)), Tensor::zeros([n], (Kind::Float, tch::Device::Cpu)));
+        let (v, p0) = (m.copy(), p.copy());
+        let (ps, ms, vs) = (strided(&p), strided(&m), strided(&v));
+        for t in 1..=4 {
+            let g = Tensor::randn([n], (Kind::Float, tch::Device::Cpu)) * 10f64.powi(t - 3);
+            let (c1, c2) = (1.0 - BETA1.powi(t), 1.0 - BETA2.powi(t));
+            update(&p, &g, &m, &v, 1e-3 / c1, c2.sqrt());
+            update(&ps, &strided(&g), &ms, &vs, 1e-3 / c1, c2.sqrt());
+        }
+        for (a, b) in [(&p, &ps), (&m, &ms), (&v, &vs)] {
+            let d = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]);
+            assert!(d < 1e-6, "{d}");
+        }
+        let moved = (&p - &p0).abs().max().double_value(&[]);
+        assert!(moved > 1e-3, "the parameters moved by {moved}");
     }
 }

@@ -9,6 +9,7 @@ pub mod decode;
 pub mod encode;
 pub mod features;
 pub mod finetune;
+pub mod fused;
 pub mod mtdt;
 pub mod pretrain;
 pub mod stage;

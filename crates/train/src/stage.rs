@@ -444,13 +444,10 @@ impl StageTrainer {
         ensure_finite(name, "gradient norm", norm, self.step + 1)?;
         let lr = self.spec.settings.lr_at(self.step);
         self.opt.step(lr);
-        if let Some(ema) = &mut self.ema {
-            tch::no_grad(|| {
-                let d = self.spec.settings.ema;
-                for ((_, e), (_, p)) in ema.iter_mut().zip(&self.params) {
-                    let _ = e.g_mul_scalar_(d).g_add_(&(p * (1.0 - d)));
-                }
-            });
+        if let Some(ema) = &self.ema {
+            for ((_, e), (_, p)) in ema.iter().zip(&self.params) {
+                crate::fused::ema_(e, p, self.spec.settings.ema);
+            }
         }
         self.step += 1;
         Ok(Applied { loss: value, grad_norm: norm, lr })
@@ -525,17 +522,15 @@ impl StageTrainer {
 
     /// Scales the gradients to a total norm ≤ grad_clip (when it is > 0); returns the norm before.
     fn clip_gradients(&self) -> f64 {
-        tch::no_grad(|| {
-            let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
-            let total: f64 = grads.iter().map(|g| g.pow_tensor_scalar(2).sum(tch::Kind::Double).double_value(&[])).sum::<f64>().sqrt();
-            let clip = self.spec.settings.grad_clip;
-            if clip > 0.0 && total > clip {
-                for g in &grads {
-                    let _ = g.shallow_clone().g_mul_scalar_(clip / (total + 1e-6));
-                }
+        let grads: Vec<Tensor> = self.params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
+        let total: f64 = grads.iter().map(crate::fused::sum_of_squares).sum::<f64>().sqrt();
+        let clip = self.spec.settings.grad_clip;
+        if clip > 0.0 && total > clip {
+            for g in &grads {
+                crate::fused::scale_(g, clip / (total + 1e-6));
             }
-            total
-        })
+        }
+        total
     }
 
     fn checkpoint(&self) -> Result<()> {

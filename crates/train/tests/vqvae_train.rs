@@ -430,6 +430,22 @@ const RLBENCH_BOUNDS: [[f32; 2]; 3] = [[-0.3, 0.7], [-0.5, 0.5], [0.6, 1.6]];
 /// gives each view's own decoding stacked as the frames stack the views.
 /// The tokens of such a dataset, with the RLBench action layout, pre-train
 /// p_θ1 and fine-tune p_θ2.
+/// Pixels equal but for the convolutions' rounding: one decode of a batch and
+/// one per view or clip may sum in another order, which moves a value that
+/// sits at a half level by one (seen: 1 byte of 6144). A wrong layout moves
+/// most pixels by far more.
+fn within_rounding(got: &[u8], want: &[u8], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    let off: Vec<(usize, u8, u8)> = got.iter().zip(want).enumerate().filter(|(_, (a, b))| a != b).map(|(i, (a, b))| (i, *a, *b)).collect();
+    assert!(
+        off.iter().all(|(_, a, b)| a.abs_diff(*b) <= 1) && off.len() * 100 <= got.len(),
+        "{what}: {} of {} bytes differ: {:?}",
+        off.len(),
+        got.len(),
+        &off[..off.len().min(8)]
+    );
+}
+
 #[test]
 fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_rlbench_actions() {
     use vpdd_data::tokens::{clip_ending_at, TokenDataset};
@@ -476,11 +492,11 @@ fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_r
     let restacked: Vec<u8> = (0..4)
         .flat_map(|f| [&decoded0[f * view_bytes..(f + 1) * view_bytes], &decoded1[f * view_bytes..(f + 1) * view_bytes]].concat())
         .collect();
-    assert_eq!(decode_codes(&two, &codes).unwrap(), restacked, "each frame: view 0's decoding above view 1's");
+    within_rounding(&decode_codes(&two, &codes).unwrap(), &restacked, "each frame: view 0's decoding above view 1's");
     let other = encode_clips(&two, &clip_ending_at(&frames, frame_bytes, 3, 4, HistoryFill::Zeros)).unwrap();
     let both = [codes.clone(), other.clone()].concat();
     let one_by_one = [decode_codes(&two, &codes).unwrap(), decode_codes(&two, &other).unwrap()].concat();
-    assert_eq!(decode_codes(&two, &both).unwrap(), one_by_one, "clips decoded together keep their order and views");
+    within_rounding(&decode_codes(&two, &both).unwrap(), &one_by_one, "clips decoded together keep their order and views");
     // RLBench's layout from a saved tokenizer, the tokens on the stacked grid.
     let tokenizer = tmp("mv-tokenizer");
     std::fs::create_dir_all(&tokenizer).unwrap();
