@@ -2,10 +2,11 @@
 //! Adam's update in [`crate::adam`]) as one loop over each tensor's memory
 //! when the tensor is a contiguous CPU f32 or f64 one. Written with ATen, a
 //! pass is up to a dozen calls and temporaries per tensor, and `tiny`'s p_θ2
-//! holds 102 tensors, most of them a few hundred values, where the calls cost
-//! more than the arithmetic: on the real fine-tuning loop the loops took
-//! about 6 % off a step at the same values (BENCHMARKS.md, N3). Any other
-//! tensor (on a GPU, bf16, a strided view) takes the same formula through ATen.
+//! holds 102 tensors, most of them a few hundred values. On the real
+//! fine-tuning loop, five interleaved 200-step runs took 0.94 of the time at
+//! the same values, a gain within the VM's spread in two of the five
+//! (BENCHMARKS.md, N3). Any other tensor (on a GPU, bf16, a strided view)
+//! takes the same formula through ATen.
 
 use tch::{Device, Kind, Tensor};
 
@@ -52,7 +53,7 @@ impl Elem for f64 {
 /// While the slice lives, nothing else may read or write `t`'s memory, and no
 /// other slice of the same memory may exist (the callers pass tensors of
 /// distinct storage: a parameter, its gradient, its moments, its EMA).
-pub(crate) unsafe fn values<T: Elem>(t: &Tensor) -> Option<&mut [T]> {
+unsafe fn values<T: Elem>(t: &Tensor) -> Option<&mut [T]> {
     if !t.defined() || t.device() != Device::Cpu || t.kind() != T::KIND || !t.is_contiguous() {
         return None;
     }
