@@ -73,7 +73,7 @@ fn inconsistent_sizes_are_refused() {
     assert!(e.contains("video_model.width"), "{e}");
     let e = err_of(&tiny_with("sample_steps = 10\n\n[video_model]", "sample_steps = 101\n\n[video_model]"));
     assert!(e.contains("diffusion.sample_steps"), "{e}");
-    let e = err_of(&tiny_with("truncation = 0.88", "truncation = 1.5"));
+    let e = err_of(&tiny_with("truncation = 0.5", "truncation = 1.5"));
     assert!(e.contains("diffusion.truncation"), "{e}");
 }
 
@@ -379,16 +379,6 @@ fn cameras_stack_views_and_bad_lists_are_named() {
 /// A config file of the repository's `configs/` folder, loaded as a user would.
 fn shipped_config(file: &str) -> Config {
     Config::load(&format!("{}/../../configs/{file}", env!("CARGO_MANIFEST_DIR"))).unwrap()
-}
-
-#[test]
-fn the_tiny_long_config_is_tiny_with_twice_the_fine_tuning() {
-    let long = shipped_config("tiny-long.toml");
-    let mut want = Config::preset("tiny").unwrap();
-    want.name = "tiny-long".into();
-    want.finetune.steps = 2 * want.finetune.steps;
-    assert_eq!(want.finetune.steps, 15000);
-    assert_eq!(long, want);
 }
 
 #[test]

@@ -393,6 +393,8 @@ mod tests {
         c.actions.dims = 4;
         c.eval.sample_steps = 4;
         c.eval.action_decoding = decoding;
+        // The paper's r, whose top mass holds both of the preferred bins.
+        c.diffusion.truncation = 0.88;
         let p = Policy::random(&c, &["reach the goal"]).unwrap();
         tch::no_grad(|| {
             for (name, mut v) in p._weights[1].variables() {
