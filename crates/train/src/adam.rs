@@ -198,14 +198,8 @@ mod tests {
     #[test]
     fn the_loop_over_memory_is_atens_update() {
         tch::manual_seed(3);
+        use crate::fused::tests::{max_relative, strided_copy as strided};
         let n = 1027;
-        let strided = |t: &Tensor| {
-            let s = Tensor::zeros([n, 3], (Kind::Float, tch::Device::Cpu));
-            let mut view = s.select(1, 1);
-            view.copy_(t);
-            assert!(!view.is_contiguous());
-            view
-        };
         let (p, m) = (Tensor::randn([n], (Kind::Float, tch::Device::Cpu)), Tensor::zeros([n], (Kind::Float, tch::Device::Cpu)));
         let (v, p0) = (m.copy(), p.copy());
         let (ps, ms, vs) = (strided(&p), strided(&m), strided(&v));
@@ -216,7 +210,7 @@ mod tests {
             update(&ps, &strided(&g), &ms, &vs, 1e-3 / c1, c2.sqrt());
         }
         for (a, b) in [(&p, &ps), (&m, &ms), (&v, &vs)] {
-            let d = (a - b).abs().max().double_value(&[]) / b.abs().max().double_value(&[]);
+            let d = max_relative(a, b);
             assert!(d < 1e-6, "{d}");
         }
         let moved = (&p - &p0).abs().max().double_value(&[]);

@@ -159,21 +159,29 @@ pub fn ema_(e: &Tensor, p: &Tensor, d: f64) {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
+    /// The values of the 1-d `t` in a strided (non-contiguous) view of new
+    /// memory, which takes ATen's path.
+    pub(crate) fn strided_copy(t: &Tensor) -> Tensor {
+        let n = t.numel() as i64;
+        let mut view = Tensor::zeros([n, 2], (t.kind(), Device::Cpu)).select(1, 0);
+        view.copy_(t);
+        assert!(!view.is_contiguous() || n <= 1);
+        view
+    }
+
     /// A random tensor of `n` values of `kind`, and the same values in a
-    /// strided (non-contiguous) view, which takes ATen's path.
+    /// strided view.
     fn pair(n: i64, kind: Kind) -> (Tensor, Tensor) {
         let t = Tensor::randn([n], (kind, Device::Cpu));
-        let strided = Tensor::zeros([n, 2], (kind, Device::Cpu));
-        let mut view = strided.select(1, 0);
-        view.copy_(&t);
-        assert!(!view.is_contiguous() || n <= 1);
+        let view = strided_copy(&t);
         (t, view)
     }
 
-    fn max_relative(a: &Tensor, b: &Tensor) -> f64 {
+    /// The largest difference of `a` from `b`, relative to `b`'s largest value.
+    pub(crate) fn max_relative(a: &Tensor, b: &Tensor) -> f64 {
         let d = (a - b).abs().max().double_value(&[]);
         d / b.abs().max().double_value(&[]).max(1e-30)
     }

@@ -424,12 +424,6 @@ fn two_view_dataset(dir: &Path, episodes: u32) {
 
 const RLBENCH_BOUNDS: [[f32; 2]; 3] = [[-0.3, 0.7], [-0.5, 0.5], [0.6, 1.6]];
 
-/// Multi-view clips: the VQ-VAE trains on each view as a clip of its own;
-/// a two-view clip's codes are each view's own codes (the same weights read
-/// as a one-view VQ-VAE), their grids stacked along h, and decoding them
-/// gives each view's own decoding stacked as the frames stack the views.
-/// The tokens of such a dataset, with the RLBench action layout, pre-train
-/// p_θ1 and fine-tune p_θ2.
 /// Pixels equal but for the convolutions' rounding: one decode of a batch and
 /// one per view or clip may sum in another order, which moves a value that
 /// sits at a half level by one (seen: 1 byte of 6144). A wrong layout moves
@@ -446,6 +440,12 @@ fn within_rounding(got: &[u8], want: &[u8], what: &str) {
     );
 }
 
+/// Multi-view clips: the VQ-VAE trains on each view as a clip of its own;
+/// a two-view clip's codes are each view's own codes (the same weights read
+/// as a one-view VQ-VAE), their grids stacked along h, and decoding them
+/// gives each view's own decoding stacked as the frames stack the views.
+/// The tokens of such a dataset, with the RLBench action layout, pre-train
+/// p_θ1 and fine-tune p_θ2.
 #[test]
 fn multi_view_clips_are_each_views_codes_stacked_and_train_both_denoisers_with_rlbench_actions() {
     use vpdd_data::tokens::{clip_ending_at, TokenDataset};
