@@ -272,6 +272,10 @@ pub struct DiffusionConfig {
     pub gamma_bar: [f64; 2],
     /// r: sampling keeps the top-r mass of x̃0.
     pub truncation: f64,
+    /// r at the action positions alone, where it differs from the video's
+    /// (beyond the paper); absent: `truncation` at every position.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_truncation: Option<f64>,
     /// Every k is sampled uniformly until it has been seen this many times.
     pub importance_warmup: u32,
     /// Default number of reverse steps when sampling (≤ timesteps).

@@ -75,6 +75,8 @@ fn inconsistent_sizes_are_refused() {
     assert!(e.contains("diffusion.sample_steps"), "{e}");
     let e = err_of(&tiny_with("truncation = 0.5", "truncation = 1.5"));
     assert!(e.contains("diffusion.truncation"), "{e}");
+    let e = err_of(&tiny_with("truncation = 0.5", "truncation = 0.5\naction_truncation = 0"));
+    assert!(e.contains("diffusion.action_truncation"), "{e}");
 }
 
 #[test]
@@ -318,6 +320,7 @@ fn set_edits_one_key_of_any_type() {
             "eval.action_decoding = \"argmax\"",
             "data.tasks=[\"reach-v3\"]",
             "seed=5",
+            "diffusion.action_truncation=0.88",
         ]),
     )
     .unwrap();
@@ -328,6 +331,8 @@ fn set_edits_one_key_of_any_type() {
     want.eval.action_decoding = ActionDecoding::Argmax;
     want.data.tasks = vec!["reach-v3".into()];
     want.seed = 5;
+    assert_eq!(want.diffusion.action_truncation, None, "tiny samples every position at one r");
+    want.diffusion.action_truncation = Some(0.88);
     assert_eq!(got, want);
     // The same edits on a loaded config.
     assert_eq!(Config::preset("tiny").unwrap().with_overrides(&sets(&["finetune.steps=777"])).unwrap().finetune.steps, 777);

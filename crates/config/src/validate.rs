@@ -166,6 +166,9 @@ impl Config {
             );
         }
         in_range("diffusion.truncation", df.truncation, f64::MIN_POSITIVE, 1.0, "in (0, 1]")?;
+        if let Some(r) = df.action_truncation {
+            in_range("diffusion.action_truncation", r, f64::MIN_POSITIVE, 1.0, "in (0, 1]")?;
+        }
         if df.sample_steps == 0 || df.sample_steps > df.timesteps {
             return fail("diffusion.sample_steps", format!("is {}, must be in 1..={}", df.sample_steps, df.timesteps));
         }

@@ -26,7 +26,7 @@ pub mod self_check;
 pub use layout::SeqLayout;
 pub use loss::{LossTerms, TimestepSampler};
 pub use process::{sample_categorical, ForwardNoise};
-pub use sampler::{step_schedule, truncate_top_r};
+pub use sampler::{step_schedule, truncate_top_r, Truncation};
 pub use schedule::{Schedule, Transition};
 pub use vpdd_config::Vocab;
 

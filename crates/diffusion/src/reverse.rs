@@ -10,7 +10,7 @@
 //! posterior, Gumbel draw) took a quarter of a `tiny` decision (issue 18).
 
 use crate::posterior::X0Summary;
-use crate::sampler::TopR;
+use crate::sampler::{TopR, Truncation};
 use crate::{Diffusion, SeqLayout, LOG_ZERO};
 use tch::{Device, Kind, Tensor};
 
@@ -84,10 +84,10 @@ impl Mixture {
     }
 }
 
-/// x̃0's kept classes (top-`r`) of each row of `n` log-probabilities.
-fn kept_of_rows<T: Copy + Into<f64>>(values: &[T], n: usize, r: f64) -> Vec<Vec<(usize, f64)>> {
+/// x̃0's kept classes (top-`r_of(row)`) of each row of `n` log-probabilities.
+fn kept_of_rows<T: Copy + Into<f64>>(values: &[T], n: usize, r_of: impl Fn(usize) -> f64) -> Vec<Vec<(usize, f64)>> {
     let mut top_r = TopR::default();
-    values.chunks(n).map(|row| top_r.of_row(row, r).to_vec()).collect()
+    values.chunks(n).enumerate().map(|(i, row)| top_r.of_row(row, r_of(i)).to_vec()).collect()
 }
 
 /// log Σ e^v over `values`, or, when there are none, what a logsumexp over
@@ -104,11 +104,19 @@ fn log_sum_or_empty(values: impl Iterator<Item = f64>, count: usize) -> f64 {
 impl Diffusion {
     /// One reverse step x_k → x_s of the sequences `x_k` `[B, L]` of
     /// `layout` at steps `k` → `s`, given log x̃0 `[B, L, N]` (before its
-    /// top-`r` truncation): equal in distribution to the Gumbel draw from
-    /// q_posterior(truncate_top_r(log x̃0, r)) restricted to each position's
+    /// top-`r` truncation, r per modality): equal in distribution to the Gumbel draw from
+    /// q_posterior(r.apply(log x̃0)) restricted to each position's
     /// own modality and [MASK]. Uniforms come from libtorch's generator, so
     /// `tch::manual_seed` makes it reproducible.
-    pub(crate) fn reverse_step_rows(&self, layout: &SeqLayout, log_x0: &Tensor, x_k: &Tensor, k: &[usize], s: &[usize], r: f64) -> Tensor {
+    pub(crate) fn reverse_step_rows(
+        &self,
+        layout: &SeqLayout,
+        log_x0: &Tensor,
+        x_k: &Tensor,
+        k: &[usize],
+        s: &[usize],
+        r: Truncation,
+    ) -> Tensor {
         let rows = self.posteriors(layout, log_x0, x_k, k, s, r);
         let u = Vec::<f64>::try_from(Tensor::rand([2 * rows.len() as i64], (Kind::Double, Device::Cpu))).expect("uniforms");
         let x: Vec<i64> = rows.iter().zip(u.chunks(2)).map(|(p, u)| p.draw(u[0], u[1]) as i64).collect();
@@ -116,14 +124,23 @@ impl Diffusion {
     }
 
     /// The posterior of every position as a [`Mixture`], row-major.
-    pub(crate) fn posteriors(&self, layout: &SeqLayout, log_x0: &Tensor, x_k: &Tensor, k: &[usize], s: &[usize], r: f64) -> Vec<Mixture> {
+    pub(crate) fn posteriors(
+        &self,
+        layout: &SeqLayout,
+        log_x0: &Tensor,
+        x_k: &Tensor,
+        k: &[usize],
+        s: &[usize],
+        r: Truncation,
+    ) -> Vec<Mixture> {
         let (b, l, n) = log_x0.size3().expect("log x̃0 [B, L, N]");
         assert_eq!((l as usize, n as usize), (layout.len(), self.vocab.size()), "log x̃0 [B, L, N] of the layout and vocabulary");
         assert_eq!(x_k.size(), [b, l], "x_k [B, L]");
         let values = log_x0.to_device(Device::Cpu).contiguous();
+        let r_of = |row: usize| r.at(row % layout.len() < layout.video);
         let kept_per_row = match values.kind() {
-            Kind::Double => kept_of_rows(&Vec::<f64>::try_from(values.view([-1])).expect("values"), n as usize, r),
-            _ => kept_of_rows(&Vec::<f32>::try_from(values.to_kind(Kind::Float).view([-1])).expect("values"), n as usize, r),
+            Kind::Double => kept_of_rows(&Vec::<f64>::try_from(values.view([-1])).expect("values"), n as usize, r_of),
+            _ => kept_of_rows(&Vec::<f32>::try_from(values.to_kind(Kind::Float).view([-1])).expect("values"), n as usize, r_of),
         };
         let (j, ja, mask) = (self.vocab.video, self.vocab.action, self.vocab.mask());
         let l = layout.len();
@@ -181,6 +198,7 @@ impl Diffusion {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Truncation;
     use crate::{truncate_top_r, Schedule, Vocab};
 
     fn diffusion() -> Diffusion {
@@ -208,8 +226,16 @@ mod tests {
         (log_x0, d.q_sample(&x0, &k), k, s)
     }
 
+    /// x̃0 truncated position by position, each at its own modality's r.
+    fn truncated_by_position(log_x0: &Tensor, layout: &SeqLayout, r: Truncation) -> Tensor {
+        let rows: Vec<Tensor> = (0..layout.len()).map(|i| truncate_top_r(&log_x0.narrow(1, i as i64, 1), r.at(i < layout.video))).collect();
+        Tensor::cat(&rows, 1)
+    }
+
     /// The mixture's probabilities are the tensor path's posterior, restricted
-    /// to each position's modality and [MASK] and renormalised.
+    /// to each position's modality and [MASK] and renormalised; with one r
+    /// per modality, the video rows keep the video's top mass and the action
+    /// rows the actions'.
     #[test]
     fn posteriors_equal_the_dense_posterior() {
         let d = diffusion();
@@ -218,16 +244,20 @@ mod tests {
         let masks = i64::try_from(x_k.eq(d.vocab.mask() as i64).sum(Kind::Int64)).unwrap();
         assert!(masks > 0 && masks < x_k.numel() as i64, "both [MASK]s and tokens in x_k: {masks}");
         let n = d.vocab.size();
-        for r in [0.88, 0.5, 1.0] {
+        let per_kind = [Truncation { video: 0.5, action: 0.88 }, Truncation { video: 1.0, action: 0.3 }];
+        for r in [Truncation::from(0.88), 0.5.into(), 1.0.into()].into_iter().chain(per_kind) {
             let allowed = d.allowed_classes(&layout, Kind::Double, Device::Cpu);
-            let post = d.q_posterior(&truncate_top_r(&log_x0, r), &x_k, &k, &s) + allowed;
+            let truncated = truncated_by_position(&log_x0, &layout, r);
+            let apply_diff = f64::try_from((r.apply(&layout, &log_x0).exp() - truncated.exp()).abs().max()).unwrap();
+            assert!(apply_diff < 1e-12, "the tensor path's truncation, {r:?}: {apply_diff}");
+            let post = d.q_posterior(&truncated, &x_k, &k, &s) + allowed;
             let dense = Vec::<f64>::try_from(post.softmax(-1, Kind::Double).view([-1])).unwrap();
             let rows = d.posteriors(&layout, &log_x0, &x_k, &k, &s, r);
             for (i, row) in rows.iter().enumerate() {
                 let want = &dense[i * n..(i + 1) * n];
                 let got = row.dense(n);
                 let diff = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-                assert!(diff < 1e-9, "r {r}, position {i}: {want:?} against {got:?}");
+                assert!(diff < 1e-9, "{r:?}, position {i}: {want:?} against {got:?}");
             }
         }
     }
@@ -249,10 +279,10 @@ mod tests {
                 &x_k.repeat([draws as i64, 1]),
                 &copies(&k),
                 &copies(&s),
-                0.88,
+                0.88.into(),
             )
             .view([draws as i64, -1]);
-        let rows = d.posteriors(&layout, &log_x0, &x_k, &k, &s, 0.88);
+        let rows = d.posteriors(&layout, &log_x0, &x_k, &k, &s, 0.88.into());
         for (i, row) in rows.iter().enumerate() {
             let counts = x.select(1, i as i64).bincount(None::<Tensor>, n as i64);
             let freq = Vec::<f64>::try_from(counts.to_kind(Kind::Double) / draws as f64).unwrap();

@@ -3,6 +3,7 @@
 use crate::process::sample_categorical;
 use crate::{Diffusion, SeqLayout, LOG_ZERO};
 use tch::{Device, Kind, Tensor};
+use vpdd_config::DiffusionConfig;
 
 /// The steps visited when sampling with `steps` denoiser calls: K = k_0 >
 /// k_1 > … > k_steps = 0, evenly spaced, each call jumping Δk at once.
@@ -11,6 +12,49 @@ pub fn step_schedule(timesteps: usize, steps: usize) -> Vec<usize> {
     let mut ks: Vec<usize> = (0..=steps).map(|i| ((timesteps * (steps - i)) as f64 / steps as f64).round() as usize).collect();
     ks.dedup();
     ks
+}
+
+/// r, the top mass of x̃0 that each reverse step keeps, per modality: the
+/// video positions' and the action positions' (`diffusion.truncation` and
+/// `diffusion.action_truncation`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Truncation {
+    pub video: f64,
+    pub action: f64,
+}
+
+impl Truncation {
+    /// The truncation of `config`: `action_truncation` at the action
+    /// positions where it is given, `truncation` everywhere else.
+    pub fn of(config: &DiffusionConfig) -> Self {
+        Self { video: config.truncation, action: config.action_truncation.unwrap_or(config.truncation) }
+    }
+
+    /// r at a video position (`true`) or an action position.
+    pub fn at(&self, video: bool) -> f64 {
+        if video {
+            self.video
+        } else {
+            self.action
+        }
+    }
+
+    /// x̃0 `[B, L, N]` of `layout`'s sequences, each position truncated to
+    /// the top mass of its modality ([`truncate_top_r`]).
+    pub fn apply(&self, layout: &SeqLayout, log_x0: &Tensor) -> Tensor {
+        if self.video == self.action || layout.video == 0 || layout.action == 0 {
+            return truncate_top_r(log_x0, self.at(layout.video > 0));
+        }
+        let (v, a) = (layout.video as i64, layout.action as i64);
+        Tensor::cat(&[truncate_top_r(&log_x0.narrow(1, 0, v), self.video), truncate_top_r(&log_x0.narrow(1, v, a), self.action)], 1)
+    }
+}
+
+/// One r at every position.
+impl From<f64> for Truncation {
+    fn from(r: f64) -> Self {
+        Self { video: r, action: r }
+    }
 }
 
 /// Keeps, per position, the most probable classes up to cumulative mass `r`
@@ -208,19 +252,21 @@ mod tests {
 impl Diffusion {
     /// Samples `batch` sequences of `layout` from all-[MASK], calling
     /// `denoise(x_k, k)` → log x̃0 `[B, L, N]` once per visited step (see
-    /// [`step_schedule`]). x̃0 is truncated to its top-`truncation` mass, and
-    /// every draw is restricted to the position's own modality and [MASK].
+    /// [`step_schedule`]). x̃0 is truncated to its top-`truncation` mass (one
+    /// r, or one per modality: [`Truncation`]), and every draw is restricted
+    /// to the position's own modality and [MASK].
     /// The last step lands on k = 0, where the posterior holds no [MASK].
     pub fn sample(
         &self,
         layout: &SeqLayout,
         batch: usize,
         steps: usize,
-        truncation: f64,
+        truncation: impl Into<Truncation>,
         device: Device,
         mut denoise: impl FnMut(&Tensor, &[usize]) -> Tensor,
     ) -> Tensor {
         let _no_grad = tch::no_grad_guard();
+        let truncation = truncation.into();
         let ks = step_schedule(self.timesteps(), steps);
         let allowed = self.allowed_classes(layout, Kind::Float, device);
         let mut x = Tensor::full([batch as i64, layout.len() as i64], self.vocab.mask() as i64, (Kind::Int64, device));
@@ -243,13 +289,14 @@ impl Diffusion {
         x_k: &Tensor,
         k: &[usize],
         s: &[usize],
-        truncation: f64,
+        truncation: impl Into<Truncation>,
         allowed: &Tensor,
     ) -> Tensor {
+        let truncation = truncation.into();
         if x_k.device() == Device::Cpu {
             self.reverse_step_rows(layout, log_x0, x_k, k, s, truncation)
         } else {
-            let post = self.q_posterior(&truncate_top_r(log_x0, truncation), x_k, k, s);
+            let post = self.q_posterior(&truncation.apply(layout, log_x0), x_k, k, s);
             sample_categorical(&(post + allowed.to_kind(log_x0.kind())))
         }
     }

@@ -30,7 +30,7 @@ pub fn self_check(config: &Config) -> Result<SelfCheck, String> {
     tch::manual_seed(config.seed as i64);
     let x0 = random_tokens(&vocab, &layout, 2);
     let steps = config.diffusion.sample_steps as usize;
-    let got = d.sample(&layout, 2, steps, config.diffusion.truncation, Device::Cpu, |_, _| d.log_onehot(&x0, Kind::Float));
+    let got = d.sample(&layout, 2, steps, crate::Truncation::of(&config.diffusion), Device::Cpu, |_, _| d.log_onehot(&x0, Kind::Float));
     if !got.equal(&x0) {
         return Err("diffusion self-check failed: the oracle sampler did not reproduce its data".into());
     }

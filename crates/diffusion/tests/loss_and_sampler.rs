@@ -1,7 +1,7 @@
 //! The VLB terms, importance sampling of k and the reverse sampler.
 
 use tch::{Device, Kind, Tensor};
-use vpdd_diffusion::{step_schedule, Diffusion, Schedule, SeqLayout, TimestepSampler, Vocab};
+use vpdd_diffusion::{step_schedule, Diffusion, Schedule, SeqLayout, TimestepSampler, Truncation, Vocab};
 
 fn diffusion(j: usize, ja: usize, k: usize) -> Diffusion {
     Diffusion::new(Vocab::new(j, ja), Schedule::linear(k, [0.99999, 0.000009], [0.000009, 0.99999]))
@@ -156,6 +156,37 @@ fn sampled_tokens_stay_in_their_modality() {
     let action = x.narrow(1, 10, 6);
     assert!(bool::try_from(video.lt(13).all()).unwrap());
     assert!(bool::try_from(action.ge(13).logical_and(&action.lt(18)).all()).unwrap());
+}
+
+/// Each modality keeps its own top mass: x̃0 puts 0.6 on its modality's
+/// first class and 0.4 on the second at every position, so r = 0.5 keeps
+/// the first class alone and r = 1 draws the second about 0.4 of the time.
+#[test]
+fn each_modality_samples_at_its_own_truncation() {
+    tch::manual_seed(5);
+    let d = diffusion(11, 6, 100);
+    let layout = SeqLayout::new(12, 8);
+    let b = 100;
+    let two_classes = |positions: usize, classes: usize| {
+        let mut logits = vec![-50.0f64; positions * classes];
+        for row in logits.chunks_mut(classes) {
+            (row[0], row[1]) = (0.6f64.ln(), 0.4f64.ln());
+        }
+        Tensor::from_slice(&logits).view([1, positions as i64, classes as i64]).repeat([b, 1, 1])
+    };
+    let log_x0 = d.log_x0_from_logits(&layout, Some(&two_classes(12, 11)), Some(&two_classes(8, 6)));
+    // The share of each modality's positions that hold its second class.
+    let second_shares = |r: Truncation| {
+        let x = d.sample(&layout, b as usize, 10, r, Device::Cpu, |_, _| log_x0.shallow_clone());
+        let share = |t: Tensor| f64::try_from(t.to_kind(Kind::Double).mean(Kind::Double)).unwrap();
+        (share(x.narrow(1, 0, 12).eq(1)), share(x.narrow(1, 12, 8).eq(11 + 1)))
+    };
+    let (video, action) = second_shares(Truncation { video: 0.5, action: 1.0 });
+    assert!(video < 0.02 && (0.33..0.47).contains(&action), "video at 0.5, actions at 1: {video}, {action}");
+    let (video, action) = second_shares(Truncation { video: 1.0, action: 0.5 });
+    assert!((0.33..0.47).contains(&video) && action < 0.02, "video at 1, actions at 0.5: {video}, {action}");
+    let (video, action) = second_shares(0.5.into());
+    assert!(video < 0.02 && action < 0.02, "both at 0.5: {video}, {action}");
 }
 
 #[test]

@@ -198,7 +198,7 @@ impl FeaturePolicy {
         let d = &self.diffusion;
         let mut last_action_logits: Option<Tensor> = None;
         let context = self.head.context(None, &language, proprio.as_ref(), frame.as_ref(), None);
-        let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
+        let x = d.sample(&layout, b, self.steps, vpdd_diffusion::Truncation::of(&self.config.diffusion), dev, |x_k, k| {
             let kt = vpdd_diffusion::steps_tensor(k, dev);
             let logits = self.head.forward_in(&context, &z, x_k, &kt);
             let log_x0 = d.log_x0_from_logits(&layout, None, Some(&logits));

@@ -136,7 +136,7 @@ impl Policy {
         let action_context = self.action.context(Some(video_context.history_codes()), &language, proprio.as_ref(), frame.as_ref(), None);
         times.shared_ms = ms_since(shared);
         let sampling = Instant::now();
-        let x = d.sample(&layout, b, self.steps, self.config.diffusion.truncation, dev, |x_k, k| {
+        let x = d.sample(&layout, b, self.steps, vpdd_diffusion::Truncation::of(&self.config.diffusion), dev, |x_k, k| {
             let kt = vpdd_diffusion::steps_tensor(k, dev);
             let t = Instant::now();
             let video = self.video.forward_in(&video_context, &x_k.narrow(1, 0, l), &kt);
@@ -324,7 +324,7 @@ pub fn predict_future(video: &VideoDenoiser, config: &Config, history: &Tensor, 
     let layout = SeqLayout::new(config.tokens_per_clip() as usize, 0);
     let dev = history.device();
     let context = video.context(history, language);
-    d.sample(&layout, history.size()[0] as usize, steps, config.diffusion.truncation, dev, |x_k, k| {
+    d.sample(&layout, history.size()[0] as usize, steps, vpdd_diffusion::Truncation::of(&config.diffusion), dev, |x_k, k| {
         let kt = vpdd_diffusion::steps_tensor(k, dev);
         d.log_x0_from_logits(&layout, Some(&video.forward_in(&context, x_k, &kt).logits), None)
     })
