@@ -25,6 +25,12 @@ impl SeqLayout {
         self.len() == 0
     }
 
+    /// Whether the `i`-th position of a batch of sequences, flattened
+    /// row-major (`[B, L]` → `[B·L]`), holds a video token.
+    pub fn is_video(&self, i: usize) -> bool {
+        i % self.len() < self.video
+    }
+
     /// `[L]` bool: true on the positions of the chosen modalities; the loss
     /// mask of a stage that trains only some of them.
     pub fn positions(&self, video: bool, action: bool, device: Device) -> Tensor {

@@ -137,7 +137,7 @@ impl Diffusion {
         assert_eq!((l as usize, n as usize), (layout.len(), self.vocab.size()), "log x̃0 [B, L, N] of the layout and vocabulary");
         assert_eq!(x_k.size(), [b, l], "x_k [B, L]");
         let values = log_x0.to_device(Device::Cpu).contiguous();
-        let r_of = |row: usize| r.at(row % layout.len() < layout.video);
+        let r_of = |row: usize| r.at(layout.is_video(row));
         let kept_per_row = match values.kind() {
             Kind::Double => kept_of_rows(&Vec::<f64>::try_from(values.view([-1])).expect("values"), n as usize, r_of),
             _ => kept_of_rows(&Vec::<f32>::try_from(values.to_kind(Kind::Float).view([-1])).expect("values"), n as usize, r_of),
@@ -177,8 +177,8 @@ impl Diffusion {
             .enumerate()
             .map(|(i, row_kept)| {
                 let xk = xs[i];
-                let video = i % l < layout.video;
-                let (first, count, a, b) = if video { (0, j, a_video[i], b_video[i]) } else { (j, ja, a_action[i], b_action[i]) };
+                let (first, count, a, b) =
+                    if layout.is_video(i) { (0, j, a_video[i], b_video[i]) } else { (j, ja, a_action[i], b_action[i]) };
                 let mut row = Mixture { x_k: xk, first, count, stay: 0.0, from_x0: 0.0, uniform: 0.0, kept: Vec::new() };
                 row.kept = row_kept.into_iter().filter(|&(c, _)| row.in_modality(c) && c != xk).map(|(c, v)| (c, v.exp())).collect();
                 let kept_mass: f64 = row.kept.iter().map(|k| k.1).sum();
