@@ -120,8 +120,10 @@ impl VqVaeBench {
     }
 }
 
-/// Median train-step times (ms) of p_θ1 and p_θ2 on random batches of `batch`.
-fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64, f64)> {
+/// Median times (ms) on random batches of `batch`: p_θ1's train step, p_θ2's
+/// train step, and of the latter the frozen p_θ1's forward and the whole loss
+/// without its backward pass.
+fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64, f64, f64, f64)> {
     use vpdd_train::finetune::action_loss;
     use vpdd_train::pretrain::{diffusion_of, video_loss};
     let _precision = vpdd_models::precision::products_in(config.precision);
@@ -164,7 +166,19 @@ fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64,
     let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0.vlb)?;
     video_vs.freeze();
     let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &robot, &k).0.vlb)?;
-    Ok((p1, p2))
+    // The fine-tuning loss's own call: p_θ1's hidden states on a noisy future, without gradients.
+    let x_k = d.q_sample(&future, &k);
+    let kt = vpdd_diffusion::steps_tensor(&k, dev);
+    let frozen = timed_after_warmup(repeats, || {
+        let (z, _) = tch::no_grad(|| video.hidden(&history, &x_k, &kt, &lang));
+        let _ = z.sum(Kind::Float).double_value(&[]);
+        Ok(())
+    })?;
+    let forward = timed_after_warmup(repeats, || {
+        let _ = action_loss(&video, &action, &d, &robot, &k).0.vlb.mean(Kind::Float).double_value(&[]);
+        Ok(())
+    })?;
+    Ok((p1, p2, median(frozen), median(forward)))
 }
 
 /// Train-step times (ms) of p_θ1 and p_θ2, and per-action latency (ms) of the
@@ -182,10 +196,14 @@ pub fn bench_denoisers(
 ) -> Result<Vec<Figure>> {
     ensure!(repeats >= 1 && batch >= 1, "repeats and batch must be at least 1");
     ensure!(decision_batches.iter().all(|&b| b >= 1), "decision batches must be at least 1");
-    let (p1, p2) = train_step_times(config, batch, repeats)?;
+    let (p1, p2, frozen, forward) = train_step_times(config, batch, repeats)?;
     let fig = |what, batch, median, unit, repeats| Figure::of(config, what, batch, median, unit, threads, repeats);
-    let mut figures =
-        vec![fig("p_θ1 train step".into(), batch, p1, "ms", repeats), fig("p_θ2 train step".into(), batch, p2, "ms", repeats)];
+    let mut figures = vec![
+        fig("p_θ1 train step".into(), batch, p1, "ms", repeats),
+        fig("p_θ2 train step".into(), batch, p2, "ms", repeats),
+        fig("p_θ2 train step: frozen p_θ1's forward".into(), batch, frozen, "ms", repeats),
+        fig("p_θ2 train step: the loss, before its backward pass".into(), batch, forward, "ms", repeats),
+    ];
     let mut policy = vpdd_policy::Policy::random(config, &["bench"])?;
     let clip = config.data.clip_frames as usize * config.data.frame_bytes();
     let history = vec![vec![128u8; clip]];
