@@ -165,7 +165,8 @@ fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64,
     };
     let p1 = timed(&video_vs, &|| video_loss(&video, &d, &history, &future, &lang, &k).0.vlb)?;
     video_vs.freeze();
-    let p2 = timed(&action_vs, &|| action_loss(&video, &action, &d, &robot, &k).0.vlb)?;
+    let p2_loss = || action_loss(&video, &action, &d, &robot, &k).0.vlb;
+    let p2 = timed(&action_vs, &p2_loss)?;
     // The fine-tuning loss's own call: p_θ1's hidden states on a noisy future, without gradients.
     let x_k = d.q_sample(&future, &k);
     let kt = vpdd_diffusion::steps_tensor(&k, dev);
@@ -175,7 +176,7 @@ fn train_step_times(config: &Config, batch: i64, repeats: usize) -> Result<(f64,
         Ok(())
     })?;
     let forward = timed_after_warmup(repeats, || {
-        let _ = action_loss(&video, &action, &d, &robot, &k).0.vlb.mean(Kind::Float).double_value(&[]);
+        let _ = p2_loss().mean(Kind::Float).double_value(&[]);
         Ok(())
     })?;
     Ok((p1, p2, median(frozen), median(forward)))
